@@ -1,0 +1,1 @@
+"""FDIR for small-satellite ADCS: simulator, models, service and API (see ARCHITECTURE.md)."""

@@ -1,0 +1,111 @@
+"""The thesis's 7-state extended Kalman filter (4.3.2, Appendices B-E, with the ERRATA fixes).
+
+State x = [w_B^I (3), q (4)]: the body rate relative to inertial space and the ORC->body
+quaternion (scalar last). The model update integrates the full state by RK4 (ERRATA for Alg
+4.2) under the commanded torque N_c = N_m - N_w and the only disturbance modelled on board,
+gravity gradient (Appendix B: N_d ~ N_gg), with
+    w_dot = J^-1 (N_c + N_gg(q) - w x (J w + h_w)),
+    q_dot = 0.5 Omega(w - A(q) [0, -w_o, 0]) q                      (eq 4.9-4.10).
+P- = Phi P+ Phi^T + Q (ERRATA eq 4.31) with Phi = I + F T + F^2 T^2 / 2 (eq 4.36) and
+Q = T Q_t + T^2/2 (Q_t F^T + F Q_t) + T^3/3 F Q_t F^T (Appendix D, before its F11 << F21 cut).
+F is derived here from the equations above rather than copied from Appendix B, whose printed
+blocks are garbled in places.
+
+Each vector sensor is one sequential update (eq 4.32-4.35): e = v_B - A(q-) v_O,
+H = [0_3x3, d(A(q) v_O)/dq] (Appendix C), R = sigma^2 I (Appendix E with the reference-model
+noise folded in), the Joseph form with the transpose (ERRATA eq 4.35), and the quaternion
+renormalised afterwards. The innovation and its covariance S = H P H^T + R are returned
+for every sensor, whether or not the update was applied, so that ground diagnosis sees them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._jit import njit
+from .linalg import inv3, mm, mmt, mv
+from .frames import omega_matrix, quat_normalize, quat_to_dcm, rotate_jacobian, xi_matrix
+
+STATE_SIZE = 7
+
+
+@njit
+def _skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@njit
+def model_derivative(x, torque_c, h_w, omega_o, inertia, inertia_inv):
+    w = x[0:3]
+    q = x[3:7]
+    a = quat_to_dcm(q)
+    z_b = a[:, 2]
+    n_gg = 3.0 * omega_o * omega_o * np.cross(z_b, mv(inertia, z_b))
+    out = np.empty(7)
+    out[0:3] = mv(inertia_inv, torque_c + n_gg - np.cross(w, mv(inertia, w) + h_w))
+    w_orbit = w + omega_o * a[:, 1]
+    out[3:7] = 0.5 * mv(omega_matrix(w_orbit), q)
+    return out
+
+
+@njit
+def jacobian(x, h_w, omega_o, inertia, inertia_inv):
+    """Continuous-time F = df/dx at x (Appendix B's blocks, derived afresh)."""
+    w = x[0:3]
+    q = x[3:7]
+    a = quat_to_dcm(q)
+    f = np.zeros((7, 7))
+    f[0:3, 0:3] = mm(inertia_inv, _skew(mv(inertia, w) + h_w) - mm(_skew(w), inertia))
+    z_b = a[:, 2]
+    dz_dq = rotate_jacobian(q, np.array([0.0, 0.0, 1.0]))
+    dngg_dz = 3.0 * omega_o * omega_o * (mm(_skew(z_b), inertia) - _skew(mv(inertia, z_b)))
+    f[0:3, 3:7] = mm(mm(inertia_inv, dngg_dz), dz_dq)
+    xi = xi_matrix(q)
+    f[3:7, 0:3] = 0.5 * xi
+    w_orbit = w + omega_o * a[:, 1]
+    dwo_dq = omega_o * rotate_jacobian(q, np.array([0.0, 1.0, 0.0]))
+    f[3:7, 3:7] = 0.5 * omega_matrix(w_orbit) + 0.5 * mm(xi, dwo_dq)
+    return f
+
+
+@njit
+def predict(x, p, torque_c, h_w, omega_o, inertia, inertia_inv, sigma_w, step_s, substeps):
+    """Model update over one step: RK4 of the state, then covariance propagation."""
+    f = jacobian(x, h_w, omega_o, inertia, inertia_inv)
+    h = step_s / substeps
+    for _ in range(substeps):
+        k1 = model_derivative(x, torque_c, h_w, omega_o, inertia, inertia_inv)
+        k2 = model_derivative(x + 0.5 * h * k1, torque_c, h_w, omega_o, inertia, inertia_inv)
+        k3 = model_derivative(x + 0.5 * h * k2, torque_c, h_w, omega_o, inertia, inertia_inv)
+        k4 = model_derivative(x + h * k3, torque_c, h_w, omega_o, inertia, inertia_inv)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    x[3:7] = quat_normalize(x[3:7])
+    t = step_s
+    phi = np.eye(7) + t * f + 0.5 * t * t * mm(f, f)
+    q_t = np.zeros((7, 7))
+    for i in range(3):
+        q_t[i, i] = sigma_w * sigma_w
+    fq = mm(f, q_t)
+    q_k = t * q_t + 0.5 * t * t * (fq.T + fq) + (t**3 / 3.0) * mmt(fq, f)
+    p = mmt(mm(phi, p), phi) + q_k
+    return x, 0.5 * (p + p.T)
+
+
+@njit
+def vector_update(x, p, v_b, v_o, sigma_rad, apply):
+    """One vector measurement. Returns (x, P, innovation, S); x and P change only if `apply`."""
+    q = x[3:7]
+    innovation = v_b - mv(quat_to_dcm(q), v_o)
+    h = np.zeros((3, 7))
+    h[:, 3:7] = rotate_jacobian(q, v_o)
+    r = sigma_rad * sigma_rad * np.eye(3)
+    ph_t = mmt(p, h)
+    s = mm(h, ph_t) + r
+    if not apply:
+        return x, p, innovation, s
+    k = mm(ph_t, inv3(s))
+    x = x + mv(k, innovation)
+    x[3:7] = quat_normalize(x[3:7])
+    i_kh = np.eye(7) - mm(k, h)
+    p = mmt(mm(i_kh, p), i_kh) + mmt(mm(k, r), k)
+    return x, 0.5 * (p + p.T), innovation, s

@@ -1,0 +1,185 @@
+"""The on-board flight software: EKF, attitude control and momentum dumping, one step at a
+time, with each sensor excludable on its own (the recovery of thesis chapter 7).
+
+One `fsw_step` per telemetry sample, in this order: model update from the previous step
+under the torque commanded then; measurement updates in the thesis order (magnetometer,
+horizon sensor, sun sensor, then the optional star tracker); controller and momentum
+dumping, whose commands act until the next sample. Reference vectors come from the on-board
+models (environment.py evaluated on the uploaded TLE's orbit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from . import environment as env
+from ._jit import njit
+from .linalg import mv, norm
+from .actuators import limit_dipole, limit_wheel_torque
+from .control import (momentum_dumping_dipole, orbit_rate_in_body, quaternion_feedback,
+                      sun_pointing_command)
+from .ekf import predict, vector_update
+from .frames import quat_to_dcm
+from .spacecraft import HORIZON_SENSOR, MAGNETOMETER, STAR_TRACKER, SUN_SENSOR
+
+# Layout of one telemetry sample (the plant's sensor outputs), see plant.sense.
+MAG, MAG_OK, SUN, SUN_OK, HOR, HOR_OK, WHEEL, STAR, STAR_OK = (
+    slice(0, 3), 3, slice(4, 7), 7, slice(8, 11), 11, slice(12, 15), slice(15, 21), 21)
+SAMPLE_SIZE = 22
+N_SENSORS = 4
+NADIR_MODE, SUN_MODE = 0, 1
+NADIR_O = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass
+class EstimatorConfig:
+    """EKF tuning (the [estimator] scenario table)."""
+
+    rate_noise_rad_s: float = 2e-5
+    substeps: int = 10
+    reference_sigma_deg: float = 0.0
+    initial_rate_sigma_rad_s: float = 1e-3
+
+
+@dataclass
+class ControlConfig:
+    """Controller and momentum-dumping tuning (the [control] scenario table)."""
+
+    natural_frequency_rad_s: float = 0.05
+    damping: float = 0.9
+    dumping_gain_per_s: float = 0.002
+    dumping_delay_s: float = 200.0
+
+
+class FswParams(NamedTuple):
+    inertia: np.ndarray
+    inertia_inv: np.ndarray
+    rate_noise: float
+    sensor_sigma: np.ndarray  # (4,) rad, measurement plus reference-model noise
+    step_s: float
+    substeps: int
+    natural_freq: float
+    damping: float
+    dump_gain: float
+    dump_delay_s: float
+    panel_normal: np.ndarray
+    max_torque_nm: float
+    max_momentum_nms: float
+    max_dipole_am2: float
+    wheel_inertia: float
+    star_ref_eci: np.ndarray  # (2, 3)
+
+
+class FswState(NamedTuple):
+    """Mutable arrays of the flight software (changed in place by fsw_step)."""
+
+    x: np.ndarray  # (7,) [w_B^I, q_ORC->B]
+    p: np.ndarray  # (7, 7)
+    wheel_cmd: np.ndarray  # (3,) N m, limited
+    dipole_cmd: np.ndarray  # (3,) A m^2, limited
+    torque_model: np.ndarray  # (3,) N_m - N_w the model update uses
+    h_prev: np.ndarray  # (3,) wheel momentum at the previous sample
+    excluded: np.ndarray  # (4,) bool
+    misc: np.ndarray  # [initialised, mode, time in mode]
+
+
+class StepOutput(NamedTuple):
+    """Per-step diagnostics of fsw_step (written in place)."""
+
+    innovation: np.ndarray  # (4, 3)
+    innovation_cov: np.ndarray  # (4, 3, 3)
+    valid: np.ndarray  # (4,) bool, a reading was there
+    applied: np.ndarray  # (4,) bool, the update changed the state
+
+
+def new_state(x0: np.ndarray, p0: np.ndarray) -> FswState:
+    return FswState(
+        x=np.array(x0, dtype=float), p=np.array(p0, dtype=float), wheel_cmd=np.zeros(3),
+        dipole_cmd=np.zeros(3), torque_model=np.zeros(3), h_prev=np.zeros(3),
+        excluded=np.zeros(N_SENSORS, dtype=np.bool_), misc=np.zeros(3))
+
+
+def new_output() -> StepOutput:
+    return StepOutput(np.zeros((N_SENSORS, 3)), np.zeros((N_SENSORS, 3, 3)),
+                      np.zeros(N_SENSORS, dtype=np.bool_), np.zeros(N_SENSORS, dtype=np.bool_))
+
+
+@njit
+def _update(s, out, index, x, p, v_b, v_o, sigma):
+    apply = not s.excluded[index]
+    x, p, e, cov = vector_update(x, p, v_b, v_o, sigma, apply)
+    out.innovation[index] = e
+    out.innovation_cov[index] = cov
+    out.valid[index] = True
+    out.applied[index] = apply
+    return x, p
+
+
+@njit
+def fsw_step(s, fp, sample, ref, out):
+    """One sample through the flight software; `ref` is the on-board environment row."""
+    a_io = ref[env.A_IO].reshape(3, 3)
+    omega_o = ref[env.OMEGA_O]
+    h_w = sample[WHEEL] * fp.wheel_inertia
+    x = s.x.copy()
+    p = s.p.copy()
+    if s.misc[0] != 0.0:
+        x, p = predict(x, p, s.torque_model, 0.5 * (s.h_prev + h_w), omega_o, fp.inertia,
+                       fp.inertia_inv, fp.rate_noise, fp.step_s, fp.substeps)
+    out.innovation[:] = 0.0
+    out.innovation_cov[:] = 0.0
+    out.valid[:] = False
+    out.applied[:] = False
+    b_o = mv(a_io, ref[env.B])
+    b_o_unit = b_o / norm(b_o)
+    mag_usable = sample[MAG_OK] != 0.0
+    if mag_usable:
+        m = sample[MAG]
+        x, p = _update(s, out, MAGNETOMETER, x, p, m / norm(m), b_o_unit,
+                       fp.sensor_sigma[MAGNETOMETER])
+    if sample[HOR_OK] != 0.0:
+        x, p = _update(s, out, HORIZON_SENSOR, x, p, sample[HOR], NADIR_O,
+                       fp.sensor_sigma[HORIZON_SENSOR])
+    sun_o = mv(a_io, ref[env.SUN])
+    if sample[SUN_OK] != 0.0:
+        x, p = _update(s, out, SUN_SENSOR, x, p, sample[SUN], sun_o, fp.sensor_sigma[SUN_SENSOR])
+    if sample[STAR_OK] != 0.0:
+        for j in range(2):
+            x, p = _update(s, out, STAR_TRACKER, x, p, sample[STAR][3 * j: 3 * j + 3],
+                           mv(a_io, fp.star_ref_eci[j]), fp.sensor_sigma[STAR_TRACKER])
+
+    mode = NADIR_MODE if ref[env.ECLIPSE] != 0.0 else SUN_MODE
+    if s.misc[0] == 0.0 or mode != int(s.misc[1]):
+        s.misc[2] = 0.0
+    else:
+        s.misc[2] += fp.step_s
+    s.misc[1] = mode
+    q_hat = x[3:7]
+    w_hat = x[0:3]
+    if mode == NADIR_MODE:
+        q_c = np.array([0.0, 0.0, 0.0, 1.0])
+        w_ref = orbit_rate_in_body(q_hat, omega_o)
+    else:
+        q_c = sun_pointing_command(sun_o, fp.panel_normal)
+        w_ref = np.zeros(3)
+    torque_cmd, _ = quaternion_feedback(q_hat, w_hat, h_w, q_c, w_ref, fp.inertia,
+                                        fp.natural_freq, fp.damping)
+    wheel = limit_wheel_torque(torque_cmd, h_w, fp.step_s, fp.max_torque_nm, fp.max_momentum_nms)
+    if mag_usable and not s.excluded[MAGNETOMETER]:
+        field_b = sample[MAG]
+    else:
+        field_b = mv(quat_to_dcm(q_hat), b_o)
+    dipole = np.zeros(3)
+    if s.misc[2] >= fp.dump_delay_s:
+        dipole = limit_dipole(momentum_dumping_dipole(h_w, np.zeros(3), field_b, fp.dump_gain),
+                              fp.max_dipole_am2)
+    s.x[:] = x
+    s.p[:] = p
+    s.wheel_cmd[:] = wheel
+    s.dipole_cmd[:] = dipole
+    s.torque_model[:] = np.cross(dipole, field_b) - wheel
+    s.h_prev[:] = h_w
+    s.misc[0] = 1.0

@@ -1,0 +1,113 @@
+"""What a run records, step by step, and the figures a summary reports."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .flight_software import N_SENSORS, SAMPLE_SIZE, SUN_MODE
+from .frames import quat_angle_deg
+
+
+@dataclass
+class Records:
+    """Struct of arrays, one row per step. Step k's sample is sensed at t = k * step_s; its
+    commands act over [t, t + step_s]; `x` is the estimate after step k's updates and
+    `truth_q` the true ORC->body attitude at t."""
+
+    first_step: int
+    step_s: float
+    sample: np.ndarray
+    wheel_cmd: np.ndarray
+    dipole_cmd: np.ndarray
+    wheel_torque: np.ndarray
+    x: np.ndarray
+    p_diag: np.ndarray
+    innovation: np.ndarray
+    innovation_cov: np.ndarray
+    valid: np.ndarray
+    applied: np.ndarray
+    excluded: np.ndarray
+    mode: np.ndarray
+    truth_q: np.ndarray
+    truth_w: np.ndarray
+    truth_h: np.ndarray
+    eclipse: np.ndarray
+    sun_orbit: np.ndarray
+    wall_seconds: float = field(default=0.0)
+
+    @classmethod
+    def allocate(cls, n: int, first_step: int, step_s: float) -> "Records":
+        z = np.zeros
+        return cls(
+            first_step=first_step, step_s=step_s, sample=z((n, SAMPLE_SIZE)),
+            wheel_cmd=z((n, 3)), dipole_cmd=z((n, 3)), wheel_torque=z((n, 3)), x=z((n, 7)),
+            p_diag=z((n, 7)), innovation=z((n, N_SENSORS, 3)),
+            innovation_cov=z((n, N_SENSORS, 3, 3)), valid=z((n, N_SENSORS), dtype=bool),
+            applied=z((n, N_SENSORS), dtype=bool), excluded=z((n, N_SENSORS), dtype=bool),
+            mode=z(n), truth_q=z((n, 4)), truth_w=z((n, 3)), truth_h=z((n, 3)),
+            eclipse=z(n, dtype=bool), sun_orbit=z((n, 3)))
+
+    def __len__(self) -> int:
+        return self.sample.shape[0]
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return (self.first_step + np.arange(len(self))) * self.step_s
+
+    def attitude_error_deg(self) -> np.ndarray:
+        """Angle between the true and the estimated ORC->body attitude."""
+        return quat_angle_deg(self.truth_q, self.x[:, 3:7])
+
+    def pointing_error_deg(self, panel_normal=(1.0, 0.0, 0.0), payload=(0.0, 0.0, 1.0)) -> np.ndarray:
+        """Sunlit: angle between the main panel normal and the sun; eclipse: between the
+        payload axis and nadir (true attitude)."""
+        a = _dcm_rows(self.truth_q)
+        sun_b = np.einsum("nij,nj->ni", a, self.sun_orbit)
+        nadir_b = a[:, :, 2]
+        sun_angle = np.degrees(np.arccos(np.clip(sun_b @ np.asarray(panel_normal), -1, 1)))
+        nadir_angle = np.degrees(np.arccos(np.clip(nadir_b @ np.asarray(payload), -1, 1)))
+        return np.where(self.eclipse, nadir_angle, sun_angle)
+
+    def summary(self) -> dict:
+        """The figures `fdir simulate --summary-json` writes (field names are a contract)."""
+        err = self.attitude_error_deg()
+        point = self.pointing_error_deg()
+        steps = len(self)
+        sim_seconds = steps * self.step_s
+        return {
+            "steps": steps,
+            "sim_seconds": sim_seconds,
+            "wall_seconds": self.wall_seconds,
+            "steps_per_second": steps / self.wall_seconds if self.wall_seconds > 0 else None,
+            "attitude_error_deg": {
+                **_stats(err),
+                "sunlit": _stats(err[~self.eclipse]),
+                "eclipse": _stats(err[self.eclipse]),
+            },
+            "pointing_error_deg": {k: v for k, v in _stats(point).items() if k in ("mean", "p95")},
+        }
+
+    def in_sun_mode(self) -> np.ndarray:
+        return self.mode == SUN_MODE
+
+
+def _stats(values: np.ndarray) -> dict:
+    if values.size == 0:
+        return {"mean": None, "p95": None, "p99": None, "max": None}
+    return {
+        "mean": float(np.mean(values)),
+        "p95": float(np.percentile(values, 95)),
+        "p99": float(np.percentile(values, 99)),
+        "max": float(np.max(values)),
+    }
+
+
+def _dcm_rows(q: np.ndarray) -> np.ndarray:
+    q1, q2, q3, q4 = q.T
+    return np.stack([
+        np.stack([q1*q1 - q2*q2 - q3*q3 + q4*q4, 2*(q1*q2 + q3*q4), 2*(q1*q3 - q2*q4)], -1),
+        np.stack([2*(q1*q2 - q3*q4), -q1*q1 + q2*q2 - q3*q3 + q4*q4, 2*(q2*q3 + q1*q4)], -1),
+        np.stack([2*(q1*q3 + q2*q4), 2*(q2*q3 - q1*q4), -q1*q1 - q2*q2 + q3*q3 + q4*q4], -1),
+    ], axis=1)

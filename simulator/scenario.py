@@ -1,0 +1,159 @@
+"""Scenario files (TOML). Every key is optional; an empty file is the thesis satellite on the
+thesis orbit. docs/scenarios.md documents every key. Unknown tables or keys are refused with
+a message naming them, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields
+from datetime import datetime
+from pathlib import Path
+
+from .flight_software import ControlConfig, EstimatorConfig
+from .orbit import MeanElements, Orbit
+from .spacecraft import Spacecraft
+from .time import parse_utc
+
+DEFAULT_EPOCH = "2026-06-21T00:00:00Z"
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used, with the reason."""
+
+
+@dataclass
+class RunConfig:
+    orbits: float | None = None
+    duration_s: float | None = None
+    seed: int = 1
+    step_s: float = 1.0
+    substeps: int = 10
+
+
+@dataclass
+class InitialConfig:
+    attitude_error_deg: float = 10.0
+    rate_error_deg_s: float = 0.0
+    wheel_momentum_nms: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass
+class Scenario:
+    satellite_id: str = "cubesat-1"
+    spacecraft: Spacecraft = field(default_factory=Spacecraft)
+    epoch: datetime = field(default_factory=lambda: parse_utc(DEFAULT_EPOCH))
+    tle: tuple[str, str] | None = None
+    elements: dict = field(default_factory=dict)
+    run: RunConfig = field(default_factory=RunConfig)
+    initial: InitialConfig = field(default_factory=InitialConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    source: str = "<defaults>"
+
+    def orbit(self) -> Orbit:
+        if self.tle is not None:
+            return Orbit.from_tle(*self.tle)
+        return Orbit.from_elements(MeanElements(epoch=self.epoch, **self.elements))
+
+    def duration_s(self, orbits: float | None = None, duration_s: float | None = None) -> float:
+        """Run length: explicit arguments first, then [run] duration_s or orbits, else 2 orbits."""
+        if duration_s is not None:
+            return float(duration_s)
+        if orbits is not None:
+            return float(orbits) * self.orbit().period_s
+        if self.run.duration_s is not None:
+            return float(self.run.duration_s)
+        return float(self.run.orbits if self.run.orbits is not None else 2.0) * self.orbit().period_s
+
+
+_ORBIT_ELEMENT_KEYS = {
+    "mean_motion_rev_per_day", "inclination_deg", "raan_deg", "eccentricity",
+    "arg_perigee_deg", "mean_anomaly_deg", "bstar",
+}
+
+
+def _fill(target, table: dict, where: str):
+    known = {f.name: f for f in fields(target)}
+    for key, value in table.items():
+        if key not in known:
+            raise ScenarioError(f"{where}: unknown key '{key}' (known: {', '.join(sorted(known))})")
+        current = getattr(target, key)
+        if isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        elif isinstance(current, bool) and not isinstance(value, bool):
+            raise ScenarioError(f"{where}.{key}: expected true or false, got {value!r}")
+        elif current is None or isinstance(current, (int, float)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ScenarioError(f"{where}.{key}: expected a number, got {value!r}")
+            if isinstance(current, int) and not isinstance(current, bool):
+                if float(value) != int(value):
+                    raise ScenarioError(f"{where}.{key}: expected a whole number, got {value!r}")
+                value = int(value)
+            elif isinstance(current, float):
+                value = float(value)
+        setattr(target, key, value)
+
+
+def from_dict(data: dict, source: str = "<dict>") -> Scenario:
+    scenario = Scenario(source=source)
+    allowed = {"satellite", "orbit", "run", "initial", "estimator", "control"}
+    for table in data:
+        if table not in allowed:
+            raise ScenarioError(f"{source}: unknown table [{table}] (known: {', '.join(sorted(allowed))})")
+    satellite = dict(data.get("satellite", {}))
+    if "id" in satellite:
+        sat_id = satellite.pop("id")
+        if not isinstance(sat_id, str) or not sat_id or not all(
+                c.islower() or c.isdigit() or c == "-" for c in sat_id):
+            raise ScenarioError(f"{source}: satellite.id must match [a-z0-9-]+, got {sat_id!r}")
+        scenario.satellite_id = sat_id
+    _fill(scenario.spacecraft, satellite, f"{source} [satellite]")
+
+    orbit = dict(data.get("orbit", {}))
+    if "epoch" in orbit:
+        try:
+            scenario.epoch = parse_utc(orbit.pop("epoch"))
+        except (TypeError, ValueError) as exc:
+            raise ScenarioError(f"{source}: orbit.epoch is not an ISO-8601 time: {exc}") from exc
+    if "tle" in orbit:
+        tle = orbit.pop("tle")
+        if not (isinstance(tle, list) and len(tle) == 2 and all(isinstance(x, str) for x in tle)):
+            raise ScenarioError(f"{source}: orbit.tle must be a list of two strings")
+        if set(orbit) & _ORBIT_ELEMENT_KEYS:
+            raise ScenarioError(f"{source}: give either orbit.tle or mean elements, not both")
+        scenario.tle = (tle[0], tle[1])
+        try:
+            scenario.epoch = scenario.orbit().epoch
+        except ValueError as exc:
+            raise ScenarioError(f"{source}: orbit.tle is not a valid element set: {exc}") from exc
+    for key, value in orbit.items():
+        if key not in _ORBIT_ELEMENT_KEYS:
+            raise ScenarioError(f"{source} [orbit]: unknown key '{key}'")
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(f"{source}: orbit.{key}: expected a number, got {value!r}")
+        scenario.elements[key] = float(value)
+
+    _fill(scenario.run, data.get("run", {}), f"{source} [run]")
+    if scenario.run.orbits is not None and scenario.run.duration_s is not None:
+        raise ScenarioError(f"{source}: give run.orbits or run.duration_s, not both")
+    if scenario.run.step_s <= 0 or scenario.run.substeps < 1:
+        raise ScenarioError(f"{source}: run.step_s must be > 0 and run.substeps >= 1")
+    _fill(scenario.initial, data.get("initial", {}), f"{source} [initial]")
+    _fill(scenario.estimator, data.get("estimator", {}), f"{source} [estimator]")
+    _fill(scenario.control, data.get("control", {}), f"{source} [control]")
+    return scenario
+
+
+def load(path: str | Path | None) -> Scenario:
+    """Read a scenario file; None gives the defaults."""
+    if path is None:
+        return Scenario()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ScenarioError(f"cannot read scenario {path}: {exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
+    return from_dict(data, source=str(path))
