@@ -16,3 +16,8 @@ def njit(function):
     if _DISABLED:
         return function
     return numba.njit(cache=True, nogil=True, error_model="numpy")(function)
+
+
+# numba.literally compiles the calling kernel for an argument's value: a literal integrator
+# sub-step count lets LLVM specialise the loops, which halves the step time.
+literally = (lambda value: value) if _DISABLED else numba.literally

@@ -35,17 +35,39 @@ def _skew(v):
 
 
 @njit
-def model_derivative(x, torque_c, h_w, omega_o, inertia, inertia_inv):
-    w = x[0:3]
-    q = x[3:7]
-    a = quat_to_dcm(q)
-    z_b = a[:, 2]
-    n_gg = 3.0 * omega_o * omega_o * np.cross(z_b, mv(inertia, z_b))
-    out = np.empty(7)
-    out[0:3] = mv(inertia_inv, torque_c + n_gg - np.cross(w, mv(inertia, w) + h_w))
-    w_orbit = w + omega_o * a[:, 1]
-    out[3:7] = 0.5 * mv(omega_matrix(w_orbit), q)
-    return out
+def model_derivative(x, out, torque_c, h_w, omega_o, inertia, inertia_inv):
+    """Writes f(x) into `out`; scalar arithmetic, as it runs 40 times a step."""
+    w0, w1, w2 = x[0], x[1], x[2]
+    q0, q1, q2, q3 = x[3], x[4], x[5], x[6]
+    j = inertia
+    # third and second columns of A(q) (eq 4.7): nadir and orbit-normal axes in body
+    z0 = 2.0 * (q0 * q2 - q1 * q3)
+    z1 = 2.0 * (q1 * q2 + q0 * q3)
+    z2 = -q0 * q0 - q1 * q1 + q2 * q2 + q3 * q3
+    y0 = 2.0 * (q0 * q1 + q2 * q3)
+    y1 = -q0 * q0 + q1 * q1 - q2 * q2 + q3 * q3
+    y2 = 2.0 * (q1 * q2 - q0 * q3)
+    jz0 = j[0, 0] * z0 + j[0, 1] * z1 + j[0, 2] * z2
+    jz1 = j[1, 0] * z0 + j[1, 1] * z1 + j[1, 2] * z2
+    jz2 = j[2, 0] * z0 + j[2, 1] * z1 + j[2, 2] * z2
+    k = 3.0 * omega_o * omega_o
+    l0 = j[0, 0] * w0 + j[0, 1] * w1 + j[0, 2] * w2 + h_w[0]
+    l1 = j[1, 0] * w0 + j[1, 1] * w1 + j[1, 2] * w2 + h_w[1]
+    l2 = j[2, 0] * w0 + j[2, 1] * w1 + j[2, 2] * w2 + h_w[2]
+    r0 = torque_c[0] + k * (z1 * jz2 - z2 * jz1) - (w1 * l2 - w2 * l1)
+    r1 = torque_c[1] + k * (z2 * jz0 - z0 * jz2) - (w2 * l0 - w0 * l2)
+    r2 = torque_c[2] + k * (z0 * jz1 - z1 * jz0) - (w0 * l1 - w1 * l0)
+    ji = inertia_inv
+    out[0] = ji[0, 0] * r0 + ji[0, 1] * r1 + ji[0, 2] * r2
+    out[1] = ji[1, 0] * r0 + ji[1, 1] * r1 + ji[1, 2] * r2
+    out[2] = ji[2, 0] * r0 + ji[2, 1] * r1 + ji[2, 2] * r2
+    v0 = w0 + omega_o * y0
+    v1 = w1 + omega_o * y1
+    v2 = w2 + omega_o * y2
+    out[3] = 0.5 * (v2 * q1 - v1 * q2 + v0 * q3)
+    out[4] = 0.5 * (-v2 * q0 + v0 * q2 + v1 * q3)
+    out[5] = 0.5 * (v1 * q0 - v0 * q1 + v2 * q3)
+    out[6] = 0.5 * (-v0 * q0 - v1 * q1 - v2 * q2)
 
 
 @njit
@@ -73,12 +95,21 @@ def predict(x, p, torque_c, h_w, omega_o, inertia, inertia_inv, sigma_w, step_s,
     """Model update over one step: RK4 of the state, then covariance propagation."""
     f = jacobian(x, h_w, omega_o, inertia, inertia_inv)
     h = step_s / substeps
+    x = x.copy()
+    k1, k2, k3, k4, stage = np.empty(7), np.empty(7), np.empty(7), np.empty(7), np.empty(7)
     for _ in range(substeps):
-        k1 = model_derivative(x, torque_c, h_w, omega_o, inertia, inertia_inv)
-        k2 = model_derivative(x + 0.5 * h * k1, torque_c, h_w, omega_o, inertia, inertia_inv)
-        k3 = model_derivative(x + 0.5 * h * k2, torque_c, h_w, omega_o, inertia, inertia_inv)
-        k4 = model_derivative(x + h * k3, torque_c, h_w, omega_o, inertia, inertia_inv)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        model_derivative(x, k1, torque_c, h_w, omega_o, inertia, inertia_inv)
+        for i in range(7):
+            stage[i] = x[i] + 0.5 * h * k1[i]
+        model_derivative(stage, k2, torque_c, h_w, omega_o, inertia, inertia_inv)
+        for i in range(7):
+            stage[i] = x[i] + 0.5 * h * k2[i]
+        model_derivative(stage, k3, torque_c, h_w, omega_o, inertia, inertia_inv)
+        for i in range(7):
+            stage[i] = x[i] + h * k3[i]
+        model_derivative(stage, k4, torque_c, h_w, omega_o, inertia, inertia_inv)
+        for i in range(7):
+            x[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
     x[3:7] = quat_normalize(x[3:7])
     t = step_s
     phi = np.eye(7) + t * f + 0.5 * t * t * mm(f, f)

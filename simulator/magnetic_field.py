@@ -4,7 +4,7 @@ thesis used IGRF-13) evaluated with `ppigrf`, in ECEF, ECI (TEME), orbit and bod
 ppigrf costs about 30 us a point, more than the whole closed-loop step is allowed, so the
 field along the orbit is evaluated at nodes every `NODE_SPACING_S` seconds of absolute time
 from the run epoch and interpolated in between with a cubic (Catmull-Rom) in ECEF. Along a LEO
-orbit the field varies on the scale of the Earth radius; over 10 s (76 km) the interpolation
+orbit the field varies on the scale of the Earth radius; over 20 s (150 km) the interpolation
 error is below 0.1 nT (tests/test_environment.py checks it against direct ppigrf calls).
 Because the nodes sit at fixed absolute times, any split of a run into chunks gives the same
 numbers.
@@ -21,7 +21,7 @@ from .frames import eci_to_ecef_dcm
 from .orbit import Orbit
 from .time import gmst_rad, julian_dates
 
-NODE_SPACING_S = 10.0
+NODE_SPACING_S = 20.0
 
 
 def igrf_ecef_T(r_ecef_m: np.ndarray, date: datetime) -> np.ndarray:

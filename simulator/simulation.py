@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import environment as env
-from ._jit import njit
+from ._jit import literally, njit
 from .flight_software import FswParams, fsw_step, new_output, new_state
 from .frames import dcm_to_quat, quat_mul, quat_to_dcm
 from .plant import NOISE_WIDTH, SensorParams, advance, initial_state, orbit_attitude, sense
@@ -51,25 +51,36 @@ def closed_loop_block(plant_state, fsw, fsw_out, rows, refs, noise, pp, sp, fp, 
                       step_s, substeps, rec_sample, rec_wheel_cmd, rec_dipole_cmd, rec_wheel,
                       rec_x, rec_p_diag, rec_innovation, rec_cov, rec_valid, rec_applied,
                       rec_excluded, rec_mode, rec_truth_q, rec_truth_w, rec_truth_h):
+    literally(substeps)
+    # Element loops: numba's whole-row array assignment checks for aliasing and is
+    # several times slower than the copies themselves.
     for k in range(rows.shape[0]):
-        rec_truth_q[k] = orbit_attitude(plant_state[0:4], rows[k])
-        rec_truth_w[k] = plant_state[4:7]
-        rec_truth_h[k] = plant_state[7:10]
+        q_true = orbit_attitude(plant_state[0:4], rows[k])
+        for i in range(4):
+            rec_truth_q[k, i] = q_true[i]
+        for i in range(3):
+            rec_truth_w[k, i] = plant_state[4 + i]
+            rec_truth_h[k, i] = plant_state[7 + i]
         plant_state, sample, wheel = closed_loop_step(
             plant_state, fsw, fsw_out, rows[k], refs[k], noise[k], pp, sp, fp, max_dipole,
             step_s, substeps)
-        rec_sample[k] = sample
-        rec_wheel_cmd[k] = fsw.wheel_cmd
-        rec_dipole_cmd[k] = fsw.dipole_cmd
-        rec_wheel[k] = wheel
-        rec_x[k] = fsw.x
+        for i in range(sample.shape[0]):
+            rec_sample[k, i] = sample[i]
+        for i in range(3):
+            rec_wheel_cmd[k, i] = fsw.wheel_cmd[i]
+            rec_dipole_cmd[k, i] = fsw.dipole_cmd[i]
+            rec_wheel[k, i] = wheel[i]
         for i in range(7):
+            rec_x[k, i] = fsw.x[i]
             rec_p_diag[k, i] = fsw.p[i, i]
-        rec_innovation[k] = fsw_out.innovation
-        rec_cov[k] = fsw_out.innovation_cov
-        rec_valid[k] = fsw_out.valid
-        rec_applied[k] = fsw_out.applied
-        rec_excluded[k] = fsw.excluded
+        for s in range(fsw_out.valid.shape[0]):
+            for i in range(3):
+                rec_innovation[k, s, i] = fsw_out.innovation[s, i]
+                for j in range(3):
+                    rec_cov[k, s, i, j] = fsw_out.innovation_cov[s, i, j]
+            rec_valid[k, s] = fsw_out.valid[s]
+            rec_applied[k, s] = fsw_out.applied[s]
+            rec_excluded[k, s] = fsw.excluded[s]
         rec_mode[k] = fsw.misc[1]
     return plant_state
 
@@ -88,11 +99,13 @@ class Simulation:
         run = scenario.run
         self.step_s = float(run.step_s)
         self.substeps = int(run.substeps)
-        self.orbit = scenario.orbit()
+        # The plant flies the element set the flight software was given (the thesis's setup:
+        # SGP4 from one TLE on both sides), so there is no orbit-knowledge error and one
+        # environment table serves both the truth and the on-board reference models.
+        self.orbit = type(scenario.orbit()).from_tle(*scenario.orbit().tle())
         self.epoch = scenario.epoch
-        self.onboard_orbit = type(self.orbit).from_tle(*self.orbit.tle())
         self.truth_env = env.Environment(self.orbit, self.epoch, self.step_s)
-        self.onboard_env = env.Environment(self.onboard_orbit, self.epoch, self.step_s)
+        self.onboard_env = self.truth_env
         total = scenario.duration_s(duration_s=duration_s)
         self.n_steps = int(round(total / self.step_s))
         self.seed = int(run.seed)
@@ -159,7 +172,7 @@ class Simulation:
         """Advance one step in Python (the same kernel as `run`); returns that step's data."""
         k = self.k
         row = self.truth_env.rows(k, 1)[0]
-        ref = self.onboard_env.rows(k, 1)[0]
+        ref = row if self.onboard_env is self.truth_env else self.onboard_env.rows(k, 1)[0]
         noise = noise_rows(self.seed, k, 1)[0]
         truth_q = orbit_attitude(self.plant_state[0:4], row)
         self.plant_state, sample, wheel = closed_loop_step(
@@ -180,7 +193,7 @@ class Simulation:
         while done < steps:
             take = min(block - (self.k % block), steps - done)
             rows = self.truth_env.rows(self.k, take)
-            refs = self.onboard_env.rows(self.k, take)
+            refs = rows if self.onboard_env is self.truth_env else self.onboard_env.rows(self.k, take)
             noise = noise_rows(self.seed, self.k, take)
             sl = slice(done, done + take)
             rec.eclipse[sl] = rows[:, env.ECLIPSE] != 0.0
