@@ -36,7 +36,7 @@ def noise_rows(seed: int, first_step: int, count: int) -> np.ndarray:
 
 
 @njit
-def closed_loop_step(plant_state, fsw, fsw_out, row, ref, noise, pp, sp, fp, max_dipole,
+def _closed_loop_step(plant_state, fsw, fsw_out, row, ref, noise, pp, sp, fp, max_dipole,
                      step_s, substeps):
     """One step: sense, flight software, actuate. Returns (plant state, sample, wheel torque)."""
     sample = sense(plant_state, row, noise, sp)
@@ -61,7 +61,7 @@ def closed_loop_block(plant_state, fsw, fsw_out, rows, refs, noise, pp, sp, fp, 
         for i in range(3):
             rec_truth_w[k, i] = plant_state[4 + i]
             rec_truth_h[k, i] = plant_state[7 + i]
-        plant_state, sample, wheel = closed_loop_step(
+        plant_state, sample, wheel = _closed_loop_step(
             plant_state, fsw, fsw_out, rows[k], refs[k], noise[k], pp, sp, fp, max_dipole,
             step_s, substeps)
         for i in range(sample.shape[0]):
@@ -169,19 +169,12 @@ class Simulation:
         self.fsw.excluded[sensor] = excluded
 
     def step(self) -> dict:
-        """Advance one step in Python (the same kernel as `run`); returns that step's data."""
-        k = self.k
-        row = self.truth_env.rows(k, 1)[0]
-        ref = row if self.onboard_env is self.truth_env else self.onboard_env.rows(k, 1)[0]
-        noise = noise_rows(self.seed, k, 1)[0]
-        truth_q = orbit_attitude(self.plant_state[0:4], row)
-        self.plant_state, sample, wheel = closed_loop_step(
-            self.plant_state, self.fsw, self.fsw_out, row, ref, noise, self.plant_params,
-            self.sensor_params, self.fsw_params, self.max_dipole, self.step_s, self.substeps)
-        self.k += 1
-        return {"k": k, "sample": sample, "x": self.fsw.x.copy(), "truth_q": truth_q,
-                "wheel_cmd": self.fsw.wheel_cmd.copy(), "dipole_cmd": self.fsw.dipole_cmd.copy(),
-                "wheel": wheel, "row": row}
+        """Advance one step (a run of one step: the same compiled kernel as `run`); returns
+        that step's sample, estimate, truth and commands."""
+        rec = self.run(1)
+        return {"k": rec.first_step, "sample": rec.sample[0], "x": rec.x[0],
+                "truth_q": rec.truth_q[0], "wheel_cmd": rec.wheel_cmd[0],
+                "dipole_cmd": rec.dipole_cmd[0], "wheel": rec.wheel_torque[0]}
 
     def run(self, steps: int | None = None, block: int = env.CHUNK_STEPS,
             progress: Callable[[int, int], None] | None = None) -> Records:

@@ -1,0 +1,64 @@
+"""The `fdir` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+
+def _simulate(args) -> int:
+    from fdir.simulator.scenario import ScenarioError, load
+    from fdir.simulator.simulation import Simulation
+
+    try:
+        scenario = load(args.scenario)
+        if args.seed is not None:
+            scenario.run.seed = args.seed
+        duration = scenario.duration_s(orbits=args.orbits, duration_s=args.duration_s)
+        sim = Simulation(scenario, duration_s=duration)
+    except ScenarioError as exc:
+        print(f"fdir simulate: {exc}", file=sys.stderr)
+        return 2
+    with tqdm(total=sim.n_steps, unit="step", desc="simulate", disable=args.quiet) as bar:
+        records = sim.run(progress=lambda done, total: bar.update(done - bar.n))
+    summary = records.summary()
+    if args.out:
+        from .mcap_io import write_run
+
+        with tqdm(total=len(records), unit="step", desc=f"write {args.out}",
+                  disable=args.quiet) as bar:
+            write_run(args.out, records, scenario.satellite_id, scenario.epoch, bar.update)
+    text = json.dumps(summary, indent=2)
+    if args.summary_json:
+        Path(args.summary_json).write_text(text + "\n")
+    print(text)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fdir", description="Streaming FDIR for CubeSat ADCS")
+    commands = parser.add_subparsers(dest="command", required=True)
+    sim = commands.add_parser("simulate", help="run the closed-loop simulator")
+    sim.add_argument("--scenario", help="scenario TOML file (default: the thesis satellite)")
+    length = sim.add_mutually_exclusive_group()
+    length.add_argument("--orbits", type=float, help="run length in orbits")
+    length.add_argument("--duration-s", type=float, help="run length in seconds")
+    sim.add_argument("--seed", type=int, help="overrides [run] seed")
+    sim.add_argument("--out", help="write every step to this MCAP file")
+    sim.add_argument("--summary-json", help="write the summary figures to this file")
+    sim.add_argument("--quiet", action="store_true", help="no progress bars")
+    sim.set_defaults(handler=_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.handler(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""MCAP files: one channel per telemetry key, JSON messages, each channel's JSON Schema
+registered as its schema (encoding "jsonschema"), so Foxglove opens the files as they are."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from pathlib import Path
+from typing import Callable, Iterator
+
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from fdir.simulator import telemetry
+
+
+class McapRecorder:
+    """Writes telemetry messages to an MCAP file; use as a context manager so the file is
+    finished (summary and footer written) however the block ends."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._stream = open(self.path, "wb")
+        self._writer = Writer(self._stream)
+        self._writer.start(profile="", library="fdir")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+
+    def channel(self, topic: str, kind: str) -> int:
+        if topic not in self._channels:
+            if kind not in self._schemas:
+                self._schemas[kind] = self._writer.register_schema(
+                    name=telemetry.SCHEMAS[kind]["$id"], encoding="jsonschema",
+                    data=telemetry.schema_bytes(kind))
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=self._schemas[kind])
+        return self._channels[topic]
+
+    def write(self, topic: str, kind: str, payload: bytes, log_time_ns: int, sequence: int = 0):
+        self._writer.add_message(self.channel(topic, kind), log_time=log_time_ns, data=payload,
+                                 publish_time=log_time_ns, sequence=sequence)
+
+    def close(self):
+        if self._stream.closed:
+            return
+        self._writer.finish()
+        self._stream.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def write_run(path: str | Path, records, satellite: str, epoch: datetime,
+              progress: Callable[[int], None] | None = None) -> int:
+    """Write every step of a run's records; returns the number of messages written."""
+    epoch_ns = int(epoch.timestamp() * 1e9)
+    count = 0
+    with McapRecorder(path) as recorder:
+        topics = {kind: telemetry.key(satellite, kind) for kind in telemetry.KINDS}
+        for i in range(len(records)):
+            messages = telemetry.step_messages(records, i, satellite, epoch)
+            log_ns = epoch_ns + int(round(messages["sensors"]["t_s"] * 1e9))
+            for kind, message in messages.items():
+                recorder.write(topics[kind], kind, telemetry.encode(message), log_ns,
+                               message["sequence"])
+                count += 1
+            if progress is not None:
+                progress(1)
+    return count
+
+
+def read_messages(path: str | Path) -> Iterator[tuple[str, str, bytes, int]]:
+    """(topic, schema name, payload bytes, log time ns) of every message, in log-time order."""
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            yield channel.topic, schema.name if schema else "", message.data, message.log_time

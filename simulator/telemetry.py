@@ -1,0 +1,163 @@
+"""The telemetry contract (ARCHITECTURE.md, "Wire contract"): key expressions, one JSON Schema
+per message kind, and the messages a run produces.
+
+Keys are `fdir/@v1/<satellite>/<kind>`; the schemas are versioned by their `$id`
+(`fdir.<kind>/1`), and the same schemas name the MCAP channels, so a recorded pass opens in
+Foxglove and replays byte for byte. Times are UTC (ISO 8601) plus `t_s`, seconds since the
+scenario epoch; units are SI unless a field name says otherwise. Quaternions are scalar last,
+ORC -> body (frames.py).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from datetime import datetime, timedelta
+
+import numpy as np
+
+from . import flight_software as fsw
+from .spacecraft import SENSORS
+
+VERSION = "v1"
+KINDS = ("sensors", "actuators", "estimate", "truth")
+SATELLITE_ID = re.compile(r"^[a-z0-9-]+$")
+
+
+def key(satellite: str, kind: str) -> str:
+    """Key expression of one satellite's messages of one kind."""
+    if not SATELLITE_ID.match(satellite):
+        raise ValueError(f"satellite id must match [a-z0-9-]+, got {satellite!r}")
+    if kind not in KINDS:
+        raise ValueError(f"unknown message kind {kind!r} (known: {', '.join(KINDS)})")
+    return f"fdir/@{VERSION}/{satellite}/{kind}"
+
+
+def _vec(n: int, description: str = "") -> dict:
+    out = {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
+    if description:
+        out["description"] = description
+    return out
+
+
+_HEADER = {
+    "satellite": {"type": "string", "pattern": SATELLITE_ID.pattern},
+    "time": {"type": "string", "format": "date-time", "description": "UTC"},
+    "t_s": {"type": "number", "description": "seconds since the scenario epoch"},
+    "sequence": {"type": "integer", "minimum": 0},
+}
+_HEADER_KEYS = list(_HEADER)
+
+
+def _schema(kind: str, title: str, properties: dict) -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": f"fdir.{kind}/1",
+        "title": title,
+        "type": "object",
+        "properties": {**_HEADER, **properties},
+        "required": _HEADER_KEYS + list(properties),
+        "additionalProperties": False,
+    }
+
+
+_INNOVATION = {
+    "type": "object",
+    "properties": {
+        "valid": {"type": "boolean", "description": "a reading was there"},
+        "applied": {"type": "boolean", "description": "the EKF update used it"},
+        "residual": _vec(3, "e = v_B - A(q-) v_O"),
+        "covariance": {"type": "array", "items": _vec(3), "minItems": 3, "maxItems": 3,
+                       "description": "S = H P H^T + R"},
+    },
+    "required": ["valid", "applied", "residual", "covariance"],
+    "additionalProperties": False,
+}
+
+SCHEMAS = {
+    "sensors": _schema("sensors", "Sensor readings of one step", {
+        "magnetometer_T": _vec(3, "body axes"),
+        "magnetometer_valid": {"type": "boolean"},
+        "sun_sensor": _vec(3, "unit vector to the sun, body axes (zeros when not valid)"),
+        "sun_sensor_valid": {"type": "boolean"},
+        "horizon_sensor": _vec(3, "unit nadir vector, body axes (zeros when not valid)"),
+        "horizon_sensor_valid": {"type": "boolean"},
+        "star_tracker": {"type": "array", "items": _vec(3), "maxItems": 2,
+                         "description": "body-axis unit vectors of the two reference stars; "
+                                        "empty when there is no star tracker"},
+        "wheel_speed_rad_s": _vec(3),
+    }),
+    "actuators": _schema("actuators", "Actuator commands for the next step", {
+        "wheel_torque_nm": _vec(3, "torque on the wheels N_w, body axes"),
+        "magnetorquer_dipole_am2": _vec(3),
+    }),
+    "estimate": _schema("estimate", "On-board attitude estimate after the step's updates", {
+        "quaternion": _vec(4, "ORC -> body, scalar last"),
+        "rate_rad_s": _vec(3, "body rate relative to inertial space, body axes"),
+        "covariance_diagonal": _vec(7, "P diagonal, state [w (3), q (4)]"),
+        "innovations": {"type": "object",
+                        "properties": {name: _INNOVATION for name in SENSORS},
+                        "additionalProperties": False},
+        "excluded": {"type": "array", "items": {"enum": list(SENSORS)}, "uniqueItems": True},
+        "mode": {"enum": ["nadir", "sun"]},
+    }),
+    "truth": _schema("truth", "Simulator truth, for evaluation only", {
+        "quaternion": _vec(4, "true ORC -> body, scalar last"),
+        "rate_rad_s": _vec(3),
+        "wheel_momentum_nms": _vec(3),
+        "eclipse": {"type": "boolean"},
+        "attitude_error_deg": {"type": "number", "minimum": 0},
+        "anomalies": {"type": "array", "items": {"type": "object"},
+                      "description": "active anomalies: kind and affected sensor(s)"},
+    }),
+}
+
+
+def schema_bytes(kind: str) -> bytes:
+    return json.dumps(SCHEMAS[kind], separators=(",", ":"), sort_keys=True).encode()
+
+
+def _floats(values) -> list:
+    return [float(v) for v in np.asarray(values, dtype=float).ravel()]
+
+
+def step_messages(records, i: int, satellite: str, epoch: datetime) -> dict:
+    """The four messages of record row i, as dicts keyed by kind."""
+    k = records.first_step + i
+    t_s = k * records.step_s
+    header = {"satellite": satellite,
+              "time": (epoch + timedelta(seconds=t_s)).isoformat().replace("+00:00", "Z"),
+              "t_s": t_s, "sequence": int(k)}
+    s = records.sample[i]
+    star = [_floats(s[15:18]), _floats(s[18:21])] if s[fsw.STAR_OK] else []
+    sensors = {**header,
+               "magnetometer_T": _floats(s[fsw.MAG]), "magnetometer_valid": bool(s[fsw.MAG_OK]),
+               "sun_sensor": _floats(s[fsw.SUN]), "sun_sensor_valid": bool(s[fsw.SUN_OK]),
+               "horizon_sensor": _floats(s[fsw.HOR]), "horizon_sensor_valid": bool(s[fsw.HOR_OK]),
+               "star_tracker": star, "wheel_speed_rad_s": _floats(s[fsw.WHEEL])}
+    actuators = {**header, "wheel_torque_nm": _floats(records.wheel_cmd[i]),
+                 "magnetorquer_dipole_am2": _floats(records.dipole_cmd[i])}
+    innovations = {
+        name: {"valid": bool(records.valid[i, j]), "applied": bool(records.applied[i, j]),
+               "residual": _floats(records.innovation[i, j]),
+               "covariance": [_floats(row) for row in records.innovation_cov[i, j]]}
+        for j, name in enumerate(SENSORS)}
+    estimate = {**header, "quaternion": _floats(records.x[i, 3:7]),
+                "rate_rad_s": _floats(records.x[i, 0:3]),
+                "covariance_diagonal": _floats(records.p_diag[i]),
+                "innovations": innovations,
+                "excluded": [n for j, n in enumerate(SENSORS) if records.excluded[i, j]],
+                "mode": "sun" if records.mode[i] == fsw.SUN_MODE else "nadir"}
+    q_true = records.truth_q[i]
+    dot = min(1.0, abs(float(np.dot(q_true, records.x[i, 3:7]))))
+    truth = {**header, "quaternion": _floats(q_true), "rate_rad_s": _floats(records.truth_w[i]),
+             "wheel_momentum_nms": _floats(records.truth_h[i]),
+             "eclipse": bool(records.eclipse[i]),
+             "attitude_error_deg": float(np.degrees(2.0 * np.arccos(dot))),
+             "anomalies": []}
+    return {"sensors": sensors, "actuators": actuators, "estimate": estimate, "truth": truth}
+
+
+def encode(message: dict) -> bytes:
+    """Compact JSON bytes of one message (the payload on the wire and in MCAP)."""
+    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
