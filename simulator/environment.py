@@ -24,7 +24,7 @@ R, VREL, V, RHO, B, SUN, ECLIPSE, MOON, A_IO, OMEGA_O = (
     slice(0, 3), slice(3, 6), slice(6, 9), 9, slice(10, 13), slice(13, 16), 16,
     slice(17, 20), slice(20, 29), 29)
 COLUMNS = 30
-CHUNK_STEPS = 8192
+CHUNK_STEPS = 32768
 
 
 def environment_table(orbit: Orbit, epoch: datetime, elapsed_s: np.ndarray) -> np.ndarray:

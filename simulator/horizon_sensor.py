@@ -23,18 +23,28 @@ from .linalg import det3, dot, inv3, mv, norm
 from .sensors import angular_noise
 
 
+def pixel_angles(count: int) -> np.ndarray:
+    """(cos, sin) of the `count` evenly spaced limb-point azimuths, shape (2, count): fixed for
+    a sensor, so computed once rather than every step."""
+    phi = 2.0 * np.pi * np.arange(count) / count
+    return np.stack([np.cos(phi), np.sin(phi)])
+
+
 @njit
-def limb_points(nadir_b, angular_radius, count):
-    """`count` unit vectors evenly spaced on the Earth's limb, body axes, shape (count, 3)."""
+def limb_points(nadir_b, angular_radius, azimuths):
+    """Unit vectors on the Earth's limb at the given azimuths (see pixel_angles), body axes,
+    shape (count, 3)."""
     seed = np.array([1.0, 0.0, 0.0]) if abs(nadir_b[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(nadir_b, seed)
     e1 /= norm(e1)
     e2 = np.cross(nadir_b, e1)
+    count = azimuths.shape[1]
     out = np.empty((count, 3))
     c, s = np.cos(angular_radius), np.sin(angular_radius)
     for k in range(count):
-        phi = 2.0 * np.pi * k / count
-        out[k] = c * nadir_b + s * (np.cos(phi) * e1 + np.sin(phi) * e2)
+        a, b = s * azimuths[0, k], s * azimuths[1, k]
+        for i in range(3):
+            out[k, i] = c * nadir_b[i] + a * e1[i] + b * e2[i]
     return out
 
 
@@ -88,10 +98,10 @@ def fit_nadir(points_b, use, basis, min_points):
 
 
 @njit
-def horizon_sensor(nadir_b, angular_radius, count, basis, cos_half_fov, min_points,
+def horizon_sensor(nadir_b, angular_radius, azimuths, basis, cos_half_fov, min_points,
                    sigma_rad, normal3):
     """(measured nadir unit vector, valid) for the nominal Earth limb."""
-    points = limb_points(nadir_b, angular_radius, count)
+    points = limb_points(nadir_b, angular_radius, azimuths)
     use = mv(points, basis[2]) > cos_half_fov
     nadir, valid = fit_nadir(points, use, basis, min_points)
     if not valid:

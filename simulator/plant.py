@@ -31,7 +31,7 @@ class SensorParams(NamedTuple):
     sun_cos_half_fov: float
     horizon_basis: np.ndarray  # rows s1, s2, boresight
     horizon_cos_half_fov: float
-    horizon_points: int
+    horizon_azimuths: np.ndarray  # (2, N) cos and sin of the limb-point azimuths
     horizon_min_points: int
     sigma: np.ndarray  # (4,) rad
     star_enabled: bool
@@ -64,7 +64,7 @@ def sense(state, row, noise, sp):
     r = row[env.R]
     radius = norm(r)
     vec, ok = horizon_sensor(mv(a, -r / radius), np.arcsin(EARTH_RADIUS_M / radius),
-                             sp.horizon_points, sp.horizon_basis, sp.horizon_cos_half_fov,
+                             sp.horizon_azimuths, sp.horizon_basis, sp.horizon_cos_half_fov,
                              sp.horizon_min_points, sp.sigma[HORIZON_SENSOR], noise[3:6])
     out[HOR] = vec
     out[HOR_OK] = 1.0 if ok else 0.0

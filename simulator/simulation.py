@@ -17,6 +17,7 @@ from . import environment as env
 from ._jit import literally, njit
 from .flight_software import FswParams, fsw_step, new_output, new_state
 from .frames import dcm_to_quat, quat_mul, quat_to_dcm
+from .horizon_sensor import pixel_angles
 from .plant import NOISE_WIDTH, SensorParams, advance, initial_state, orbit_attitude, sense
 from .records import Records
 from .scenario import Scenario
@@ -120,7 +121,7 @@ class Simulation:
             sun_cos_half_fov=float(np.cos(np.deg2rad(sc.sun_sensor_fov_deg / 2))),
             horizon_basis=basis,
             horizon_cos_half_fov=float(np.cos(np.deg2rad(sc.horizon_sensor_fov_deg / 2))),
-            horizon_points=int(sc.horizon_limb_points),
+            horizon_azimuths=pixel_angles(int(sc.horizon_limb_points)),
             horizon_min_points=int(sc.horizon_min_points),
             sigma=sigma,
             star_enabled=bool(sc.star_tracker_enabled),

@@ -10,6 +10,7 @@ from conftest import angle_deg
 
 BASIS = _sensor_basis(np.array([0.0, 0.0, 1.0]))
 RHO = np.arcsin(EARTH_RADIUS_M / 6.87e6)
+AZ = horizon_sensor.pixel_angles(180)
 
 
 def _unit(v):
@@ -21,22 +22,23 @@ def _unit(v):
 def test_horizon_circle_fit_recovers_nadir_exactly_without_noise(tilt_deg):
     t = np.radians(tilt_deg)
     nadir = _unit([np.sin(t) * np.cos(0.7), np.sin(t) * np.sin(0.7), np.cos(t)])
-    measured, valid = horizon_sensor.horizon_sensor(nadir, RHO, 180, BASIS, 0.0, 10, 0.0,
+    measured, valid = horizon_sensor.horizon_sensor(nadir, RHO, AZ, BASIS, 0.0, 10, 0.0,
                                                     np.zeros(3))
     assert valid
     assert angle_deg(measured, nadir)[0] < 1e-6  # partial limbs too (tilt > 24 deg)
 
 
 def test_horizon_sensor_is_not_valid_when_the_earth_is_behind_it():
-    measured, valid = horizon_sensor.horizon_sensor(np.array([0.0, 0.0, -1.0]), RHO, 180,
+    measured, valid = horizon_sensor.horizon_sensor(np.array([0.0, 0.0, -1.0]), RHO, AZ,
                                                     BASIS, 0.0, 10, 0.0, np.zeros(3))
     assert not valid and not measured.any()
 
 
 def test_extra_limb_points_bias_the_fit():
     nadir = np.array([0.0, 0.0, 1.0])
-    points = horizon_sensor.limb_points(nadir, RHO, 180)
-    blob = horizon_sensor.limb_points(_unit([np.sin(RHO), 0.0, np.cos(RHO)]), 0.05, 60)
+    points = horizon_sensor.limb_points(nadir, RHO, AZ)
+    blob = horizon_sensor.limb_points(_unit([np.sin(RHO), 0.0, np.cos(RHO)]), 0.05,
+                                        horizon_sensor.pixel_angles(60))
     both = np.vstack([points, blob])
     fitted, valid = horizon_sensor.fit_nadir(both, np.ones(len(both), dtype=bool), BASIS, 10)
     assert valid and angle_deg(fitted, nadir)[0] > 0.01  # against < 1e-6 deg without them

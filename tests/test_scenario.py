@@ -1,0 +1,63 @@
+import pytest
+
+from fdir.simulator import scenario as sc
+
+
+def test_empty_file_is_the_thesis_satellite(tmp_path):
+    path = tmp_path / "empty.toml"
+    path.write_text("")
+    s = sc.load(path)
+    assert s.satellite_id == "cubesat-1"
+    assert s.spacecraft.inertia_kg_m2 == (0.4, 0.45, 0.3)
+    assert s.orbit().period_s == pytest.approx(86400 / 15.2355)
+    assert s.duration_s() == pytest.approx(2 * 86400 / 15.2355)
+
+
+def test_issue_example_keys(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text("""
+[satellite]
+id = "cubesat-7"
+[orbit]
+epoch = "2026-03-20T00:00:00Z"
+mean_motion_rev_per_day = 15.0
+inclination_deg = 51.6
+raan_deg = 10.0
+eccentricity = 0.001
+arg_perigee_deg = 20.0
+mean_anomaly_deg = 30.0
+[run]
+duration_s = 100
+seed = 4
+step_s = 1.0
+[initial]
+attitude_error_deg = 5.0
+""")
+    s = sc.load(path)
+    assert s.satellite_id == "cubesat-7" and s.run.seed == 4
+    assert s.duration_s() == 100.0
+    assert s.orbit().satrec.inclo == pytest.approx(0.9005898940290741)
+    assert s.initial.attitude_error_deg == 5.0
+
+
+def test_tle_sets_the_epoch():
+    line1 = "1 25544U 98067A   26172.50000000  .00016717  00000-0  10270-3 0  9005"
+    line2 = "2 25544  51.6416 247.4627 0006703 130.5360 325.0288 15.72125391563537"
+    s = sc.from_dict({"orbit": {"tle": [line1, line2]}})
+    assert s.epoch.isoformat().startswith("2026-06-21T12:00:00")
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"satellit": {}}, "unknown table [satellit]"),
+    ({"run": {"orbitz": 2}}, "unknown key 'orbitz'"),
+    ({"run": {"orbits": "two"}}, "expected a number"),
+    ({"run": {"orbits": 1, "duration_s": 5}}, "not both"),
+    ({"satellite": {"id": "Bad Id"}}, "[a-z0-9-]+"),
+    ({"orbit": {"epoch": "yesterday"}}, "ISO-8601"),
+    ({"run": {"substeps": 2.5}}, "whole number"),
+    ({"satellite": {"star_tracker_enabled": 1}}, "true or false"),
+])
+def test_bad_scenarios_are_refused_with_the_reason(data, message):
+    with pytest.raises(sc.ScenarioError, match=None) as info:
+        sc.from_dict(data)
+    assert message in str(info.value)
