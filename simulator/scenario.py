@@ -81,8 +81,15 @@ def _fill(target, table: dict, where: str):
         current = getattr(target, key)
         if isinstance(current, tuple) and isinstance(value, list):
             value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
-        elif isinstance(current, bool) and not isinstance(value, bool):
-            raise ScenarioError(f"{where}.{key}: expected true or false, got {value!r}")
+        elif isinstance(current, dict):
+            if not isinstance(value, dict) or not set(value) <= set(current) or not all(
+                    isinstance(v, bool) for v in value.values()):
+                raise ScenarioError(f"{where}.{key}: expected a table of true/false with keys "
+                                    f"from {', '.join(sorted(current))}, got {value!r}")
+            value = {**current, **value}
+        elif isinstance(current, bool):
+            if not isinstance(value, bool):
+                raise ScenarioError(f"{where}.{key}: expected true or false, got {value!r}")
         elif current is None or isinstance(current, (int, float)):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ScenarioError(f"{where}.{key}: expected a number, got {value!r}")

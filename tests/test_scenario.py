@@ -56,8 +56,32 @@ def test_tle_sets_the_epoch():
     ({"orbit": {"epoch": "yesterday"}}, "ISO-8601"),
     ({"run": {"substeps": 2.5}}, "whole number"),
     ({"satellite": {"star_tracker_enabled": 1}}, "true or false"),
+    ({"satellite": {"disturbances": {"solar_pressure": True}}}, "expected a table of true/false"),
 ])
 def test_bad_scenarios_are_refused_with_the_reason(data, message):
     with pytest.raises(sc.ScenarioError, match=None) as info:
         sc.from_dict(data)
     assert message in str(info.value)
+
+
+def test_booleans_and_tables_are_taken():
+    s = sc.from_dict({"satellite": {"star_tracker_enabled": True,
+                                    "disturbances": {"aero": False}},
+                      "control": {"natural_frequency_rad_s": 0.1},
+                      "estimator": {"rate_noise_rad_s": 1e-5}})
+    assert s.spacecraft.star_tracker_enabled is True
+    assert s.spacecraft.plant_params().aero_scale == 0.0
+    assert s.control.natural_frequency_rad_s == 0.1 and s.estimator.rate_noise_rad_s == 1e-5
+
+
+def test_every_scenario_key_is_documented():
+    from dataclasses import fields
+    from pathlib import Path
+
+    doc = (Path(__file__).parent.parent / "docs" / "scenarios.md").read_text()
+    s = sc.Scenario()
+    names = [f.name for obj in (s.spacecraft, s.run, s.initial, s.estimator, s.control)
+             for f in fields(obj)]
+    names += ["id", "epoch", "tle", "bstar", "mean_motion_rev_per_day", "raan_deg"]
+    missing = [n for n in names if f"`{n}`" not in doc]
+    assert not missing, missing

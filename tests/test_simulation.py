@@ -58,3 +58,11 @@ def test_excluding_a_sensor_stops_its_updates_but_keeps_its_innovation():
     assert not rec.applied[:, 2].any()
     assert rec.excluded[:, 2].all()
     assert np.abs(rec.innovation[rec.valid[:, 2], 2]).max() > 0
+
+
+def test_optional_star_tracker_sharpens_the_estimate(run_records):
+    _, nominal = run_records(orbits=1.0)
+    rec = Simulation(from_dict({"satellite": {"star_tracker_enabled": True},
+                                "run": {"orbits": 1.0}})).run()
+    assert rec.valid[:, 3].all() and not nominal.valid[:, 3].any()
+    assert rec.attitude_error_deg().mean() < 0.25 * nominal.attitude_error_deg().mean()
