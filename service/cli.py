@@ -32,6 +32,10 @@ def _simulate(args) -> int:
         with tqdm(total=len(records), unit="step", desc=f"write {args.out}",
                   disable=args.quiet) as bar:
             write_run(args.out, records, scenario.satellite_id, scenario.epoch, bar.update)
+    if args.plot:
+        from .plots import plot_run
+
+        plot_run(records, args.plot, title=f"{scenario.satellite_id}: {scenario.source}")
     text = json.dumps(summary, indent=2)
     if args.summary_json:
         Path(args.summary_json).write_text(text + "\n")
@@ -50,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, help="overrides [run] seed")
     sim.add_argument("--out", help="write every step to this MCAP file")
     sim.add_argument("--summary-json", help="write the summary figures to this file")
+    sim.add_argument("--plot", help="write a PNG of estimation and pointing error")
     sim.add_argument("--quiet", action="store_true", help="no progress bars")
     sim.set_defaults(handler=_simulate)
     return parser

@@ -20,9 +20,11 @@ def test_simulate_writes_summary_and_mcap(tmp_path):
     summary_path = tmp_path / "summary.json"
     done = subprocess.run(
         [sys.executable, "-m", "fdir.service.cli", "simulate", "--duration-s", "200", "--seed", "3",
-         "--out", str(out), "--summary-json", str(summary_path), "--quiet"],
+         "--out", str(out), "--summary-json", str(summary_path), "--quiet",
+         "--plot", str(tmp_path / "run.png")],
         capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
+    assert (tmp_path / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads(summary_path.read_text())
     assert set(summary) == SUMMARY_FIELDS
     assert summary["steps"] == 200 and summary["sim_seconds"] == 200.0
