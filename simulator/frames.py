@@ -150,6 +150,16 @@ def rotate_jacobian(q, v):
     return jac
 
 
+def sensor_basis(boresight) -> np.ndarray:
+    """Rows (s1, s2, b): a right-handed sensor frame whose third axis is the boresight."""
+    b = np.asarray(boresight, dtype=float)
+    b = b / np.linalg.norm(b)
+    seed = np.array([1.0, 0.0, 0.0]) if abs(b[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    s1 = np.cross(seed, b)
+    s1 /= np.linalg.norm(s1)
+    return np.array([s1, np.cross(b, s1), b])
+
+
 def quat_angle_deg(q_a: np.ndarray, q_b: np.ndarray) -> np.ndarray:
     """Rotation angle between attitudes (N, 4) and (N, 4): 2 acos |q_a . q_b| in degrees."""
     dot = np.abs(np.sum(np.asarray(q_a) * np.asarray(q_b), axis=-1))

@@ -98,12 +98,47 @@ def fit_nadir(points_b, use, basis, min_points):
 
 
 @njit
+def moon_overlaps_limb(moon_b, moon_radius, nadir_b, earth_radius):
+    """Does the moon's disc straddle the Earth's limb? (thesis 5.2.1, moon condition 1 and 3:
+    part of it inside the Earth's disc, part outside). Wholly inside, it is behind the Earth."""
+    gap = np.arccos(min(max(dot(moon_b, nadir_b), -1.0), 1.0))
+    return earth_radius - moon_radius < gap < earth_radius + moon_radius
+
+
+@njit
 def horizon_sensor(nadir_b, angular_radius, azimuths, basis, cos_half_fov, min_points,
-                   sigma_rad, normal3):
-    """(measured nadir unit vector, valid) for the nominal Earth limb."""
+                   sigma_rad, normal3, moon_b, moon_radius, with_moon):
+    """(measured nadir unit vector, noise-free fit, valid, moon points used).
+
+    With `with_moon`, the moon's limb joins the fit when it straddles the Earth's limb (thesis
+    5.2.1): Earth points inside the moon's disc are dropped (the edge there is between two warm
+    bodies, not Earth and space) and moon points outside the Earth's disc and inside the field
+    of view are added. The moon's point count keeps the Earth limb's angular pixel pitch
+    (at least one point), the thesis's N R_moon / R_Earth."""
     points = limb_points(nadir_b, angular_radius, azimuths)
     use = mv(points, basis[2]) > cos_half_fov
+    moon_used = False
+    if with_moon and moon_overlaps_limb(moon_b, moon_radius, nadir_b, angular_radius):
+        cos_moon = np.cos(moon_radius)
+        for k in range(points.shape[0]):
+            if use[k] and dot(points[k], moon_b) > cos_moon:
+                use[k] = False
+        count = max(1, int(np.ceil(azimuths.shape[1] * np.sin(moon_radius) / np.sin(angular_radius))))
+        moon_az = np.empty((2, count))
+        for k in range(count):
+            moon_az[0, k] = np.cos(2.0 * np.pi * k / count)
+            moon_az[1, k] = np.sin(2.0 * np.pi * k / count)
+        moon_points = limb_points(moon_b, moon_radius, moon_az)
+        cos_earth = np.cos(angular_radius)
+        extra = np.zeros(count, dtype=np.bool_)
+        for k in range(count):
+            extra[k] = (dot(moon_points[k], nadir_b) < cos_earth
+                        and dot(moon_points[k], basis[2]) > cos_half_fov)
+        if extra.any():
+            moon_used = True
+            points = np.vstack((points, moon_points))
+            use = np.concatenate((use, extra))
     nadir, valid = fit_nadir(points, use, basis, min_points)
     if not valid:
-        return nadir, False
-    return angular_noise(nadir, sigma_rad, normal3), True
+        return nadir, nadir, False, False
+    return angular_noise(nadir, sigma_rad, normal3), nadir, True, moon_used

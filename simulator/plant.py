@@ -1,7 +1,8 @@
 """The plant: true attitude dynamics, actuators and sensors of one satellite.
 
 `sense` turns the true state and the environment row of a step into one telemetry sample
-(layout in flight_software.py); `advance` applies the actuator commands over the step.
+(layout in flight_software.py), with the step's anomalies (anomalies.py); `advance` applies the
+actuator commands over the step.
 """
 
 from __future__ import annotations
@@ -12,13 +13,18 @@ import numpy as np
 
 from . import environment as env
 from ._jit import njit
-from .linalg import mv, norm
+from .linalg import dot, mv, norm
 from .actuators import limit_dipole, limit_wheel_torque
 from .dynamics import ANGLE, H, Q, W, propagate
 from .flight_software import (HOR, HOR_OK, MAG, MAG_OK, SAMPLE_SIZE, STAR_OK, SUN, SUN_OK,
                               WHEEL)
 from .frames import dcm_to_quat, quat_conj, quat_mul, quat_to_dcm
+from .anomalies import FIRST_FAULT_SLOT
+from .faults import apply_faults
 from .horizon_sensor import horizon_sensor
+from .moon import MOON_RADIUS_M
+from .panel_dipole import dipole_field_T, panel_currents
+from .reflection import panel_reflection
 from .sensors import angular_noise, magnetometer, sun_sensor
 from .spacecraft import HORIZON_SENSOR, MAGNETOMETER, STAR_TRACKER, SUN_SENSOR
 from .eclipse import EARTH_RADIUS_M
@@ -50,22 +56,72 @@ def orbit_attitude(q_ib, row):
 
 
 @njit
-def sense(state, row, noise, sp):
-    """One telemetry sample from the true state at a step."""
+def _in(window, k):
+    return window[0] <= k < window[1]
+
+
+@njit
+def sense(state, row, noise, sp, ap, k, step_s, frozen):
+    """One telemetry sample from the true state at step k, with the anomalies of `ap`.
+    Returns (sample, active flag per anomaly slot, panel dipole [A m^2] for the plant).
+    `frozen` (3, 4) is the generic faults' memory of each sensor's last reading."""
     out = np.zeros(SAMPLE_SIZE)
+    active = np.zeros(FIRST_FAULT_SLOT + ap.faults.shape[0], dtype=np.bool_)
+    fault_active = active[FIRST_FAULT_SLOT:]
     a = quat_to_dcm(state[Q])
-    out[MAG] = magnetometer(mv(a, row[env.B]), sp.sigma[MAGNETOMETER], noise[0:3])
-    out[MAG_OK] = 1.0
+    eclipse = row[env.ECLIPSE] != 0.0
     sun_b = mv(a, row[env.SUN])
-    vec, ok = sun_sensor(sun_b, row[env.ECLIPSE] != 0.0, sp.sun_boresight, sp.sun_cos_half_fov,
-                         sp.sigma[SUN_SENSOR], noise[6:9])
+
+    panel_dipole = np.zeros(3)
+    field_b = mv(a, row[env.B])
+    if ap.dipole_on and _in(ap.dipole_window, k):
+        currents = panel_currents(sun_b, eclipse, ap.panel_normals, ap.panel_grids,
+                                  ap.body_half, ap.max_current_a)
+        for i in range(currents.shape[0]):
+            if currents[i] > 0.0:
+                active[2] = True
+                moment = ap.panel_areas[i] * currents[i] * ap.panel_normals[i]
+                panel_dipole += moment
+                field_b += dipole_field_T(ap.magnetometer_position - ap.panel_centres[i], moment)
+    vec = magnetometer(field_b, sp.sigma[MAGNETOMETER], noise[0:3])
+    vec, ok = apply_faults(MAGNETOMETER, vec, True, field_b, noise[0:3], sp.sigma[MAGNETOMETER],
+                           ap.faults, ap.fault_axes, k, step_s, frozen[0], fault_active)
+    out[MAG] = vec
+    out[MAG_OK] = 1.0 if ok else 0.0
+
+    seen = sun_b
+    if ap.reflection_on and not eclipse and _in(ap.reflection_window, k):
+        for i in range(ap.panel_normals.shape[0]):
+            hit, apparent = panel_reflection(
+                sun_b, ap.panel_corners[i], ap.panel_normals[i], ap.aperture_centre,
+                ap.aperture_axes[0], ap.aperture_axes[1], ap.aperture_half[0],
+                ap.aperture_half[1], ap.aperture_normal)
+            if hit and dot(apparent, sp.sun_boresight) > sp.sun_cos_half_fov:
+                active[0] = True
+                seen = apparent
+                break
+    if active[0]:
+        vec, ok = angular_noise(seen, sp.sigma[SUN_SENSOR], noise[6:9]), True
+    else:
+        vec, ok = sun_sensor(sun_b, eclipse, sp.sun_boresight, sp.sun_cos_half_fov,
+                             sp.sigma[SUN_SENSOR], noise[6:9])
+    vec, ok = apply_faults(SUN_SENSOR, vec, ok, seen, noise[6:9], sp.sigma[SUN_SENSOR], ap.faults,
+                           ap.fault_axes, k, step_s, frozen[2], fault_active)
     out[SUN] = vec
     out[SUN_OK] = 1.0 if ok else 0.0
+
     r = row[env.R]
     radius = norm(r)
-    vec, ok = horizon_sensor(mv(a, -r / radius), np.arcsin(EARTH_RADIUS_M / radius),
-                             sp.horizon_azimuths, sp.horizon_basis, sp.horizon_cos_half_fov,
-                             sp.horizon_min_points, sp.sigma[HORIZON_SENSOR], noise[3:6])
+    to_moon = row[env.MOON] - r
+    moon_distance = norm(to_moon)
+    vec, fit, ok, moon_used = horizon_sensor(
+        mv(a, -r / radius), np.arcsin(EARTH_RADIUS_M / radius), sp.horizon_azimuths,
+        sp.horizon_basis, sp.horizon_cos_half_fov, sp.horizon_min_points,
+        sp.sigma[HORIZON_SENSOR], noise[3:6], mv(a, to_moon / moon_distance),
+        np.arcsin(MOON_RADIUS_M / moon_distance), ap.moon_on and _in(ap.moon_window, k))
+    active[1] = moon_used
+    vec, ok = apply_faults(HORIZON_SENSOR, vec, ok, fit, noise[3:6], sp.sigma[HORIZON_SENSOR],
+                           ap.faults, ap.fault_axes, k, step_s, frozen[1], fault_active)
     out[HOR] = vec
     out[HOR_OK] = 1.0 if ok else 0.0
     out[WHEEL] = state[H] / sp.wheel_inertia
@@ -74,15 +130,20 @@ def sense(state, row, noise, sp):
             out[15 + 3 * j: 18 + 3 * j] = angular_noise(
                 mv(a, sp.star_ref_eci[j]), sp.sigma[STAR_TRACKER], noise[9 + 3 * j: 12 + 3 * j])
         out[STAR_OK] = 1.0
-    return out
+    active[3] = ap.wheel_on and _in(ap.wheel_window, k)
+    return out, active, panel_dipole
 
 
 @njit
-def advance(state, wheel_cmd, dipole_cmd, row, p, max_dipole, step_s, substeps):
-    """Apply the commands over one step; returns (new state, wheel torque applied)."""
+def advance(state, wheel_cmd, dipole_cmd, row, p, max_dipole, step_s, substeps, ap, k,
+            panel_dipole):
+    """Apply the commands over one step; returns (new state, wheel torque applied). A failed
+    wheel applies no torque (it keeps its speed); the panel dipole adds to the magnetorquers'."""
     wheel = limit_wheel_torque(wheel_cmd, state[H], step_s, p.wheel_max_torque_nm,
                                p.wheel_max_momentum_nms)
-    dipole = limit_dipole(dipole_cmd, max_dipole)
+    if ap.wheel_on and _in(ap.wheel_window, k):
+        wheel[ap.wheel_index] = 0.0
+    dipole = limit_dipole(dipole_cmd, max_dipole) + panel_dipole
     new = propagate(state, step_s, substeps, wheel, dipole, np.zeros(3), row[env.R],
                     row[env.VREL], row[env.RHO], row[env.B], p)
     return new, wheel

@@ -35,10 +35,13 @@ class Records:
     truth_h: np.ndarray
     eclipse: np.ndarray
     sun_orbit: np.ndarray
+    anomaly_active: np.ndarray  # (n, slots) bool, see anomalies.py
+    labels: list = field(default_factory=list)  # anomalies.Label per enabled [[anomaly]]
     wall_seconds: float = field(default=0.0)
 
     @classmethod
-    def allocate(cls, n: int, first_step: int, step_s: float) -> "Records":
+    def allocate(cls, n: int, first_step: int, step_s: float, slots: int = 4,
+                 labels: list | None = None) -> "Records":
         z = np.zeros
         return cls(
             first_step=first_step, step_s=step_s, sample=z((n, SAMPLE_SIZE)),
@@ -47,7 +50,17 @@ class Records:
             innovation_cov=z((n, N_SENSORS, 3, 3)), valid=z((n, N_SENSORS), dtype=bool),
             applied=z((n, N_SENSORS), dtype=bool), excluded=z((n, N_SENSORS), dtype=bool),
             mode=z(n), truth_q=z((n, 4)), truth_w=z((n, 3)), truth_h=z((n, 3)),
-            eclipse=z(n, dtype=bool), sun_orbit=z((n, 3)))
+            eclipse=z(n, dtype=bool), sun_orbit=z((n, 3)),
+            anomaly_active=z((n, slots), dtype=bool), labels=list(labels or []))
+
+    def active(self, label) -> np.ndarray:
+        """Per-step flag of one anomaly (an anomalies.Label)."""
+        return self.anomaly_active[:, label.slot]
+
+    def active_labels(self, i: int) -> list[dict]:
+        """The anomalies active at row i, by kind, with what they affect."""
+        return [{"kind": lab.kind, "affects": list(lab.affects)}
+                for lab in self.labels if self.anomaly_active[i, lab.slot]]
 
     def __len__(self) -> int:
         return self.sample.shape[0]

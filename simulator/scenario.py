@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, fields
 from datetime import datetime
 from pathlib import Path
 
+from . import anomalies
 from .flight_software import ControlConfig, EstimatorConfig
 from .orbit import MeanElements, Orbit
 from .spacecraft import Spacecraft
@@ -49,6 +50,7 @@ class Scenario:
     initial: InitialConfig = field(default_factory=InitialConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    anomalies: list = field(default_factory=list)
     source: str = "<defaults>"
 
     def orbit(self) -> Orbit:
@@ -104,7 +106,7 @@ def _fill(target, table: dict, where: str):
 
 def from_dict(data: dict, source: str = "<dict>") -> Scenario:
     scenario = Scenario(source=source)
-    allowed = {"satellite", "orbit", "run", "initial", "estimator", "control"}
+    allowed = {"satellite", "orbit", "run", "initial", "estimator", "control", "anomaly"}
     for table in data:
         if table not in allowed:
             raise ScenarioError(f"{source}: unknown table [{table}] (known: {', '.join(sorted(allowed))})")
@@ -149,6 +151,15 @@ def from_dict(data: dict, source: str = "<dict>") -> Scenario:
     _fill(scenario.initial, data.get("initial", {}), f"{source} [initial]")
     _fill(scenario.estimator, data.get("estimator", {}), f"{source} [estimator]")
     _fill(scenario.control, data.get("control", {}), f"{source} [control]")
+    tables = data.get("anomaly", [])
+    if not isinstance(tables, list):
+        raise ScenarioError(f"{source}: anomalies are [[anomaly]] tables (an array of tables)")
+    try:
+        scenario.anomalies = [anomalies.parse(t, f"{source} [[anomaly]] #{i + 1}")
+                              for i, t in enumerate(tables)]
+        anomalies.check_unique(scenario.anomalies, source)
+    except anomalies.AnomalyError as exc:
+        raise ScenarioError(str(exc)) from exc
     return scenario
 
 

@@ -13,10 +13,11 @@ from typing import Callable
 
 import numpy as np
 
+from . import anomalies
 from . import environment as env
 from ._jit import literally, njit
 from .flight_software import FswParams, fsw_step, new_output, new_state
-from .frames import dcm_to_quat, quat_mul, quat_to_dcm
+from .frames import dcm_to_quat, quat_mul, quat_to_dcm, sensor_basis
 from .horizon_sensor import pixel_angles
 from .plant import NOISE_WIDTH, SensorParams, advance, initial_state, orbit_attitude, sense
 from .records import Records
@@ -37,19 +38,20 @@ def noise_rows(seed: int, first_step: int, count: int) -> np.ndarray:
 
 
 @njit
-def _closed_loop_step(plant_state, fsw, fsw_out, row, ref, noise, pp, sp, fp, max_dipole,
-                     step_s, substeps):
-    """One step: sense, flight software, actuate. Returns (plant state, sample, wheel torque)."""
-    sample = sense(plant_state, row, noise, sp)
+def _closed_loop_step(plant_state, fsw, fsw_out, row, ref, noise, pp, sp, fp, ap, frozen, k,
+                      max_dipole, step_s, substeps):
+    """One step: sense, flight software, actuate.
+    Returns (plant state, sample, wheel torque, active anomaly slots)."""
+    sample, active, panel_dipole = sense(plant_state, row, noise, sp, ap, k, step_s, frozen)
     fsw_step(fsw, fp, sample, ref, fsw_out)
     new_state, wheel = advance(plant_state, fsw.wheel_cmd, fsw.dipole_cmd, row, pp, max_dipole,
-                               step_s, substeps)
-    return new_state, sample, wheel
+                               step_s, substeps, ap, k, panel_dipole)
+    return new_state, sample, wheel, active
 
 
 @njit
-def closed_loop_block(plant_state, fsw, fsw_out, rows, refs, noise, pp, sp, fp, max_dipole,
-                      step_s, substeps, rec_sample, rec_wheel_cmd, rec_dipole_cmd, rec_wheel,
+def closed_loop_block(plant_state, fsw, fsw_out, rows, refs, noise, pp, sp, fp, ap, frozen,
+                      first_step, max_dipole, step_s, substeps, rec_active, rec_sample, rec_wheel_cmd, rec_dipole_cmd, rec_wheel,
                       rec_x, rec_p_diag, rec_innovation, rec_cov, rec_valid, rec_applied,
                       rec_excluded, rec_mode, rec_truth_q, rec_truth_w, rec_truth_h):
     literally(substeps)
@@ -62,9 +64,11 @@ def closed_loop_block(plant_state, fsw, fsw_out, rows, refs, noise, pp, sp, fp, 
         for i in range(3):
             rec_truth_w[k, i] = plant_state[4 + i]
             rec_truth_h[k, i] = plant_state[7 + i]
-        plant_state, sample, wheel = _closed_loop_step(
-            plant_state, fsw, fsw_out, rows[k], refs[k], noise[k], pp, sp, fp, max_dipole,
-            step_s, substeps)
+        plant_state, sample, wheel, active = _closed_loop_step(
+            plant_state, fsw, fsw_out, rows[k], refs[k], noise[k], pp, sp, fp, ap, frozen,
+            first_step + k, max_dipole, step_s, substeps)
+        for i in range(active.shape[0]):
+            rec_active[k, i] = active[i]
         for i in range(sample.shape[0]):
             rec_sample[k, i] = sample[i]
         for i in range(3):
@@ -114,7 +118,7 @@ class Simulation:
 
         self.plant_params = sc.plant_params()
         star_ref = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-        basis = _sensor_basis(np.asarray(sc.horizon_sensor_boresight, dtype=float))
+        basis = sensor_basis(np.asarray(sc.horizon_sensor_boresight, dtype=float))
         sigma = sc.sensor_sigma_rad()
         self.sensor_params = SensorParams(
             sun_boresight=np.asarray(sc.sun_sensor_boresight, dtype=float),
@@ -144,6 +148,9 @@ class Simulation:
             wheel_inertia=float(sc.wheel_inertia_kg_m2), star_ref_eci=star_ref,
         )
         self.max_dipole = float(sc.magnetorquer_max_dipole_am2)
+        self.anomaly_params, self.labels, self.n_slots = anomalies.build(
+            scenario.anomalies, sc, self.step_s, self.orbit.period_s)
+        self.frozen = np.zeros((3, 4))
         self._initialise()
 
     def _initialise(self):
@@ -181,7 +188,7 @@ class Simulation:
             progress: Callable[[int, int], None] | None = None) -> Records:
         """Advance `steps` steps (default: to the end of the scenario) and record them."""
         steps = self.n_steps - self.k if steps is None else int(steps)
-        rec = Records.allocate(steps, self.k, self.step_s)
+        rec = Records.allocate(steps, self.k, self.step_s, self.n_slots, self.labels)
         started = walltime.perf_counter()
         done = 0
         while done < steps:
@@ -195,7 +202,8 @@ class Simulation:
                                           rows[:, env.SUN])
             self.plant_state = closed_loop_block(
                 self.plant_state, self.fsw, self.fsw_out, rows, refs, noise, self.plant_params,
-                self.sensor_params, self.fsw_params, self.max_dipole, self.step_s, self.substeps,
+                self.sensor_params, self.fsw_params, self.anomaly_params, self.frozen, self.k,
+                self.max_dipole, self.step_s, self.substeps, rec.anomaly_active[sl],
                 rec.sample[sl], rec.wheel_cmd[sl], rec.dipole_cmd[sl], rec.wheel_torque[sl],
                 rec.x[sl], rec.p_diag[sl], rec.innovation[sl], rec.innovation_cov[sl],
                 rec.valid[sl], rec.applied[sl], rec.excluded[sl], rec.mode[sl], rec.truth_q[sl],
@@ -206,12 +214,3 @@ class Simulation:
                 progress(done, steps)
         rec.wall_seconds = walltime.perf_counter() - started
         return rec
-
-
-def _sensor_basis(boresight: np.ndarray) -> np.ndarray:
-    b = boresight / np.linalg.norm(boresight)
-    seed = np.array([1.0, 0.0, 0.0]) if abs(b[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    s1 = np.cross(seed, b)
-    s1 /= np.linalg.norm(s1)
-    return np.array([s1, np.cross(b, s1), b])
-

@@ -107,8 +107,13 @@ SCHEMAS = {
         "wheel_momentum_nms": _vec(3),
         "eclipse": {"type": "boolean"},
         "attitude_error_deg": {"type": "number", "minimum": 0},
-        "anomalies": {"type": "array", "items": {"type": "object"},
-                      "description": "active anomalies: kind and affected sensor(s)"},
+        "anomalies": {"type": "array", "description": "anomalies active at this step",
+                      "items": {"type": "object",
+                                "properties": {"kind": {"type": "string"},
+                                               "affects": {"type": "array",
+                                                           "items": {"type": "string"}}},
+                                "required": ["kind", "affects"],
+                                "additionalProperties": False}},
     }),
 }
 
@@ -154,7 +159,7 @@ def step_messages(records, i: int, satellite: str, epoch: datetime) -> dict:
              "wheel_momentum_nms": _floats(records.truth_h[i]),
              "eclipse": bool(records.eclipse[i]),
              "attitude_error_deg": float(np.degrees(2.0 * np.arccos(dot))),
-             "anomalies": []}
+             "anomalies": records.active_labels(i)}
     return {"sensors": sensors, "actuators": actuators, "estimate": estimate, "truth": truth}
 
 

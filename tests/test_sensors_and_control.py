@@ -3,14 +3,14 @@ import pytest
 
 from fdir.simulator import control, ekf, horizon_sensor, sensors
 from fdir.simulator.eclipse import EARTH_RADIUS_M
-from fdir.simulator.frames import quat_to_dcm
-from fdir.simulator.simulation import _sensor_basis
+from fdir.simulator.frames import quat_to_dcm, sensor_basis
 
 from conftest import angle_deg
 
-BASIS = _sensor_basis(np.array([0.0, 0.0, 1.0]))
+BASIS = sensor_basis([0.0, 0.0, 1.0])
 RHO = np.arcsin(EARTH_RADIUS_M / 6.87e6)
 AZ = horizon_sensor.pixel_angles(180)
+NO_MOON = np.array([1.0, 0.0, 0.0])
 
 
 def _unit(v):
@@ -22,15 +22,15 @@ def _unit(v):
 def test_horizon_circle_fit_recovers_nadir_exactly_without_noise(tilt_deg):
     t = np.radians(tilt_deg)
     nadir = _unit([np.sin(t) * np.cos(0.7), np.sin(t) * np.sin(0.7), np.cos(t)])
-    measured, valid = horizon_sensor.horizon_sensor(nadir, RHO, AZ, BASIS, 0.0, 10, 0.0,
-                                                    np.zeros(3))
-    assert valid
+    measured, fit, valid, moon = horizon_sensor.horizon_sensor(
+        nadir, RHO, AZ, BASIS, 0.0, 10, 0.0, np.zeros(3), NO_MOON, 0.0045, False)
+    assert valid and not moon
     assert angle_deg(measured, nadir)[0] < 1e-6  # partial limbs too (tilt > 24 deg)
 
 
 def test_horizon_sensor_is_not_valid_when_the_earth_is_behind_it():
-    measured, valid = horizon_sensor.horizon_sensor(np.array([0.0, 0.0, -1.0]), RHO, AZ,
-                                                    BASIS, 0.0, 10, 0.0, np.zeros(3))
+    measured, fit, valid, moon = horizon_sensor.horizon_sensor(
+        np.array([0.0, 0.0, -1.0]), RHO, AZ, BASIS, 0.0, 10, 0.0, np.zeros(3), NO_MOON, 0.0045, False)
     assert not valid and not measured.any()
 
 
