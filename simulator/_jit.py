@@ -1,15 +1,32 @@
 """One place that sets how the per-step kernels are compiled.
 
-numba compiles the kernels once per machine (cache=True keeps the machine code beside the
-sources). fastmath stays off so that a kernel gives the same bits as its Python reading.
+numba compiles the kernels once per machine and source version (cache=True keeps the machine
+code under ~/.cache/fdir/numba/<digest of the sources>, or under $NUMBA_CACHE_DIR). fastmath stays off so that a kernel gives the same bits as its Python reading.
 Setting FDIR_NO_JIT=1 runs the kernels as plain Python, for debugging.
 """
 
+import hashlib
 import os
+from pathlib import Path
 
 import numba
 
 _DISABLED = os.environ.get("FDIR_NO_JIT") == "1"
+
+
+def _source_digest() -> str:
+    digest = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+# numba invalidates a cached kernel when its own file changes, not when a kernel it calls
+# does; keying the cache directory on every kernel source makes any change recompile.
+numba.config.CACHE_DIR = str(
+    Path(os.environ.get("NUMBA_CACHE_DIR") or Path.home() / ".cache" / "fdir" / "numba")
+    / _source_digest())
 
 
 def njit(function):

@@ -7,7 +7,7 @@ each; the plant applies an effect exactly on the steps it labels active):
 | kind | affects | active when (inside its window) |
 |---|---|---|
 | sun_reflection | sun_sensor | sunlight reflected by a panel reaches the aperture (reflection.py) |
-| moon_in_horizon_fov | horizon_sensor | the moon straddles the Earth's limb and at least one of its limb points is in the field of view and joins the fit |
+| moon_in_horizon_fov | horizon_sensor | the moon straddles the Earth's limb and changes the fitted point set: Earth points in the field of view fall inside its disc, or its own limb points in the field of view join |
 | panel_dipole | magnetometer (and the plant's torque) | some panel carries current: sunlit, cell side to the sun, not fully shadowed |
 | reaction_wheel_failure | wheel_x/y/z | always: the wheel ignores its commands and keeps its speed |
 | bias, drift, noise, stuck, dropout | the given sensor | the sensor has a reading to change (faults.py) |
@@ -40,7 +40,7 @@ AFFECTS = {"sun_reflection": ["sun_sensor"], "moon_in_horizon_fov": ["horizon_se
 PARAMETERS = {
     "sun_reflection": {},
     "moon_in_horizon_fov": {},
-    "panel_dipole": {"max_current_a": 1.0, "shadow_grid": 8},
+    "panel_dipole": {"max_current_a": 2.0, "shadow_grid": 8},
     "reaction_wheel_failure": {},
     "bias": {"bias_deg": None, "axis": None},
     "drift": {"drift_deg_per_s": None, "axis": None},

@@ -3,7 +3,8 @@ sensor's reading after its physics (and any practical anomaly) and its nominal n
 
 Kinds, each with the parameter it takes:
     bias     rotate the reading by bias_deg about a fixed body axis
-    drift    rotate it by drift_deg_per_s * (time since the fault began) about that axis
+    drift    rotate it by drift_deg_per_s * (time since the fault began, counting the step the
+             reading is taken in, so the first faulty reading already carries one step's drift)
     noise    redraw the angular noise with sigma * noise_factor (the same normal draw, scaled)
     stuck    repeat the last reading from before the fault began (valid flag included)
     dropout  no valid reading
@@ -59,7 +60,7 @@ def apply_faults(sensor, vec, valid, true_vec, noise3, sigma, faults, axes, k, s
         if kind == BIAS:
             vec = rotate(vec, axes[j], faults[j, F_PARAM])
         elif kind == DRIFT:
-            vec = rotate(vec, axes[j], faults[j, F_PARAM] * (k - start) * step_s)
+            vec = rotate(vec, axes[j], faults[j, F_PARAM] * (k - start + 1) * step_s)
         elif kind == NOISE:
             magnitude = np.sqrt(true_vec[0] ** 2 + true_vec[1] ** 2 + true_vec[2] ** 2)
             vec = magnitude * angular_noise(true_vec / magnitude, sigma * faults[j, F_PARAM], noise3)

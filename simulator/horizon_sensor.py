@@ -9,8 +9,8 @@ To make that fit exact in the nominal case the points are mapped into the sensor
 plane by the stereographic projection from the point opposite the boresight, which maps
 circles on the sphere to circles in the plane (Needham, Visual Complex Analysis, 3.IV). The
 circle's two points on the line through the image centre and the fitted centre are the limb
-points nearest to and farthest from the boresight; nadir bisects them. Extra points (the
-moon's limb, in the anomaly of the next issue) simply join the fit. The Table 3.2 angular
+points nearest to and farthest from the boresight; nadir bisects them. The moon's limb
+(the moon_in_horizon_fov anomaly) changes the point set, and so the fit. The Table 3.2 angular
 noise is then added to the fitted nadir.
 """
 
@@ -108,7 +108,7 @@ def moon_overlaps_limb(moon_b, moon_radius, nadir_b, earth_radius):
 @njit
 def horizon_sensor(nadir_b, angular_radius, azimuths, basis, cos_half_fov, min_points,
                    sigma_rad, normal3, moon_b, moon_radius, with_moon):
-    """(measured nadir unit vector, noise-free fit, valid, moon points used).
+    """(measured nadir unit vector, noise-free fit, valid, moon changed the point set).
 
     With `with_moon`, the moon's limb joins the fit when it straddles the Earth's limb (thesis
     5.2.1): Earth points inside the moon's disc are dropped (the edge there is between two warm
@@ -123,6 +123,7 @@ def horizon_sensor(nadir_b, angular_radius, azimuths, basis, cos_half_fov, min_p
         for k in range(points.shape[0]):
             if use[k] and dot(points[k], moon_b) > cos_moon:
                 use[k] = False
+                moon_used = True
         count = max(1, int(np.ceil(azimuths.shape[1] * np.sin(moon_radius) / np.sin(angular_radius))))
         moon_az = np.empty((2, count))
         for k in range(count):

@@ -13,8 +13,8 @@ from .frames import quat_angle_deg
 @dataclass
 class Records:
     """Struct of arrays, one row per step. Step k's sample is sensed at t = k * step_s; its
-    commands act over [t, t + step_s]; `x` is the estimate after step k's updates and
-    `truth_q` the true ORC->body attitude at t."""
+    commands act over [t, t + step_s]; `x` is the estimate after step k's updates,
+    `truth_q` the true ORC->body attitude at t and `truth_q_eci` the ECI->body one."""
 
     first_step: int
     step_s: float
@@ -31,6 +31,7 @@ class Records:
     excluded: np.ndarray
     mode: np.ndarray
     truth_q: np.ndarray
+    truth_q_eci: np.ndarray
     truth_w: np.ndarray
     truth_h: np.ndarray
     eclipse: np.ndarray
@@ -49,7 +50,7 @@ class Records:
             p_diag=z((n, 7)), innovation=z((n, N_SENSORS, 3)),
             innovation_cov=z((n, N_SENSORS, 3, 3)), valid=z((n, N_SENSORS), dtype=bool),
             applied=z((n, N_SENSORS), dtype=bool), excluded=z((n, N_SENSORS), dtype=bool),
-            mode=z(n), truth_q=z((n, 4)), truth_w=z((n, 3)), truth_h=z((n, 3)),
+            mode=z(n), truth_q=z((n, 4)), truth_q_eci=z((n, 4)), truth_w=z((n, 3)), truth_h=z((n, 3)),
             eclipse=z(n, dtype=bool), sun_orbit=z((n, 3)),
             anomaly_active=z((n, slots), dtype=bool), labels=list(labels or []))
 

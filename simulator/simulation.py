@@ -53,7 +53,8 @@ def _closed_loop_step(plant_state, fsw, fsw_out, row, ref, noise, pp, sp, fp, ap
 def closed_loop_block(plant_state, fsw, fsw_out, rows, refs, noise, pp, sp, fp, ap, frozen,
                       first_step, max_dipole, step_s, substeps, rec_active, rec_sample, rec_wheel_cmd, rec_dipole_cmd, rec_wheel,
                       rec_x, rec_p_diag, rec_innovation, rec_cov, rec_valid, rec_applied,
-                      rec_excluded, rec_mode, rec_truth_q, rec_truth_w, rec_truth_h):
+                      rec_excluded, rec_mode, rec_truth_q, rec_truth_q_eci, rec_truth_w,
+                      rec_truth_h):
     literally(substeps)
     # Element loops: numba's whole-row array assignment checks for aliasing and is
     # several times slower than the copies themselves.
@@ -61,6 +62,7 @@ def closed_loop_block(plant_state, fsw, fsw_out, rows, refs, noise, pp, sp, fp, 
         q_true = orbit_attitude(plant_state[0:4], rows[k])
         for i in range(4):
             rec_truth_q[k, i] = q_true[i]
+            rec_truth_q_eci[k, i] = plant_state[i]
         for i in range(3):
             rec_truth_w[k, i] = plant_state[4 + i]
             rec_truth_h[k, i] = plant_state[7 + i]
@@ -207,7 +209,7 @@ class Simulation:
                 rec.sample[sl], rec.wheel_cmd[sl], rec.dipole_cmd[sl], rec.wheel_torque[sl],
                 rec.x[sl], rec.p_diag[sl], rec.innovation[sl], rec.innovation_cov[sl],
                 rec.valid[sl], rec.applied[sl], rec.excluded[sl], rec.mode[sl], rec.truth_q[sl],
-                rec.truth_w[sl], rec.truth_h[sl])
+                rec.truth_q_eci[sl], rec.truth_w[sl], rec.truth_h[sl])
             self.k += take
             done += take
             if progress is not None:

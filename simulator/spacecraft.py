@@ -8,9 +8,13 @@ project's reading of Tables 3.1-3.2, stated once:
   orbit frame, so +z_B points to nadir. The centre of mass is the body's geometric centre.
 * The sun sensor sits at (0.15, 0, 0.2) m on the +x face with its boresight along +x_B.
 * Two deployable solar panels (0.3 x 0.3 x 0.002 m) are hinged on the +-y edges of the +x face
-  (x = 0.15 m, y = +-0.15 m, centred on z = 0) and canted forward by `panel_cant_deg` from the
-  face plane, cells facing forward; their mean normal, +x_B, is the "main solar panel" direction
-  u_sp that sun-pointing aligns with the sun (eq 4.40-4.41).
+  (x = 0.15 m, y = +-0.15 m, centred on z = `panel_centre_z_m`, so they span z = -0.1..0.2 m,
+  level with the sun sensor at the top) and canted forward by `panel_cant_deg` (60 deg) from the
+  face plane into a V that opens towards +x, cells facing inwards and forwards. Their mean
+  normal, +x_B, is the "main solar panel" direction u_sp that sun-pointing aligns with the sun
+  (eq 4.40-4.41). With a cant above 45 deg the panels mirror sunlight from the boresight back
+  onto the +x face, so, as in the thesis (5.1.1), the reflection anomaly can strike in the
+  sun-pointing attitude itself; at 30 deg it would need the sun 30-60 deg off the boresight.
 * The IR horizon sensor sits at (0.15, 0, -0.2) m with its boresight along +z_B (nadir).
 * The reaction wheels are along the body axes; their positions (needed only for the static
   imbalance lever arm, eq 4.23) are not given in the thesis and are set near the body centre.
@@ -60,7 +64,8 @@ class Spacecraft:
     body_size_m: tuple[float, float, float] = (0.3, 0.3, 0.4)
     inertia_kg_m2: tuple[float, float, float] = (0.4, 0.45, 0.3)
     panel_size_m: tuple[float, float] = (0.3, 0.3)
-    panel_cant_deg: float = 30.0
+    panel_cant_deg: float = 60.0
+    panel_centre_z_m: float = 0.05
     sun_sensor_position_m: tuple[float, float, float] = (0.15, 0.0, 0.2)
     sun_sensor_boresight: tuple[float, float, float] = (1.0, 0.0, 0.0)
     sun_sensor_aperture_m: tuple[float, float] = (0.028, 0.023)
@@ -108,7 +113,7 @@ class Spacecraft:
         span, height = self.panel_size_m
         out = []
         for side in (1.0, -1.0):
-            hinge = np.array([half_x, side * half_y, 0.0])
+            hinge = np.array([half_x, side * half_y, self.panel_centre_z_m])
             along = np.array([np.sin(cant), side * np.cos(cant), 0.0])
             normal = np.array([np.cos(cant), -side * np.sin(cant), 0.0])
             up = np.array([0.0, 0.0, height / 2])

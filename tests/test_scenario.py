@@ -85,3 +85,48 @@ def test_every_scenario_key_is_documented():
     names += ["id", "epoch", "tle", "bstar", "mean_motion_rev_per_day", "raan_deg"]
     missing = [n for n in names if f"`{n}`" not in doc]
     assert not missing, missing
+
+
+def test_anomaly_tables_are_checked():
+    ok = sc.from_dict({"anomaly": [{"kind": "bias", "sensor": "sun_sensor", "bias_deg": 1.0,
+                                    "start_orbit": 1}, {"kind": "panel_dipole"}]})
+    assert [a.kind for a in ok.anomalies] == ["bias", "panel_dipole"]
+    assert ok.anomalies[1].params["max_current_a"] == 2.0
+    for bad, message in [
+        ({"kind": "sunburn"}, "unknown anomaly kind"),
+        ({"kind": "bias", "sensor": "sun_sensor"}, "needs bias_deg"),
+        ({"kind": "bias", "bias_deg": 1.0}, "needs sensor"),
+        ({"kind": "reaction_wheel_failure"}, "needs wheel"),
+        ({"kind": "panel_dipole", "max_current": 1.0}, "takes no key max_current"),
+        ({"kind": "stuck", "sensor": "sun_sensor", "start_s": 1, "start_orbit": 1}, "not both"),
+        ({"kind": "sun_reflection", "sensor": "sun_sensor"}, "takes no sensor key"),
+    ]:
+        with pytest.raises(sc.ScenarioError) as info:
+            sc.from_dict({"anomaly": [bad]})
+        assert message in str(info.value), (bad, str(info.value))
+    with pytest.raises(sc.ScenarioError, match="may appear once"):
+        sc.from_dict({"anomaly": [{"kind": "sun_reflection"}, {"kind": "sun_reflection"}]})
+
+
+def test_every_anomaly_key_is_documented():
+    from pathlib import Path
+
+    from fdir.simulator import anomalies
+
+    doc = (Path(__file__).parent.parent / "docs" / "scenarios.md").read_text()
+    keys = set(anomalies.COMMON) | {k for p in anomalies.PARAMETERS.values() for k in p}
+    keys |= set(anomalies.KINDS)
+    missing = [k for k in keys if f"`{k}`" not in doc]
+    assert not missing, missing
+
+
+def test_example_scenarios_load():
+    from pathlib import Path
+
+    examples = sorted((Path(__file__).parent.parent / "examples" / "scenarios").glob("*.toml"))
+    kinds = set()
+    for path in examples:
+        kinds |= {a.kind for a in sc.load(path).anomalies}
+    from fdir.simulator import anomalies
+
+    assert kinds == set(anomalies.KINDS)
