@@ -43,6 +43,31 @@ def _simulate(args) -> int:
     return 0
 
 
+def _dataset(args) -> int:
+    from fdir.simulator.scenario import ScenarioError
+
+    from .dataset import build_dataset, plan
+
+    total = len(plan(args.scenarios, args.seeds))
+    try:
+        with tqdm(total=total, unit="pass", desc="dataset", disable=args.quiet) as bar:
+            index = build_dataset(args.scenarios, args.seeds, args.out, jobs=args.jobs,
+                                  orbits=args.orbits, progress=lambda entry: bar.update(1))
+    except ScenarioError as exc:
+        print(f"fdir dataset: {exc}", file=sys.stderr)
+        return 2
+    print(f"{len(index['passes'])} passes in {args.out} (index: {Path(args.out) / 'index.json'})")
+    return 0
+
+
+def _report(args) -> int:
+    from .report import anomaly_report
+
+    path = anomaly_report(args.out, orbits=args.orbits, seed=args.seed, quiet=args.quiet)
+    print(f"report written to {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fdir", description="Streaming FDIR for CubeSat ADCS")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -57,6 +82,24 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--plot", help="write a PNG of estimation and pointing error")
     sim.add_argument("--quiet", action="store_true", help="no progress bars")
     sim.set_defaults(handler=_simulate)
+
+    data = commands.add_parser("dataset", help="simulate many labelled passes to MCAP files")
+    data.add_argument("--scenarios", nargs="+", required=True, help="scenario TOML files")
+    data.add_argument("--seeds", type=int, default=1, help="seeds 1..N per scenario")
+    data.add_argument("--out", required=True, help="output directory")
+    data.add_argument("--jobs", type=int, default=1, help="passes run in parallel")
+    data.add_argument("--orbits", type=float, help="override each scenario's run length")
+    data.add_argument("--quiet", action="store_true")
+    data.set_defaults(handler=_dataset)
+
+    report = commands.add_parser("report", help="experiment reports")
+    which = report.add_subparsers(dest="report", required=True)
+    anomalies = which.add_parser("anomalies", help="the thesis's chapter 5, rerun")
+    anomalies.add_argument("--out", default="docs/reports/anomalies")
+    anomalies.add_argument("--orbits", type=float, default=30.0)
+    anomalies.add_argument("--seed", type=int, default=1)
+    anomalies.add_argument("--quiet", action="store_true")
+    anomalies.set_defaults(handler=_report)
     return parser
 
 

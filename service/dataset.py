@@ -1,0 +1,97 @@
+"""Labelled datasets: many simulated passes (scenarios x seeds, epochs spread over the year so
+that the reflection geometry, the eclipse season and the moon vary), one MCAP file per pass
+and an index (index.json) of what each pass holds."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from datetime import timedelta
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from fdir.simulator.scenario import load
+from fdir.simulator.simulation import Simulation
+
+from .mcap_io import write_run
+
+YEAR_DAYS = 365.25
+
+
+@dataclass(frozen=True)
+class PassPlan:
+    index: int
+    scenario: str
+    seed: int
+    epoch_offset_s: float
+    orbits: float | None
+    file: str
+
+
+def plan(scenarios: list[str], seeds: int, orbits: float | None = None) -> list[PassPlan]:
+    """Every scenario with seeds 1..N; pass i of P starts i/P of a year after its scenario's
+    epoch (whole seconds)."""
+    combos = [(s, seed) for s in scenarios for seed in range(1, seeds + 1)]
+    total = len(combos)
+    return [PassPlan(index=i, scenario=str(s), seed=seed,
+                     epoch_offset_s=float(round(i / total * YEAR_DAYS * 86400.0)),
+                     orbits=orbits, file=f"pass-{i:04d}.mcap")
+            for i, (s, seed) in enumerate(combos)]
+
+
+def run_pass(p: PassPlan, out_dir: str) -> dict:
+    """Simulate one pass, write its MCAP file; returns its index entry."""
+    scenario = load(p.scenario)
+    scenario.run.seed = p.seed
+    scenario.epoch = scenario.epoch + timedelta(seconds=p.epoch_offset_s)
+    sim = Simulation(scenario, duration_s=scenario.duration_s(orbits=p.orbits))
+    records = sim.run()
+    messages = write_run(Path(out_dir) / p.file, records, scenario.satellite_id, scenario.epoch)
+    summary = records.summary()
+    return {
+        "file": p.file,
+        "scenario": p.scenario,
+        "satellite": scenario.satellite_id,
+        "seed": p.seed,
+        "epoch": scenario.epoch.isoformat().replace("+00:00", "Z"),
+        "steps": len(records),
+        "messages": messages,
+        "eclipse_fraction": float(records.eclipse.mean()),
+        "anomalies": [{"kind": lab.kind, "affects": lab.affects,
+                       "active_fraction": float(np.mean(records.active(lab)))}
+                      for lab in records.labels],
+        "attitude_error_deg": summary["attitude_error_deg"],
+    }
+
+
+def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: int = 1,
+                  orbits: float | None = None,
+                  progress: Callable[[dict], None] | None = None) -> dict:
+    """Run every planned pass (in `jobs` processes) and write index.json; returns the index."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for path in scenarios:
+        load(path)  # refuse a bad scenario before any pass starts
+    passes = plan(scenarios, seeds, orbits)
+    entries = []
+    if jobs <= 1:
+        for p in passes:
+            entries.append(run_pass(p, str(out_dir)))
+            if progress:
+                progress(entries[-1])
+    else:
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+            futures = [pool.submit(run_pass, p, str(out_dir)) for p in passes]
+            for future in as_completed(futures):
+                entries.append(future.result())
+                if progress:
+                    progress(entries[-1])
+    entries.sort(key=lambda e: e["file"])
+    index = {"format": "fdir-dataset/1", "passes": entries}
+    (out_dir / "index.json").write_text(json.dumps(index, indent=2) + "\n")
+    return index

@@ -1,0 +1,72 @@
+"""Small versions of `fdir dataset` and `fdir report anomalies`."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from fdir.service.dataset import plan
+from fdir.service.mcap_io import read_messages
+
+EXAMPLES = Path(__file__).parent.parent / "examples" / "scenarios"
+
+
+def test_plan_spreads_epochs_over_the_year_and_varies_seeds():
+    passes = plan(["a.toml", "b.toml"], seeds=3)
+    assert [p.seed for p in passes] == [1, 2, 3, 1, 2, 3]
+    offsets_days = [p.epoch_offset_s / 86400 for p in passes]
+    assert offsets_days[0] == 0 and 300 < offsets_days[-1] < 365.25
+    assert len({p.file for p in passes}) == 6
+
+
+def test_dataset_writes_one_labelled_mcap_per_pass_and_an_index(tmp_path):
+    out = tmp_path / "data"
+    done = subprocess.run(
+        [sys.executable, "-m", "fdir.service.cli", "dataset", "--scenarios",
+         str(EXAMPLES / "reaction_wheel_failure.toml"), str(EXAMPLES / "dropout.toml"),
+         "--seeds", "2", "--out", str(out), "--jobs", "2", "--orbits", "0.4", "--quiet"],
+        capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    index = json.loads((out / "index.json").read_text())
+    assert len(index["passes"]) == 4
+    epochs = {p["epoch"] for p in index["passes"]}
+    assert len(epochs) == 4
+    by_file = {p["file"]: p for p in index["passes"]}
+    wheel = by_file["pass-0000.mcap"]
+    assert wheel["anomalies"][0]["kind"] == "reaction_wheel_failure"
+    # the wheel fails at orbit 1, after this 0.4-orbit pass: never active
+    assert wheel["anomalies"][0]["active_fraction"] == 0.0
+    dropout = by_file["pass-0002.mcap"]
+    assert dropout["anomalies"][0]["active_fraction"] > 0.0
+    labelled = 0
+    for topic, _, payload, _ in read_messages(out / "pass-0002.mcap"):
+        if topic.endswith("/truth"):
+            message = json.loads(payload)
+            if message["anomalies"]:
+                assert message["anomalies"] == [{"kind": "dropout", "affects": ["horizon_sensor"]}]
+                labelled += 1
+    assert labelled == round(dropout["anomalies"][0]["active_fraction"] * dropout["steps"])
+
+
+def test_dataset_refuses_a_bad_scenario(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[anomaly]]\nkind = "sunburn"\n')
+    done = subprocess.run([sys.executable, "-m", "fdir.service.cli", "dataset", "--scenarios",
+                           str(bad), "--out", str(tmp_path / "d"), "--quiet"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "unknown anomaly kind" in done.stderr
+
+
+def test_anomaly_report_small(tmp_path):
+    from fdir.service.report import anomaly_report
+
+    path = anomaly_report(tmp_path, orbits=0.5, quiet=True)
+    text = path.read_text()
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert len(results["rows"]) == 9
+    for row in results["rows"]:
+        assert (tmp_path / row["png"]).read_bytes()[:4] == b"\x89PNG"
+        assert row["title"] in text
+    reflection = results["rows"][0]
+    assert reflection["kind"] == "sun_reflection"
+    assert reflection["with"]["max"] > 10 * reflection["without"]["max"]
