@@ -106,7 +106,6 @@ SCHEMAS = {
         "rate_rad_s": _vec(3),
         "wheel_momentum_nms": _vec(3),
         "eclipse": {"type": "boolean"},
-        "attitude_error_deg": {"type": "number", "minimum": 0},
         "anomalies": {"type": "array", "description": "anomalies active at this step",
                       "items": {"type": "object",
                                 "properties": {"kind": {"type": "string"},
@@ -126,41 +125,75 @@ def _floats(values) -> list:
     return [float(v) for v in np.asarray(values, dtype=float).ravel()]
 
 
+def header(satellite: str, epoch: datetime, step_s: float, k: int) -> dict:
+    t_s = k * step_s
+    return {"satellite": satellite,
+            "time": (epoch + timedelta(seconds=t_s)).isoformat().replace("+00:00", "Z"),
+            "t_s": t_s, "sequence": int(k)}
+
+
+def sensors_message(head: dict, s: np.ndarray) -> dict:
+    star = [_floats(s[15:18]), _floats(s[18:21])] if s[fsw.STAR_OK] else []
+    return {**head,
+            "magnetometer_T": _floats(s[fsw.MAG]), "magnetometer_valid": bool(s[fsw.MAG_OK]),
+            "sun_sensor": _floats(s[fsw.SUN]), "sun_sensor_valid": bool(s[fsw.SUN_OK]),
+            "horizon_sensor": _floats(s[fsw.HOR]), "horizon_sensor_valid": bool(s[fsw.HOR_OK]),
+            "star_tracker": star, "wheel_speed_rad_s": _floats(s[fsw.WHEEL])}
+
+
+def sample_array(message: dict) -> np.ndarray:
+    """The flight software's sample layout from a sensors message (inverse of the above)."""
+    s = np.zeros(fsw.SAMPLE_SIZE)
+    s[fsw.MAG] = message["magnetometer_T"]
+    s[fsw.MAG_OK] = float(message["magnetometer_valid"])
+    s[fsw.SUN] = message["sun_sensor"]
+    s[fsw.SUN_OK] = float(message["sun_sensor_valid"])
+    s[fsw.HOR] = message["horizon_sensor"]
+    s[fsw.HOR_OK] = float(message["horizon_sensor_valid"])
+    s[fsw.WHEEL] = message["wheel_speed_rad_s"]
+    if len(message["star_tracker"]) == 2:
+        s[15:21] = np.ravel(message["star_tracker"])
+        s[fsw.STAR_OK] = 1.0
+    return s
+
+
+def actuators_message(head: dict, wheel_cmd, dipole_cmd) -> dict:
+    return {**head, "wheel_torque_nm": _floats(wheel_cmd),
+            "magnetorquer_dipole_am2": _floats(dipole_cmd)}
+
+
+def estimate_message(head: dict, x, p_diag, innovation, cov, valid, applied, excluded,
+                     mode) -> dict:
+    innovations = {
+        name: {"valid": bool(valid[j]), "applied": bool(applied[j]),
+               "residual": _floats(innovation[j]),
+               "covariance": [_floats(row) for row in cov[j]]}
+        for j, name in enumerate(SENSORS)}
+    return {**head, "quaternion": _floats(x[3:7]), "rate_rad_s": _floats(x[0:3]),
+            "covariance_diagonal": _floats(p_diag), "innovations": innovations,
+            "excluded": [n for j, n in enumerate(SENSORS) if excluded[j]],
+            "mode": "sun" if mode == fsw.SUN_MODE else "nadir"}
+
+
+def truth_message(head: dict, q, w, h, eclipse, anomalies: list) -> dict:
+    return {**head, "quaternion": _floats(q), "rate_rad_s": _floats(w),
+            "wheel_momentum_nms": _floats(h), "eclipse": bool(eclipse), "anomalies": anomalies}
+
+
 def step_messages(records, i: int, satellite: str, epoch: datetime) -> dict:
     """The four messages of record row i, as dicts keyed by kind."""
-    k = records.first_step + i
-    t_s = k * records.step_s
-    header = {"satellite": satellite,
-              "time": (epoch + timedelta(seconds=t_s)).isoformat().replace("+00:00", "Z"),
-              "t_s": t_s, "sequence": int(k)}
-    s = records.sample[i]
-    star = [_floats(s[15:18]), _floats(s[18:21])] if s[fsw.STAR_OK] else []
-    sensors = {**header,
-               "magnetometer_T": _floats(s[fsw.MAG]), "magnetometer_valid": bool(s[fsw.MAG_OK]),
-               "sun_sensor": _floats(s[fsw.SUN]), "sun_sensor_valid": bool(s[fsw.SUN_OK]),
-               "horizon_sensor": _floats(s[fsw.HOR]), "horizon_sensor_valid": bool(s[fsw.HOR_OK]),
-               "star_tracker": star, "wheel_speed_rad_s": _floats(s[fsw.WHEEL])}
-    actuators = {**header, "wheel_torque_nm": _floats(records.wheel_cmd[i]),
-                 "magnetorquer_dipole_am2": _floats(records.dipole_cmd[i])}
-    innovations = {
-        name: {"valid": bool(records.valid[i, j]), "applied": bool(records.applied[i, j]),
-               "residual": _floats(records.innovation[i, j]),
-               "covariance": [_floats(row) for row in records.innovation_cov[i, j]]}
-        for j, name in enumerate(SENSORS)}
-    estimate = {**header, "quaternion": _floats(records.x[i, 3:7]),
-                "rate_rad_s": _floats(records.x[i, 0:3]),
-                "covariance_diagonal": _floats(records.p_diag[i]),
-                "innovations": innovations,
-                "excluded": [n for j, n in enumerate(SENSORS) if records.excluded[i, j]],
-                "mode": "sun" if records.mode[i] == fsw.SUN_MODE else "nadir"}
-    q_true = records.truth_q[i]
-    dot = min(1.0, abs(float(np.dot(q_true, records.x[i, 3:7]))))
-    truth = {**header, "quaternion": _floats(q_true), "rate_rad_s": _floats(records.truth_w[i]),
-             "wheel_momentum_nms": _floats(records.truth_h[i]),
-             "eclipse": bool(records.eclipse[i]),
-             "attitude_error_deg": float(np.degrees(2.0 * np.arccos(dot))),
-             "anomalies": records.active_labels(i)}
-    return {"sensors": sensors, "actuators": actuators, "estimate": estimate, "truth": truth}
+    head = header(satellite, epoch, records.step_s, records.first_step + i)
+    return {
+        "sensors": sensors_message(head, records.sample[i]),
+        "actuators": actuators_message(head, records.wheel_cmd[i], records.dipole_cmd[i]),
+        "estimate": estimate_message(head, records.x[i], records.p_diag[i],
+                                     records.innovation[i], records.innovation_cov[i],
+                                     records.valid[i], records.applied[i], records.excluded[i],
+                                     records.mode[i]),
+        "truth": truth_message(head, records.truth_q[i], records.truth_w[i],
+                               records.truth_h[i], records.eclipse[i],
+                               records.active_labels(i)),
+    }
 
 
 def encode(message: dict) -> bytes:

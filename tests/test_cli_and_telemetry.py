@@ -70,5 +70,8 @@ def test_messages_reflect_the_records(run_records):
     messages = telemetry.step_messages(rec, i, "cubesat-1", sim.epoch)
     assert messages["sensors"]["sequence"] == i
     assert np.allclose(messages["estimate"]["quaternion"], rec.x[i, 3:7])
-    assert abs(messages["truth"]["attitude_error_deg"] - rec.attitude_error_deg()[i]) < 1e-9
+    truth_q = np.array(messages["truth"]["quaternion"])
+    error = np.degrees(2 * np.arccos(min(1.0, abs(truth_q @ messages["estimate"]["quaternion"]))))
+    assert abs(error - rec.attitude_error_deg()[i]) < 1e-6
+    assert np.array_equal(telemetry.sample_array(messages["sensors"]), rec.sample[i])
     jsonschema.validate(messages["estimate"], telemetry.SCHEMAS["estimate"])
