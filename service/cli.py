@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from tqdm import tqdm
@@ -68,6 +69,151 @@ def _report(args) -> int:
     return 0
 
 
+def _scenarios(paths):
+    from fdir.simulator.scenario import load
+
+    return [load(p) for p in (paths or [None])]
+
+
+def _satellite(args) -> int:
+    from . import zenoh_io
+    from .satellite_node import SatelliteNode
+
+    stop = zenoh_io.stop_event()
+    session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    try:
+        scenarios = _scenarios(args.scenario)
+        duration = None
+        if args.duration_s is not None or args.orbits is not None:
+            duration = scenarios[0].duration_s(orbits=args.orbits, duration_s=args.duration_s)
+        speed = "max" if args.speed == "max" else float(args.speed)
+        node = SatelliteNode(session, scenarios, speed=speed, duration_s=duration)
+        node.start()
+        while not node.finished and not stop.wait(0.2):
+            pass
+        node.stop.set()
+        node.join(timeout=5)
+    finally:
+        session.close()
+    return 0
+
+
+def _estimator(args) -> int:
+    from . import zenoh_io
+    from .estimator_node import EstimatorNode
+
+    stop = zenoh_io.stop_event()
+    session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    try:
+        node = EstimatorNode(session, _scenarios(args.scenario), recovery=args.recovery,
+                             buffer_steps=args.buffer_steps)
+        stop.wait()
+        node.close()
+    finally:
+        session.close()
+    return 0
+
+
+def _diagnose(args) -> int:
+    from .pipeline import DiagnosisPipeline
+
+    if args.from_mcap:
+        from .mcap_io import read_messages
+
+        pipeline = DiagnosisPipeline()
+        events, commands = [], []
+        started = time.perf_counter()
+        for topic, _, payload, _ in read_messages(args.from_mcap):
+            out = pipeline.feed(topic, payload)
+            events += out.events
+            commands += out.commands
+        summary = _diagnose_summary(pipeline, events, commands)
+        summary["wall_seconds"] = time.perf_counter() - started
+    else:
+        from . import zenoh_io
+        from .diagnose_node import DiagnoseNode
+        from .store import AlertStore
+
+        stop = zenoh_io.stop_event()
+        store = AlertStore(args.db)
+        session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+        try:
+            node = DiagnoseNode(session, store, command_expiry_s=args.command_expiry_s)
+            stop.wait()
+            node.close()
+            events = [e for a in store.alerts(limit=100000)[0]
+                      for e in store.alert(a["id"])["events"]]
+            summary = _diagnose_summary(node.pipeline, events, store.commands())
+        finally:
+            session.close()
+            store.close()
+    text = json.dumps(summary, indent=2)
+    if args.summary_json:
+        Path(args.summary_json).write_text(text + "\n")
+    if args.from_mcap:
+        print(text)
+    return 0
+
+
+def _diagnose_summary(pipeline, events, commands) -> dict:
+    events = sorted(events, key=lambda e: (e["sequence"], e["alert_id"], e["event"]))
+    return {"samples": pipeline.samples, "dropped": dict(pipeline.dropped),
+            "alerts_opened": sum(e["event"] == "opened" for e in events),
+            "alerts_closed": sum(e["event"] == "closed" for e in events),
+            "events": events, "commands": len(commands)}
+
+
+def _api(args) -> int:
+    import uvicorn
+
+    from fdir.api.app import create_app
+
+    uvicorn.run(create_app(args.db), host="127.0.0.1", port=args.port, log_level="warning")
+    return 0
+
+
+def _record(args) -> int:
+    from . import zenoh_io
+    from .recorder import Recorder
+
+    stop = zenoh_io.stop_event()
+    session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    try:
+        recorder = Recorder(session, args.out)
+        stop.wait(args.duration_s)
+        recorder.close()
+    finally:
+        session.close()
+    print(f"{recorder.count} messages in {args.out}")
+    return 0
+
+
+def _replay(args) -> int:
+    from . import zenoh_io
+    from .recorder import replay
+
+    stop = zenoh_io.stop_event()
+    session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    try:
+        time.sleep(args.delay_s)
+        count = replay(session, args.file, None if args.speed == "max" else float(args.speed),
+                       stop)
+    finally:
+        session.close()
+    print(f"{count} messages replayed")
+    return 0
+
+
+def _demo(args) -> int:
+    from .demo import run_demo
+
+    run_demo(args.scenario, orbits=args.orbits, speed=args.speed, recovery=args.recovery,
+             serve=args.serve, record=args.record,
+             summary_json=args.summary_json, workdir=args.workdir, api_port=args.port,
+             quiet=args.quiet)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fdir", description="Streaming FDIR for CubeSat ADCS")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -91,6 +237,64 @@ def build_parser() -> argparse.ArgumentParser:
     data.add_argument("--orbits", type=float, help="override each scenario's run length")
     data.add_argument("--quiet", action="store_true")
     data.set_defaults(handler=_dataset)
+
+    from .zenoh_io import add_arguments
+
+    node = commands.add_parser("satellite", help="plant, sensors and anomalies over Zenoh")
+    node.add_argument("--scenario", action="append", help="scenario file (repeat per satellite)")
+    length = node.add_mutually_exclusive_group()
+    length.add_argument("--orbits", type=float)
+    length.add_argument("--duration-s", type=float)
+    node.add_argument("--speed", default="max", help="factor of real time, or max (lock-step)")
+    add_arguments(node)
+    node.set_defaults(handler=_satellite)
+
+    node = commands.add_parser("estimator", help="flight software (EKF, control) over Zenoh")
+    node.add_argument("--scenario", action="append", help="scenario file (repeat per satellite)")
+    node.add_argument("--recovery", default="ignore", choices=("ignore", "reset", "combination"))
+    node.add_argument("--buffer-steps", type=int, default=30, help="EKF-reset buffer length")
+    add_arguments(node)
+    node.set_defaults(handler=_estimator)
+
+    node = commands.add_parser("diagnose", help="diagnosis pipeline, alerts and commands")
+    node.add_argument("--db", default="alerts.db", help="SQLite alert store")
+    node.add_argument("--from", dest="from_mcap", help="diagnose a recorded pass offline")
+    node.add_argument("--summary-json", help="write the run's alerts and counters here")
+    node.add_argument("--command-expiry-s", type=float, default=3600.0)
+    add_arguments(node)
+    node.set_defaults(handler=_diagnose)
+
+    node = commands.add_parser("api", help="HTTP API over the alert store (127.0.0.1)")
+    node.add_argument("--db", default="alerts.db")
+    node.add_argument("--port", type=int, default=8000)
+    node.set_defaults(handler=_api)
+
+    node = commands.add_parser("record", help="record every fdir/@v1/** message to MCAP")
+    node.add_argument("--out", required=True)
+    node.add_argument("--duration-s", type=float, help="stop after this long (default: signal)")
+    add_arguments(node)
+    node.set_defaults(handler=_record)
+
+    node = commands.add_parser("replay", help="republish a recorded MCAP file")
+    node.add_argument("file")
+    node.add_argument("--speed", default="1", help="factor of the recorded timing, or max")
+    node.add_argument("--delay-s", type=float, default=1.0, help="wait for subscribers first")
+    add_arguments(node)
+    node.set_defaults(handler=_replay)
+
+    node = commands.add_parser("demo", help="the whole loop over Zenoh, one command")
+    node.add_argument("--scenario", help="default: examples/scenarios/sun_reflection.toml")
+    node.add_argument("--orbits", type=float, default=1.0)
+    node.add_argument("--speed", default="max")
+    node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
+                      help="the estimator's recovery mode (thesis chapter 7)")
+    node.add_argument("--serve", action="store_true", help="keep the API up afterwards")
+    node.add_argument("--record", help="also record every message to this MCAP file")
+    node.add_argument("--summary-json")
+    node.add_argument("--workdir", help="where the alert store and logs go (default: a temp dir)")
+    node.add_argument("--port", type=int, default=0, help="API port (default: a free one)")
+    node.add_argument("--quiet", action="store_true")
+    node.set_defaults(handler=_demo)
 
     report = commands.add_parser("report", help="experiment reports")
     which = report.add_subparsers(dest="report", required=True)

@@ -21,6 +21,8 @@ from .spacecraft import SENSORS
 
 VERSION = "v1"
 KINDS = ("sensors", "actuators", "estimate", "truth")
+GROUND_KINDS = ("alerts", "command/exclude", "command/reply")
+SEVERITIES = ("WATCH", "WARNING", "DISTRESS", "CRITICAL")
 SATELLITE_ID = re.compile(r"^[a-z0-9-]+$")
 
 
@@ -28,9 +30,25 @@ def key(satellite: str, kind: str) -> str:
     """Key expression of one satellite's messages of one kind."""
     if not SATELLITE_ID.match(satellite):
         raise ValueError(f"satellite id must match [a-z0-9-]+, got {satellite!r}")
-    if kind not in KINDS:
-        raise ValueError(f"unknown message kind {kind!r} (known: {', '.join(KINDS)})")
+    if kind not in KINDS + GROUND_KINDS:
+        raise ValueError(f"unknown message kind {kind!r} (known: {', '.join(KINDS + GROUND_KINDS)})")
     return f"fdir/@{VERSION}/{satellite}/{kind}"
+
+
+def all_satellites(kind: str) -> str:
+    """Key expression matching one kind from every satellite."""
+    return f"fdir/@{VERSION}/*/{kind}"
+
+
+def parse_key(key_expr: str) -> tuple[str, str] | None:
+    """(satellite, kind) of a concrete key, or None if it is not one of ours."""
+    parts = str(key_expr).split("/")
+    if len(parts) < 4 or parts[0] != "fdir" or parts[1] != f"@{VERSION}":
+        return None
+    kind = "/".join(parts[3:])
+    if not SATELLITE_ID.match(parts[2]) or kind not in KINDS + GROUND_KINDS:
+        return None
+    return parts[2], kind
 
 
 def _vec(n: int, description: str = "") -> dict:
@@ -115,6 +133,94 @@ SCHEMAS = {
                                 "additionalProperties": False}},
     }),
 }
+
+
+_SENSOR_NAMES = {"enum": list(SENSORS)}
+_TIME = {"type": "string", "format": "date-time"}
+SCHEMAS["alerts"] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "$id": "fdir.alerts/1",
+    "title": "Alert opened, updated (severity changed) or closed", "type": "object",
+    "properties": {
+        "satellite": _HEADER["satellite"], "t_s": _HEADER["t_s"], "sequence": _HEADER["sequence"],
+        "alert_id": {"type": "string"}, "event": {"enum": ["opened", "updated", "closed"]},
+        "sensor": _SENSOR_NAMES, "severity": {"enum": list(SEVERITIES)},
+        "status": {"enum": ["open", "closed"]}, "statistic": {"type": "number"},
+        "threshold": {"type": "number"}, "detector": {"type": "string"},
+        "reason": {"type": "string"},
+    },
+    "required": ["satellite", "t_s", "sequence", "alert_id", "event", "sensor", "severity",
+                 "status", "statistic", "threshold", "detector", "reason"],
+    "additionalProperties": False,
+}
+SCHEMAS["command/exclude"] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "$id": "fdir.command.exclude/1",
+    "title": "Exclude a sensor from, or restore it to, the on-board EKF", "type": "object",
+    "properties": {
+        "command_id": {"type": "string", "minLength": 1}, "satellite": _HEADER["satellite"],
+        "sensor": _SENSOR_NAMES, "action": {"enum": ["exclude", "restore"]},
+        "reason": {"type": "string"}, "alert_id": {"type": ["string", "null"]},
+        "model_version": {"type": "string"}, "issued_at": _TIME, "expires_at": _TIME,
+    },
+    "required": ["command_id", "satellite", "sensor", "action", "reason", "alert_id",
+                 "model_version", "issued_at", "expires_at"],
+    "additionalProperties": False,
+}
+SCHEMAS["command/reply"] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "$id": "fdir.command.reply/1",
+    "title": "The estimator's answer to an exclusion command", "type": "object",
+    "properties": {
+        "command_id": {"type": "string"}, "status": {"enum": ["ack", "refused"]},
+        "reason": {"type": "string"}, "excluded": {"type": "array", "items": _SENSOR_NAMES},
+        "recovery": {"type": "string"},
+    },
+    "required": ["command_id", "status", "reason", "excluded", "recovery"],
+    "additionalProperties": False,
+}
+
+
+class DecodeError(ValueError):
+    """A payload that is not a valid message; `reason` is one of not_json, nan, schema."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+def _reject_constant(name):
+    raise ValueError(f"non-finite number {name}")
+
+
+_VALIDATORS: dict = {}
+
+
+def decode(kind: str, payload: bytes) -> dict:
+    """Parse and validate one message; raises DecodeError with the reason."""
+    try:
+        message = json.loads(payload, parse_constant=_reject_constant)
+    except ValueError as exc:
+        reason = "nan" if "non-finite" in str(exc) else "not_json"
+        raise DecodeError(reason, str(exc)[:200]) from None
+    except (TypeError, UnicodeDecodeError, RecursionError) as exc:
+        raise DecodeError("not_json", str(exc)[:200] or type(exc).__name__) from None
+    validator = _VALIDATORS.get(kind)
+    if validator is None:
+        import fastjsonschema
+
+        validator = _VALIDATORS[kind] = fastjsonschema.compile(
+            SCHEMAS[kind], formats={"date-time": _is_time})
+    try:
+        validator(message)
+    except Exception as exc:  # fastjsonschema.JsonSchemaValueException and friends
+        raise DecodeError("schema", str(exc)[:200]) from None
+    return message
+
+
+def _is_time(text: str) -> bool:
+    try:
+        datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        return False
+    return True
 
 
 def schema_bytes(kind: str) -> bytes:

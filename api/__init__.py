@@ -1,0 +1,1 @@
+"""fdir.api: the HTTP API (FastAPI) over the alert store."""

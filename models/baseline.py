@@ -1,0 +1,88 @@
+"""Model-based baseline detector and isolator: the normalised innovation squared (NIS) of each
+sensor's EKF update, tested against a chi-square quantile with k-of-n persistence.
+
+For a consistent filter the innovation e of a 3-vector measurement with covariance S gives
+NIS = e^T S^-1 e ~ chi-square with 3 degrees of freedom (Bar-Shalom, Li & Kirubarajan,
+Estimation with Applications to Tracking and Navigation, 5.4). (A unit-vector residual has
+almost no component along the vector, so nominal NIS is closer to 2 degrees of freedom and
+the test errs on the quiet side.) A sensor's test fails when at least k of its last n valid
+readings exceed the threshold; the isolated sensor is the failing one with the largest
+NIS-to-threshold ratio.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SENSORS_TESTED = ("magnetometer", "horizon_sensor", "sun_sensor", "star_tracker")
+
+
+def chi2_3dof_quantile(probability: float) -> float:
+    """Inverse of the chi-square CDF with 3 degrees of freedom,
+    F(x) = erf(sqrt(x/2)) - sqrt(2x/pi) exp(-x/2), by bisection."""
+    if not 0.0 < probability < 1.0:
+        raise ValueError("probability must be in (0, 1)")
+    lo, hi = 0.0, 1000.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        cdf = math.erf(math.sqrt(mid / 2)) - math.sqrt(2 * mid / math.pi) * math.exp(-mid / 2)
+        lo, hi = (mid, hi) if cdf < probability else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+@dataclass
+class Decision:
+    """One sample's verdict: NIS per tested sensor, which tests fail after persistence, and
+    the isolated sensor (None when no test fails)."""
+
+    statistic: dict
+    failing: set
+    isolated: str | None
+    threshold: float
+
+
+@dataclass
+class InnovationChiSquare:
+    """Streaming baseline: feed one estimate message's innovations per call to `update`."""
+
+    probability: float = 0.99999
+    k: int = 5
+    n: int = 10
+    name: str = "innovation-chi2"
+    version: str = "1"
+    threshold: float = field(init=False)
+
+    def __post_init__(self):
+        if not 1 <= self.k <= self.n:
+            raise ValueError("need 1 <= k <= n")
+        self.threshold = chi2_3dof_quantile(self.probability)
+        self._history = {s: deque(maxlen=self.n) for s in SENSORS_TESTED}
+
+    @property
+    def model_version(self) -> str:
+        return f"{self.name}/{self.version}(p={self.probability},k={self.k},n={self.n})"
+
+    @staticmethod
+    def nis(residual, covariance) -> float:
+        e = np.asarray(residual, dtype=float)
+        return float(e @ np.linalg.solve(np.asarray(covariance, dtype=float), e))
+
+    def update(self, innovations: dict) -> Decision:
+        statistic, failing = {}, set()
+        for sensor in SENSORS_TESTED:
+            entry = innovations.get(sensor)
+            if entry is None or not entry["valid"]:
+                continue
+            value = self.nis(entry["residual"], entry["covariance"])
+            statistic[sensor] = value
+            history = self._history[sensor]
+            history.append(value > self.threshold)
+            if sum(history) >= self.k:
+                failing.add(sensor)
+        isolated = max(failing, key=lambda s: statistic[s]) if failing else None
+        return Decision(statistic=statistic, failing=failing, isolated=isolated,
+                        threshold=self.threshold)

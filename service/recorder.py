@@ -1,0 +1,67 @@
+"""`fdir record` and `fdir replay`: every `fdir/@v1/**` message to an MCAP file with its
+schema, and back onto Zenoh byte for byte with the original relative timing (or as fast as
+possible)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from fdir.simulator import telemetry
+
+from .mcap_io import McapRecorder, read_messages
+
+
+class Recorder:
+    """Subscribes to `fdir/@v1/**` and writes each message as it arrives (log time = arrival,
+    wall clock). `close` finishes the file (summary and footer)."""
+
+    def __init__(self, session: zenoh.Session, path: str | Path):
+        self._lock = threading.Lock()
+        self._file = McapRecorder(path)
+        self.count = 0
+        self._sub = session.declare_subscriber(f"fdir/@{telemetry.VERSION}/**", self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample):
+        key = str(sample.key_expr)
+        parsed = telemetry.parse_key(key)
+        if parsed is None:
+            return
+        with self._lock:
+            if self._file is None:
+                return
+            self._file.write(key, parsed[1], sample.payload.to_bytes(), time.time_ns(), self.count)
+            self.count += 1
+
+    def close(self):
+        self._sub.undeclare()
+        with self._lock:
+            if self._file is not None:
+                self._file.close()
+                self._file = None
+
+
+def replay(session: zenoh.Session, path: str | Path, speed: float | None = None,
+           stop: threading.Event | None = None) -> int:
+    """Publish every message of the file on its topic; `speed` None = as fast as possible."""
+    publishers: dict = {}
+    first_log = None
+    started = time.monotonic()
+    count = 0
+    for topic, _, payload, log_ns in read_messages(path):
+        if stop is not None and stop.is_set():
+            break
+        if speed is not None:
+            first_log = log_ns if first_log is None else first_log
+            due = started + (log_ns - first_log) / 1e9 / speed
+            time.sleep(max(0.0, due - time.monotonic()))
+        if topic not in publishers:
+            publishers[topic] = session.declare_publisher(topic, congestion_control=zenoh.CongestionControl.BLOCK)
+        publishers[topic].put(payload)
+        count += 1
+    for p in publishers.values():
+        p.undeclare()
+    return count
