@@ -16,7 +16,6 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
-import numpy as np
 
 SENSORS_TESTED = ("magnetometer", "horizon_sensor", "sun_sensor", "star_tracker")
 
@@ -68,8 +67,20 @@ class InnovationChiSquare:
 
     @staticmethod
     def nis(residual, covariance) -> float:
-        e = np.asarray(residual, dtype=float)
-        return float(e @ np.linalg.solve(np.asarray(covariance, dtype=float), e))
+        """e^T S^-1 e for one 3-vector, by the adjugate (plain floats: a numpy call costs
+        more than the arithmetic here)."""
+        (a, b, c), (d, e, f), (g, h, i) = covariance
+        x, y, z = residual
+        co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
+        det = a * co_a + b * co_b + c * co_c
+        if det <= 0.0:
+            return float("inf")
+        # adjugate rows: (co_a, c*h - b*i, b*f - c*e), (co_b, a*i - c*g, c*d - a*f),
+        # (co_c, b*g - a*h, a*e - b*d)
+        u = co_a * x + (c * h - b * i) * y + (b * f - c * e) * z
+        v = co_b * x + (a * i - c * g) * y + (c * d - a * f) * z
+        w = co_c * x + (b * g - a * h) * y + (a * e - b * d) * z
+        return (x * u + y * v + z * w) / det
 
     def update(self, innovations: dict) -> Decision:
         statistic, failing = {}, set()
