@@ -284,7 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     node = commands.add_parser("demo", help="the whole loop over Zenoh, one command")
     node.add_argument("--scenario", help="default: examples/scenarios/sun_reflection.toml")
-    node.add_argument("--orbits", type=float, default=1.0)
+    node.add_argument("--orbits", type=float, default=2.0)
     node.add_argument("--speed", default="max")
     node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
                       help="the estimator's recovery mode (thesis chapter 7)")

@@ -74,7 +74,7 @@ def _stats(values):
     return {"mean": float(values.mean()), "p95": float(np.percentile(values, 95))}
 
 
-def run_demo(scenario_path=None, orbits: float = 1.0, speed: str = "max", recovery: str = "reset",
+def run_demo(scenario_path=None, orbits: float = 2.0, speed: str = "max", recovery: str = "reset",
              serve: bool = False, record: str | None = None,
              summary_json: str | None = None, workdir: str | None = None, api_port: int = 0,
              quiet: bool = False) -> dict:
