@@ -27,8 +27,6 @@ CREATE TABLE IF NOT EXISTS commands (
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
 """
 
-SEVERITY_ORDER = {"WATCH": 0, "WARNING": 1, "DISTRESS": 2, "CRITICAL": 3}
-
 
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat().replace("+00:00", "Z")

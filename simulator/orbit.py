@@ -19,7 +19,6 @@ from sgp4.exporter import export_tle
 
 from . import time as timescale
 
-MU_EARTH_KM3_S2 = 398600.8  # WGS-72, the constants SGP4 is defined with
 EPOCH_1949_JD = 2433281.5  # sgp4init counts its epoch in days from 1949 Dec 31 00:00 UT
 
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .flight_software import N_SENSORS, SAMPLE_SIZE, SUN_MODE
+from .flight_software import N_SENSORS, SAMPLE_SIZE
 from .frames import quat_angle_deg
 
 
@@ -102,9 +102,6 @@ class Records:
             },
             "pointing_error_deg": {k: v for k, v in _stats(point).items() if k in ("mean", "p95")},
         }
-
-    def in_sun_mode(self) -> np.ndarray:
-        return self.mode == SUN_MODE
 
 
 def _stats(values: np.ndarray) -> dict:
