@@ -19,6 +19,7 @@ from fdir.simulator import telemetry
 
 from .pipeline import DiagnosisPipeline
 from .store import AlertStore
+from .workers import serve
 
 
 def _utc(moment: datetime) -> str:
@@ -42,8 +43,12 @@ class DiagnoseNode:
         self._stop = threading.Event()
         self._alert_pubs: dict = {}
         self.token = session.liveliness().declare_token(f"fdir/@{telemetry.VERSION}/alive/diagnose")
-        self._workers = [threading.Thread(target=self._run, daemon=True, name="diagnose"),
-                         threading.Thread(target=self._send, daemon=True, name="commands")]
+        self._counters_saved = 0.0
+        self._workers = [
+            threading.Thread(target=serve, args=(self._inbox, self._stop, self.process,
+                                                 self._count_error), daemon=True, name="diagnose"),
+            threading.Thread(target=serve, args=(self._outbox, self._stop, self.send,
+                                                 self._count_error), daemon=True, name="commands")]
         for w in self._workers:
             w.start()
         self._subs = [
@@ -68,30 +73,19 @@ class DiagnoseNode:
     def drained(self) -> bool:
         return self._inbox.unfinished_tasks == 0 and self._outbox.unfinished_tasks == 0
 
-    def _run(self):
-        last_counters = 0.0
-        while not self._stop.is_set():
-            try:
-                key, payload = self._inbox.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            try:
-                self.process(key, payload)
-            except Exception:  # a service never dies of one message
-                self.pipeline.dropped["internal_error"] += 1
-            finally:
-                self._inbox.task_done()
-            if time.monotonic() - last_counters > 1.0:
-                self.save_counters()
-                last_counters = time.monotonic()
+    def _count_error(self, exc: Exception):
+        self.pipeline.dropped["internal_error"] += 1
 
     def save_counters(self):
+        self._counters_saved = time.monotonic()
         counters = {"samples": self.pipeline.samples}
         counters.update({f"dropped_{k}": v for k, v in self.pipeline.dropped.items()})
         self.store.set_counters(counters)
 
     def process(self, key: str, payload: bytes):
         out = self.pipeline.feed(key, payload)
+        if time.monotonic() - self._counters_saved > 1.0:
+            self.save_counters()
         for event in out.events:
             self.store.record_event(event)
             sat = event["satellite"]
@@ -107,17 +101,6 @@ class DiagnoseNode:
                        "expires_at": _utc(now + timedelta(seconds=self.command_expiry_s))}
             self.store.record_command(command)
             self._outbox.put((command, c["sequence"]))
-
-    def _send(self):
-        while not self._stop.is_set():
-            try:
-                command, sequence = self._outbox.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            try:
-                self.send(command, sequence)
-            finally:
-                self._outbox.task_done()
 
     def send(self, command: dict, sequence: int):
         key = telemetry.key(command["satellite"], "command/exclude")

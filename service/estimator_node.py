@@ -22,6 +22,7 @@ from fdir.simulator.satellite import FlightSoftware
 from fdir.simulator.spacecraft import SENSORS
 
 from .satellite_node import liveliness_key
+from .workers import serve
 
 
 def _utc(text: str) -> datetime:
@@ -49,7 +50,10 @@ class EstimatorNode:
         self._tokens = [session.liveliness().declare_token(liveliness_key(sat, "estimator"))
                         for sat in self.fsw]
         self._stop = threading.Event()
-        self._worker = threading.Thread(target=self._run, name="estimator", daemon=True)
+        self._worker = threading.Thread(
+            target=serve, args=(self._queue, self._stop, self.handle_sensors,
+                                lambda exc: self._drop("internal_error")),
+            name="estimator", daemon=True)
         self._worker.start()
         self._sub = session.declare_subscriber(
             telemetry.all_satellites("sensors"),
@@ -59,17 +63,6 @@ class EstimatorNode:
 
     def _drop(self, reason):
         self.dropped[reason] = self.dropped.get(reason, 0) + 1
-
-    def _run(self):
-        while not self._stop.is_set():
-            try:
-                key, payload = self._queue.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            try:
-                self.handle_sensors(key, payload)
-            except Exception:  # a service never dies of one message
-                self._drop("internal_error")
 
     def handle_sensors(self, key: str, payload: bytes):
         parsed = telemetry.parse_key(key)
