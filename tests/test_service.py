@@ -257,3 +257,28 @@ def test_exclusion_commands_idempotent_expiring_and_guarded():
         estimator.close()
         est_s.close()
         ground.close()
+
+
+def test_real_time_satellite_holds_the_last_command_and_keeps_the_pace():
+    from fdir.service.satellite_node import SatelliteNode
+
+    scenario = from_dict({"satellite": {"id": "sat-rt"}, "run": {"duration_s": 20}})
+    est_s, sat_s = _sessions(2)
+    try:
+        estimator = EstimatorNode(est_s, [scenario])
+        node = SatelliteNode(sat_s, [scenario], speed=20.0)  # 20 steps of 1 s in ~1 s
+        time.sleep(1.0)
+        started = time.monotonic()
+        node.start()
+        node.join(timeout=30)
+        wall = time.monotonic() - started
+        assert node.finished and node.steps_done["sat-rt"] == 20
+        assert 0.9 <= wall < 5.0
+        deadline = time.time() + 5
+        while estimator.processed < 20 and time.time() < deadline:
+            time.sleep(0.1)
+        assert estimator.processed == 20
+    finally:
+        estimator.close()
+        est_s.close()
+        sat_s.close()
