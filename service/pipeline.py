@@ -11,7 +11,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable
 
-from fdir.models.baseline import InnovationChiSquare
+from fdir.models import DETECTORS
 from fdir.simulator import telemetry
 
 from .alerts import AlertMachine, AlertPolicy
@@ -31,7 +31,7 @@ class _Satellite:
 
 
 class DiagnosisPipeline:
-    def __init__(self, detector_factory: Callable = InnovationChiSquare,
+    def __init__(self, detector_factory: Callable = DETECTORS["innovation-chi2"],
                  policy: AlertPolicy | None = None):
         self.detector_factory = detector_factory
         self.policy = policy or AlertPolicy()
