@@ -170,37 +170,39 @@ def test_hostile_input_is_counted_by_reason_and_survived(tmp_path):
         estimator = EstimatorNode(est_s, [scenario])
         diagnose = DiagnoseNode(diag_s, store)
         time.sleep(1.0)
-        sensors, estimate = telemetry.key("sat-a", "sensors"), telemetry.key("sat-a", "estimate")
+        sensors = telemetry.key("sat-a", "sensors")
         good = telemetry.step_messages(Simulation(scenario).run(3), 0, "sat-a", scenario.epoch)
         evil.put(sensors, b"\x00\xff not json")
         evil.put(sensors, b'{"magnetometer_T": [NaN, 0, 0]}')
         evil.put(sensors, json.dumps({"satellite": "sat-a"}).encode())
         evil.put(sensors, b"[" * 100000)
         evil.put(telemetry.key("sat-zz", "sensors"), telemetry.encode(good["sensors"]))
-        evil.put(estimate, b"{}")
-        e0 = telemetry.encode(good["estimate"])
-        later = dict(good["estimate"], sequence=5)
-        evil.put(estimate, telemetry.encode(later))
-        evil.put(estimate, telemetry.encode(later))  # duplicate
-        evil.put(estimate, e0)  # older than the newest
-        evil.put(estimate, telemetry.encode(dict(good["estimate"], satellite="sat-b", sequence=9)))
         evil.put(sensors, telemetry.encode(good["sensors"]))  # a good one still goes through
+        # forged estimates for a satellite only this publisher speaks for, so their order holds
+        estimate = telemetry.key("sat-e", "estimate")
+        forged = dict(good["estimate"], satellite="sat-e")
+        evil.put(estimate, b"{}")
+        evil.put(estimate, telemetry.encode(dict(forged, sequence=5)))
+        evil.put(estimate, telemetry.encode(dict(forged, sequence=5)))  # duplicate
+        evil.put(estimate, telemetry.encode(dict(forged, sequence=0)))  # older than the newest
+        evil.put(estimate, telemetry.encode(dict(forged, satellite="sat-b", sequence=9)))
         deadline = time.time() + 10
-        while estimator.processed < 1 and time.time() < deadline:
+        while time.time() < deadline and not (
+                estimator.processed == 1 and "sat-a" in diagnose.pipeline.satellites
+                and sum(diagnose.pipeline.dropped.values()) >= 4):
             time.sleep(0.1)
-        time.sleep(0.5)
+        time.sleep(0.3)
         assert estimator.processed == 1
         assert estimator.dropped == {"not_json": 2, "nan": 1, "schema": 1,
                                      "unknown_satellite": 1}
-        # the estimator's own estimate at 0 arrives after the forged one at 5: out of order too
         assert dict(diagnose.pipeline.dropped) == {"schema": 1, "duplicate": 1,
-                                                   "out_of_order": 2, "key_mismatch": 1}
-        assert diagnose.pipeline.samples == 1
-        evil.put(estimate, telemetry.encode(dict(good["estimate"], sequence=6)))
+                                                   "out_of_order": 1, "key_mismatch": 1}
+        assert diagnose.pipeline.samples == 2  # sat-e at 5 and the estimator's sat-a at 0
+        evil.put(estimate, telemetry.encode(dict(forged, sequence=6)))
         deadline = time.time() + 5
-        while diagnose.pipeline.samples < 2 and time.time() < deadline:
+        while diagnose.pipeline.samples < 3 and time.time() < deadline:
             time.sleep(0.1)
-        assert diagnose.pipeline.samples == 2  # and it still works
+        assert diagnose.pipeline.samples == 3  # and it still works
     finally:
         estimator.close()
         diagnose.close()
