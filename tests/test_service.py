@@ -284,3 +284,24 @@ def test_real_time_satellite_holds_the_last_command_and_keeps_the_pace():
         estimator.close()
         est_s.close()
         sat_s.close()
+
+
+def test_router_mode_by_configuration_relays_between_clients():
+    hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
+    router = zenoh_io.open_session(listen=[hub], mode="router")
+    a = zenoh_io.open_session(connect=[hub], mode="client")
+    b = zenoh_io.open_session(connect=[hub], mode="client")
+    try:
+        got = []
+        sub = b.declare_subscriber(telemetry.all_satellites("alerts"),
+                                   lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(0.5)
+        a.put(telemetry.key("sat-r", "alerts"), b"via the router")
+        deadline = time.time() + 5
+        while not got and time.time() < deadline:
+            time.sleep(0.05)
+        assert got == [b"via the router"]
+        sub.undeclare()
+    finally:
+        for s in (a, b, router):
+            s.close()
