@@ -155,8 +155,12 @@ def run_demo(scenario_path=None, orbits: float = 2.0, speed: str = "max", recove
     }
     text = json.dumps(summary, indent=2)
     print(text)
-    print(f"(wall {wall:.1f} s; alerts in {db}; logs in {work / 'processes.log'})",
-          file=sys.stderr)
+    from .plots import plot_demo
+
+    png = plot_demo(work / "demo.png", scenario.run.step_s, dict(monitor.errors), without,
+                    alerts, title=f"{sat}: {Path(scenario_path).name}")
+    print(f"(wall {wall:.1f} s; {len(with_fdir)} of {steps} steps paired with their truth; "
+          f"alerts in {db}; plot {png}; logs in {work / 'processes.log'})", file=sys.stderr)
     if summary_json:
         Path(summary_json).write_text(text + "\n")
     if serve:

@@ -41,3 +41,28 @@ def plot_run(records, path: str | Path, title: str = "") -> Path:
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def plot_demo(path: str | Path, step_s: float, with_fdir: dict, without: np.ndarray,
+              alerts: list[dict], title: str = "") -> Path:
+    """Live estimation error with FDIR against the same pass without it; alert spans shaded."""
+    fig, ax = plt.subplots(figsize=(9, 3.5), dpi=90)
+    for alert in alerts:
+        end = alert["closed_t_s"] if alert["closed_t_s"] is not None else len(without) * step_s
+        ax.axvspan(alert["opened_t_s"] / 3600, end / 3600, color="orange", alpha=0.25, lw=0)
+    ax.plot(np.arange(len(without)) * step_s / 3600, without, lw=0.6, color="0.5",
+            label="without FDIR")
+    seqs = np.array(sorted(with_fdir))
+    ax.plot(seqs * step_s / 3600, [with_fdir[k] for k in seqs], lw=0.6, color="C3",
+            label="with FDIR (live)")
+    ax.set_yscale("log")
+    ax.set_xlabel("time since epoch [h] (orange: alert open)")
+    ax.set_ylabel("estimation error [deg]")
+    ax.legend(loc="upper right", fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

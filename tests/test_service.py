@@ -44,6 +44,7 @@ def demo(tmp_path_factory):
 def test_the_whole_loop_detects_excludes_recovers_and_restores(demo):
     work, summary = demo
     assert set(summary) == SUMMARY
+    assert (work / "demo.png").read_bytes()[:4] == b"\x89PNG"
     assert summary["samples"] == round(2 * 86400 / 15.2355)
     store = AlertStore(work / "alerts.db")
     alerts, _ = store.alerts()
