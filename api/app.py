@@ -10,7 +10,7 @@ from fastapi import FastAPI, HTTPException, Query
 from pydantic import BaseModel, Field
 
 from fdir.service.store import AlertStore
-from fdir.simulator.telemetry import SEVERITIES
+from fdir.telemetry import SEVERITIES
 
 Severity = Literal["WATCH", "WARNING", "DISTRESS", "CRITICAL"]
 assert tuple(Severity.__args__) == SEVERITIES

@@ -1,10 +1,13 @@
 """fdir.models: detectors and isolators behind one streaming interface.
 
-A detector is built with keyword parameters and fed one estimate message's `innovations`
-(per sensor: valid, applied, residual, covariance) at a time through `update`, which returns
-a `baseline.Decision`: per-sensor statistic, the failing sensors, the isolated one and the
+A detector is built with keyword parameters and fed one estimate message (fdir.telemetry's
+schema: per sensor innovations with valid, applied, residual, covariance; the excluded
+sensors; the sample it answers) at a time through `update`, which returns a
+`baseline.Decision`: per-sensor statistic, the failing sensors, the isolated one and the
 threshold. It names itself with `model_version`. The diagnosis pipeline takes any of
-`DETECTORS`; tests/test_detector_contract.py runs over all of them.
+`DETECTORS`; tests/test_detector_contract.py runs over all of them. The oracle
+(oracle.py, perfect detection from the truth labels) is a detector for in-process runs only
+and is deliberately not among them.
 """
 
 from .baseline import InnovationChiSquare

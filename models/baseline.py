@@ -5,9 +5,14 @@ For a consistent filter the innovation e of a 3-vector measurement with covarian
 NIS = e^T S^-1 e ~ chi-square with 3 degrees of freedom (Bar-Shalom, Li & Kirubarajan,
 Estimation with Applications to Tracking and Navigation, 5.4). (A unit-vector residual has
 almost no component along the vector, so nominal NIS is closer to 2 degrees of freedom and
-the test errs on the quiet side.) A sensor's test fails when at least k of its last n valid
-readings exceed the threshold; the isolated sensor is the failing one with the largest
-NIS-to-threshold ratio.
+the test errs on the quiet side.)
+
+The rule: a sensor's test fails on the very sample whose NIS exceeds `gross_factor` times the
+threshold (a gross innovation: at the default 10x, about 16 sigma, something no noise
+produces, and every sample it stays in the filter corrupts the estimate), and otherwise when
+at least k of its last n valid readings exceed the threshold (persistence only debounces the
+marginal ones). The isolated sensor is the failing one with the largest NIS-to-threshold
+ratio.
 """
 
 from __future__ import annotations
@@ -16,8 +21,7 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
-
-SENSORS_TESTED = ("magnetometer", "horizon_sensor", "sun_sensor", "star_tracker")
+from fdir.telemetry import SENSORS
 
 
 def chi2_3dof_quantile(probability: float) -> float:
@@ -46,24 +50,26 @@ class Decision:
 
 @dataclass
 class InnovationChiSquare:
-    """Streaming baseline: feed one estimate message's innovations per call to `update`."""
+    """Streaming baseline: feed one estimate message per call to `update`."""
 
     probability: float = 0.99999
     k: int = 5
     n: int = 10
+    gross_factor: float = 10.0
     name: str = "innovation-chi2"
     version: str = "1"
     threshold: float = field(init=False)
+    model_version: str = field(init=False)
 
     def __post_init__(self):
         if not 1 <= self.k <= self.n:
             raise ValueError("need 1 <= k <= n")
+        if self.gross_factor < 1.0:
+            raise ValueError("need gross_factor >= 1")
         self.threshold = chi2_3dof_quantile(self.probability)
-        self._history = {s: deque(maxlen=self.n) for s in SENSORS_TESTED}
-
-    @property
-    def model_version(self) -> str:
-        return f"{self.name}/{self.version}(p={self.probability},k={self.k},n={self.n})"
+        self._history = {s: deque(maxlen=self.n) for s in SENSORS}
+        self.model_version = (f"{self.name}/{self.version}(p={self.probability},k={self.k},"
+                              f"n={self.n},gross={self.gross_factor:g})")
 
     @staticmethod
     def nis(residual, covariance) -> float:
@@ -82,9 +88,12 @@ class InnovationChiSquare:
         w = co_c * x + (b * g - a * h) * y + (a * e - b * d) * z
         return (x * u + y * v + z * w) / det
 
-    def update(self, innovations: dict) -> Decision:
+    def update(self, estimate: dict) -> Decision:
+        """One estimate message's verdict (its `innovations` are what is tested)."""
+        innovations = estimate["innovations"]
         statistic, failing = {}, set()
-        for sensor in SENSORS_TESTED:
+        gross = self.gross_factor * self.threshold
+        for sensor in SENSORS:
             entry = innovations.get(sensor)
             if entry is None or not entry["valid"]:
                 continue
@@ -92,7 +101,7 @@ class InnovationChiSquare:
             statistic[sensor] = value
             history = self._history[sensor]
             history.append(value > self.threshold)
-            if sum(history) >= self.k:
+            if value > gross or sum(history) >= self.k:
                 failing.add(sensor)
         isolated = max(failing, key=lambda s: statistic[s]) if failing else None
         return Decision(statistic=statistic, failing=failing, isolated=isolated,

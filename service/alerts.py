@@ -1,24 +1,27 @@
 """Alert state machine, one per (satellite, sensor).
 
-    closed --(the detector isolates this sensor: k of n violations)--> open  [opened]
-    open   --(severity class of the recent peak statistic changes)--> open   [updated]
+    closed --(the detector isolates this sensor)--------------------------------> open [opened]
+    open   --(severity class of the recent peak statistic changes)-------------> open [updated]
     open   --(clear_steps valid readings in a row below clear_fraction x threshold)--> closed
-                                                                                  [closed]
+                                                                                   [closed]
+    (a restarted diagnosis finds it open in the store) -------------------------> open [resumed]
 
-Severity is the class of the peak NIS over the detector's window against its threshold:
-WATCH below 3x, WARNING below 10x, DISTRESS below 100x, CRITICAL above. An event is emitted
-only on a transition or a severity change: nothing changed, nothing emitted. An exclusion
-command goes out the first time an open alert reaches WARNING; the restore goes out when it
-closes. Decisions never depend on command replies, so a recorded pass diagnosed offline gives
-the same alerts as it did live.
+Severity is the class of the peak statistic over the last `window` readings against the
+threshold: WATCH below 3x, WARNING below 10x, DISTRESS below 100x, CRITICAL above. An event is
+emitted only on a transition or a severity change: nothing changed, nothing emitted. From the
+first time an open alert reaches `exclude_from` (WARNING) until it closes, its sensor is
+wanted out of the estimator (`wanted`); the commands that get it there are exclusions.py's.
+Events never depend on command replies, so a recorded pass diagnosed offline gives the same
+alerts as it did live.
 """
 
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Callable
 
-from fdir.simulator.telemetry import SEVERITIES
+from fdir.telemetry import SEVERITIES
 
 SEVERITY_LIMITS = (3.0, 10.0, 100.0)
 
@@ -42,32 +45,55 @@ class AlertPolicy:
 class _Open:
     alert_id: str
     severity: str
-    excluded: bool
+    exclude: bool
+    reason: str
     calm: int = 0
     peak: deque = field(default_factory=lambda: deque(maxlen=10))
 
 
 class AlertMachine:
-    """Alerts of one satellite."""
+    """Alerts of one satellite. `new_id(sensor)` names a new alert (unique across sessions and
+    passes, so a replay never overwrites an alert, nor its acknowledgement)."""
 
-    def __init__(self, satellite: str, detector_name: str, policy: AlertPolicy | None = None):
-        self.satellite = satellite
+    def __init__(self, detector_name: str, new_id: Callable[[str], str],
+                 policy: AlertPolicy | None = None):
         self.detector_name = detector_name
+        self.new_id = new_id
         self.policy = policy or AlertPolicy()
         self.open: dict[str, _Open] = {}
 
-    def _event(self, kind, sensor, state, t_s, seq, statistic, threshold, reason):
-        return {"satellite": self.satellite, "t_s": t_s, "sequence": seq,
-                "alert_id": state.alert_id, "event": kind, "sensor": sensor,
+    def _event(self, kind, sensor, state, statistic, threshold, reason):
+        return {"alert_id": state.alert_id, "event": kind, "sensor": sensor,
                 "severity": state.severity, "status": "closed" if kind == "closed" else "open",
                 "statistic": float(statistic), "threshold": float(threshold),
                 "detector": self.detector_name, "reason": reason}
 
-    def step(self, t_s: float, seq: int, decision) -> tuple[list[dict], list[dict]]:
-        """(alert events, commands) for one sample's detector decision."""
-        events, commands = [], []
+    def _wants_out(self, state: _Open) -> bool:
+        return SEVERITIES.index(state.severity) >= SEVERITIES.index(self.policy.exclude_from)
+
+    def wanted(self) -> dict[str, _Open]:
+        """The sensors this satellite's alerts want excluded, with their alert."""
+        return {sensor: state for sensor, state in self.open.items() if state.exclude}
+
+    def resume(self, sensor: str, alert_id: str, severity: str, threshold: float) -> dict:
+        """Take over an alert a previous diagnosis left open; returns its `resumed` event."""
+        state = _Open(alert_id=alert_id, severity=severity, exclude=False,
+                      reason=f"{severity}: resumed", peak=deque(maxlen=self.policy.window))
+        state.exclude = self._wants_out(state)
+        self.open[sensor] = state
+        return self._event("resumed", sensor, state, 0.0, threshold,
+                           "the diagnosis restarted and took this open alert over")
+
+    def close_all(self, reason: str, threshold: float) -> list[dict]:
+        events = [self._event("closed", sensor, state, 0.0, threshold, reason)
+                  for sensor, state in self.open.items()]
+        self.open.clear()
+        return events
+
+    def step(self, decision) -> list[dict]:
+        """The alert events of one sample's detector decision."""
+        events = []
         threshold = decision.threshold
-        exclude_rank = SEVERITIES.index(self.policy.exclude_from)
         for sensor, state in list(self.open.items()):
             value = decision.statistic.get(sensor)
             if value is None:
@@ -79,36 +105,28 @@ class AlertMachine:
                 state.calm = 0
             if state.calm >= self.policy.clear_steps:
                 del self.open[sensor]
-                events.append(self._event("closed", sensor, state, t_s, seq, value, threshold,
+                events.append(self._event("closed", sensor, state, value, threshold,
                                           f"{state.calm} readings in a row below "
                                           f"{self.policy.clear_fraction:g} x threshold"))
-                if state.excluded:
-                    commands.append({"sensor": sensor, "action": "restore",
-                                     "alert_id": state.alert_id, "reason": "alert closed"})
                 continue
             severity = severity_of(max(state.peak) / threshold)
             if severity != state.severity:
                 state.severity = severity
-                events.append(self._event("updated", sensor, state, t_s, seq, value, threshold,
+                events.append(self._event("updated", sensor, state, value, threshold,
                                           "severity changed"))
-            if not state.excluded and SEVERITIES.index(state.severity) >= exclude_rank:
-                state.excluded = True
-                commands.append({"sensor": sensor, "action": "exclude",
-                                 "alert_id": state.alert_id,
-                                 "reason": f"{state.severity}: NIS {value:.1f} > {threshold:.1f}"})
+            if not state.exclude and self._wants_out(state):
+                state.exclude = True
+                state.reason = f"{state.severity}: statistic {value:.1f} > {threshold:.1f}"
         sensor = decision.isolated
         if sensor is not None and sensor not in self.open:
             value = decision.statistic[sensor]
-            state = _Open(alert_id=f"{self.satellite}-{sensor}-{seq}",
-                          severity=severity_of(value / threshold), excluded=False,
+            state = _Open(alert_id=self.new_id(sensor), severity=severity_of(value / threshold),
+                          exclude=False, reason="",
                           peak=deque([value], maxlen=self.policy.window))
+            state.exclude = self._wants_out(state)
+            state.reason = f"{state.severity}: statistic {value:.1f} > {threshold:.1f}"
             self.open[sensor] = state
-            events.append(self._event("opened", sensor, state, t_s, seq, value, threshold,
-                                      f"{sensor} innovation test failing: NIS {value:.1f} > "
+            events.append(self._event("opened", sensor, state, value, threshold,
+                                      f"{sensor} test failing: statistic {value:.1f} > "
                                       f"{threshold:.1f}"))
-            if SEVERITIES.index(state.severity) >= exclude_rank:
-                state.excluded = True
-                commands.append({"sensor": sensor, "action": "exclude",
-                                 "alert_id": state.alert_id,
-                                 "reason": f"{state.severity}: NIS {value:.1f} > {threshold:.1f}"})
-        return events, commands
+        return events

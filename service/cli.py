@@ -24,15 +24,27 @@ def _simulate(args) -> int:
     except ScenarioError as exc:
         print(f"fdir simulate: {exc}", file=sys.stderr)
         return 2
-    with tqdm(total=sim.n_steps, unit="step", desc="simulate", disable=args.quiet) as bar:
-        records = sim.run(progress=lambda done, total: bar.update(done - bar.n))
-    summary = records.summary()
+    desc = "simulate" if args.fdir is None else f"simulate, FDIR {args.fdir}/{args.recovery}"
+    with tqdm(total=sim.n_steps, unit="step", desc=desc, disable=args.quiet) as bar:
+        def progress(done, total):
+            bar.update(done - bar.n)
+
+        if args.fdir is None:
+            records = sim.run(progress=progress)
+            summary = records.summary()
+        else:
+            from .loop import fly
+
+            result = fly(scenario, args.fdir, args.recovery, duration_s=duration,
+                         progress=progress)
+            records, summary = result.records, result.summary
     if args.out:
         from .mcap_io import write_run
 
         with tqdm(total=len(records), unit="step", desc=f"write {args.out}",
                   disable=args.quiet) as bar:
-            write_run(args.out, records, scenario.satellite_id, scenario.epoch, bar.update)
+            write_run(args.out, records, scenario.satellite_id, scenario.epoch,
+                      scenario.run.seed, bar.update)
     if args.plot:
         from .plots import plot_run
 
@@ -75,41 +87,55 @@ def _scenarios(paths):
     return [load(p) for p in (paths or [None])]
 
 
+def _logging():
+    import logging
+
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
 def _satellite(args) -> int:
     from . import zenoh_io
-    from .satellite_node import SatelliteNode
+    from .satellite import SatelliteService
 
+    _logging()
     stop = zenoh_io.stop_event()
     session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    bus = zenoh_io.ZenohBus(session)
     try:
         scenarios = _scenarios(args.scenario)
         duration = None
         if args.duration_s is not None or args.orbits is not None:
             duration = scenarios[0].duration_s(orbits=args.orbits, duration_s=args.duration_s)
         speed = "max" if args.speed == "max" else float(args.speed)
-        node = SatelliteNode(session, scenarios, speed=speed, duration_s=duration)
+        node = SatelliteService(bus, scenarios, speed=speed, duration_s=duration,
+                                wait_for=tuple(args.wait_for))
         node.start()
         while not node.finished and not stop.wait(0.2):
             pass
-        node.stop.set()
-        node.join(timeout=5)
+        node.close()
+        failed = node.events["failed"]
     finally:
+        bus.close()
         session.close()
-    return 0
+    return 1 if failed else 0
 
 
 def _estimator(args) -> int:
     from . import zenoh_io
-    from .estimator_node import EstimatorNode
+    from .estimator import EstimatorService
 
+    _logging()
     stop = zenoh_io.stop_event()
     session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    bus = zenoh_io.ZenohBus(session)
     try:
-        node = EstimatorNode(session, _scenarios(args.scenario), recovery=args.recovery,
-                             buffer_steps=args.buffer_steps)
+        node = EstimatorService(bus, _scenarios(args.scenario), recovery=args.recovery,
+                                buffer_steps=args.buffer_steps)
         stop.wait()
         node.close()
     finally:
+        bus.close()
         session.close()
     return 0
 
@@ -117,34 +143,38 @@ def _estimator(args) -> int:
 def _diagnose(args) -> int:
     from .pipeline import DiagnosisPipeline
 
+    options = {"lease_s": args.lease_s}
     if args.from_mcap:
         from .mcap_io import read_messages
 
-        pipeline = DiagnosisPipeline()
+        pipeline = DiagnosisPipeline(**options)
         events, commands = [], []
         started = time.perf_counter()
         for topic, _, payload, _ in read_messages(args.from_mcap):
-            out = pipeline.feed(topic, payload)
+            out = pipeline.feed_bytes(topic, payload)
             events += out.events
             commands += out.commands
         summary = _diagnose_summary(pipeline, events, commands)
         summary["wall_seconds"] = time.perf_counter() - started
     else:
         from . import zenoh_io
-        from .diagnose_node import DiagnoseNode
+        from .diagnose import DiagnoseService
         from .store import AlertStore
 
+        _logging()
         stop = zenoh_io.stop_event()
         store = AlertStore(args.db)
         session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+        bus = zenoh_io.ZenohBus(session)
         try:
-            node = DiagnoseNode(session, store, command_expiry_s=args.command_expiry_s)
-            stop.wait()
+            node = DiagnoseService(bus, store, DiagnosisPipeline(**options),
+                                   command_timeout_s=args.command_timeout_s)
+            while not stop.wait(0.5):
+                node.tick()
             node.close()
-            events = [e for a in store.alerts(limit=100000)[0]
-                      for e in store.alert(a["id"])["events"]]
-            summary = _diagnose_summary(node.pipeline, events, store.commands())
+            summary = _diagnose_summary(node.pipeline, store.events(), store.commands())
         finally:
+            bus.close()
             session.close()
             store.close()
     text = json.dumps(summary, indent=2)
@@ -156,7 +186,6 @@ def _diagnose(args) -> int:
 
 
 def _diagnose_summary(pipeline, events, commands) -> dict:
-    events = sorted(events, key=lambda e: (e["sequence"], e["alert_id"], e["event"]))
     return {"samples": pipeline.samples, "dropped": dict(pipeline.dropped),
             "alerts_opened": sum(e["event"] == "opened" for e in events),
             "alerts_closed": sum(e["event"] == "closed" for e in events),
@@ -226,6 +255,14 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", help="write every step to this MCAP file")
     sim.add_argument("--summary-json", help="write the summary figures to this file")
     sim.add_argument("--plot", help="write a PNG of estimation and pointing error")
+    from .loop import DETECTOR_CHOICES
+
+    sim.add_argument("--fdir", choices=DETECTOR_CHOICES,
+                     help="fly with the diagnosis in the loop (in process, the processes' own "
+                          "code over an in-memory bus); oracle = perfect detection from the "
+                          "truth labels, in-process only")
+    sim.add_argument("--recovery", default="ignore", choices=("ignore", "reset", "combination"),
+                     help="the estimator's recovery with --fdir (thesis chapter 7)")
     sim.add_argument("--quiet", action="store_true", help="no progress bars")
     sim.set_defaults(handler=_simulate)
 
@@ -246,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     length.add_argument("--orbits", type=float)
     length.add_argument("--duration-s", type=float)
     node.add_argument("--speed", default="max", help="factor of real time, or max (lock-step)")
+    node.add_argument("--wait-for", action="append", default=[], metavar="PROCESS",
+                      help="lock-step: also wait until a PROCESS (diagnose, record, ...) is "
+                           "alive before the first step (repeatable)")
     add_arguments(node)
     node.set_defaults(handler=_satellite)
 
@@ -260,7 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--db", default="alerts.db", help="SQLite alert store")
     node.add_argument("--from", dest="from_mcap", help="diagnose a recorded pass offline")
     node.add_argument("--summary-json", help="write the run's alerts and counters here")
-    node.add_argument("--command-expiry-s", type=float, default=3600.0)
+    node.add_argument("--lease-s", type=float, default=60.0,
+                      help="exclusion lease in message time, renewed while the alert is open")
+    node.add_argument("--command-timeout-s", type=float, default=1.0,
+                      help="wait this long for the estimator's reply (then no_reply, retried)")
     add_arguments(node)
     node.set_defaults(handler=_diagnose)
 

@@ -5,7 +5,6 @@ are also flown in-process without FDIR for comparison."""
 from __future__ import annotations
 
 import json
-
 import signal
 import subprocess
 import sys
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from fdir.simulator import telemetry
+from fdir import telemetry
 from fdir.simulator.frames import quat_angle_deg
 from fdir.simulator.scenario import load
 from fdir.simulator.simulation import Simulation
@@ -29,37 +28,51 @@ DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "examples" / "scenar
 
 
 class _Monitor:
-    """Pairs truth and estimate by sequence for the live attitude error."""
+    """Pairs truth and estimate by sample for the live attitude error. Its liveliness token
+    comes after its subscriptions, and the lock-step satellite waits for it, so it sees every
+    step."""
 
-    def __init__(self, session, satellite):
-        self.truth, self.errors = {}, {}
+    def __init__(self, bus, satellite):
+        self.truth, self.estimates, self.errors = {}, {}, {}
         self.lock = threading.Lock()
         self.alerts = 0
-        self.subs = [
-            session.declare_subscriber(telemetry.key(satellite, "truth"), self._truth),
-            session.declare_subscriber(telemetry.key(satellite, "estimate"), self._estimate),
-            session.declare_subscriber(telemetry.key(satellite, "alerts"), self._alert)]
+        self.handles = [
+            bus.subscribe(telemetry.key(satellite, "truth"), self._truth),
+            bus.subscribe(telemetry.key(satellite, "estimate"), self._estimate),
+            bus.subscribe(telemetry.key(satellite, "alerts"), self._alert)]
+        self.handles.append(bus.declare_alive(
+            telemetry.process_liveliness_key("monitor", telemetry.new_session())))
 
-    def _truth(self, sample):
-        m = json.loads(sample.payload.to_bytes())
+    def _pair(self, step, truth_q, estimate_q):
+        self.errors[step[1]] = float(quat_angle_deg(np.array([truth_q]),
+                                                    np.array([estimate_q]))[0])
+
+    # truth and estimate come from different processes, so either may arrive first
+    def _truth(self, key, m):
+        step = (m["session"], m["sequence"])
         with self.lock:
-            self.truth[m["sequence"]] = m["quaternion"]
+            q = self.estimates.pop(step, None)
+            if q is None:
+                self.truth[step] = m["quaternion"]
+            else:
+                self._pair(step, m["quaternion"], q)
 
-    def _estimate(self, sample):
-        m = json.loads(sample.payload.to_bytes())
+    def _estimate(self, key, m):
+        step = (m["source"]["session"], m["source"]["sequence"])
         with self.lock:
-            q = self.truth.pop(m["sequence"], None)
-            if q is not None:
-                self.errors[m["sequence"]] = float(quat_angle_deg(np.array([q]),
-                                                                  np.array([m["quaternion"]]))[0])
+            q = self.truth.pop(step, None)
+            if q is None:
+                self.estimates[step] = m["quaternion"]
+            else:
+                self._pair(step, q, m["quaternion"])
 
-    def _alert(self, sample):
+    def _alert(self, key, m):
         with self.lock:
             self.alerts += 1
 
     def close(self):
-        for s in self.subs:
-            s.undeclare()
+        for h in self.handles:
+            h.close()
 
 
 def _spawn(args, log):
@@ -91,19 +104,26 @@ def run_demo(scenario_path=None, orbits: float = 2.0, speed: str = "max", recove
     hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
     api_port = api_port or zenoh_io.free_port()
     log = open(work / "processes.log", "w")
-    common = ["--connect", hub]
+    # The demo itself is the Zenoh router and every process its client: all traffic goes
+    # through one routing table, so once a process's liveliness token is seen, the
+    # subscriptions it declared before it are in place for every publisher.
+    session = zenoh_io.open_session(listen=[hub], mode="router")
+    common = ["--mode", "client", "--connect", hub]
     procs = {
-        "diagnose": _spawn(["diagnose", "--db", str(db), "--listen", hub], log),
+        "diagnose": _spawn(["diagnose", "--db", str(db), *common], log),
         "estimator": _spawn(["estimator", "--scenario", scenario_path, "--recovery", recovery,
                              *common], log),
         "api": _spawn(["api", "--db", str(db), "--port", str(api_port)], log),
     }
     if record:
         procs["record"] = _spawn(["record", "--out", str(record), *common], log)
-    session = zenoh_io.open_session(connect=[hub])
-    monitor = _Monitor(session, sat)
+    bus = zenoh_io.ZenohBus(session)
+    monitor = _Monitor(bus, sat)
+    waits = ["--wait-for", "diagnose", "--wait-for", "monitor"]
+    if record:
+        waits += ["--wait-for", "record"]
     procs["satellite"] = _spawn(["satellite", "--scenario", scenario_path, "--duration-s",
-                                 str(duration), "--speed", speed, *common], log)
+                                 str(duration), "--speed", speed, *waits, *common], log)
     started = time.monotonic()
     try:
         with tqdm(total=steps, unit="step", desc="demo", disable=quiet) as bar:
@@ -121,6 +141,7 @@ def run_demo(scenario_path=None, orbits: float = 2.0, speed: str = "max", recove
         time.sleep(2.0)  # let the last samples and command replies land
     finally:
         monitor.close()
+        bus.close()
         stopping = [n for n in ("satellite", "record", "estimator", "diagnose") if n in procs]
         for name in stopping:
             p = procs[name]

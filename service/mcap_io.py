@@ -10,7 +10,9 @@ from typing import Callable, Iterator
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from fdir.simulator import telemetry
+from fdir import telemetry
+
+from .messages import step_messages
 
 
 class McapRecorder:
@@ -52,15 +54,15 @@ class McapRecorder:
         self.close()
 
 
-def write_run(path: str | Path, records, satellite: str, epoch: datetime,
+def write_run(path: str | Path, records, satellite: str, epoch: datetime, seed: int = 0,
               progress: Callable[[int], None] | None = None) -> int:
-    """Write every step of a run's records; returns the number of messages written."""
+    """Write every step of a batch run's records; returns the number of messages written."""
     epoch_ns = int(epoch.timestamp() * 1e9)
     count = 0
     with McapRecorder(path) as recorder:
         topics = {kind: telemetry.key(satellite, kind) for kind in telemetry.KINDS}
         for i in range(len(records)):
-            messages = telemetry.step_messages(records, i, satellite, epoch)
+            messages = step_messages(records, i, satellite, epoch, seed)
             log_ns = epoch_ns + int(round(messages["sensors"]["t_s"] * 1e9))
             for kind, message in messages.items():
                 recorder.write(topics[kind], kind, telemetry.encode(message), log_ns,

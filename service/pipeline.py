@@ -1,76 +1,163 @@
-"""The diagnosis pipeline: a pure object fed one message at a time (live from Zenoh, or
-offline from an MCAP file: the same code), one detector and alert machine per satellite.
+"""The diagnosis pipeline: a pure object fed one decoded estimate message at a time (live from
+a bus, offline from an MCAP file, in-process from the in-memory bus: the same code), with one
+detector, alert machine and exclusion reconciler per satellite.
 
-Input that cannot be used is counted by reason and dropped: not_json, nan, schema (the
-message's JSON Schema), key_mismatch (payload satellite differs from the key's), duplicate
-(a sequence number seen already), out_of_order (older than the newest seen)."""
+Per satellite, estimates are taken by session and sequence (fdir.streams); what is refused is
+counted by reason (duplicate, out_of_order, sequence_jump, time_jump, time_back,
+stale_session, key_mismatch; `feed_bytes` adds the decode reasons not_json, nan, schema). A
+new estimator session (the estimator restarted) starts the detector afresh and keeps the
+alerts, whose exclusions the reconciler then sends again; a new satellite session (the
+satellite restarted its pass) also closes the satellite's open alerts. Every estimate taken
+or repeated gets a `diagnosed` watermark, which lock-step satellites wait for.
+"""
 
 from __future__ import annotations
 
+import logging
+import uuid
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable
 
+from fdir import telemetry
 from fdir.models import DETECTORS
-from fdir.simulator import telemetry
+from fdir.streams import DUPLICATE, StreamGuard
 
 from .alerts import AlertMachine, AlertPolicy
+from .exclusions import Exclusions
+
+log = logging.getLogger("fdir.diagnose")
 
 
 @dataclass
 class Output:
     events: list = field(default_factory=list)
     commands: list = field(default_factory=list)
+    diagnosed: dict | None = None
 
 
 class _Satellite:
-    def __init__(self, satellite, detector, policy):
-        self.detector = detector
-        self.machine = AlertMachine(satellite, detector.model_version, policy)
-        self.last_sequence = -1
+    def __init__(self, satellite: str, pipeline: "DiagnosisPipeline"):
+        self.detector = pipeline.detector_factory()
+        self.machine = AlertMachine(self.detector.model_version,
+                                    lambda sensor: f"{satellite}-{sensor}-{uuid.uuid4().hex[:12]}",
+                                    pipeline.policy)
+        self.exclusions = Exclusions(satellite, pipeline.sender.session,
+                                     lambda: uuid.uuid4().hex, **pipeline.exclusion_options)
+        self.guard = StreamGuard()
+        self.source_session: str | None = None
+        self.estimator_session: str | None = None
+        self.resumed: list[dict] = []
 
 
 class DiagnosisPipeline:
     def __init__(self, detector_factory: Callable = DETECTORS["innovation-chi2"],
-                 policy: AlertPolicy | None = None):
+                 policy: AlertPolicy | None = None, sender: telemetry.Sender | None = None,
+                 **exclusion_options):
         self.detector_factory = detector_factory
         self.policy = policy or AlertPolicy()
+        self.sender = sender or telemetry.Sender()
+        self.exclusion_options = exclusion_options
         self.satellites: dict[str, _Satellite] = {}
         self.dropped: Counter = Counter()
         self.samples = 0
+        self.model_version = detector_factory().model_version
 
-    def feed(self, key: str, payload: bytes) -> Output:
-        """One message from `key`; only estimate messages drive the detector."""
+    def _satellite(self, satellite: str) -> _Satellite:
+        sat = self.satellites.get(satellite)
+        if sat is None:
+            sat = self.satellites[satellite] = _Satellite(satellite, self)
+        return sat
+
+    def resume(self, open_alerts: list[dict]):
+        """Alerts a previous diagnosis left open (store rows); each is taken over when its
+        satellite's next estimate arrives."""
+        for alert in open_alerts:
+            self._satellite(alert["satellite"]).resumed.append(alert)
+
+    def _stamp(self, estimate: dict, kind: str, body: dict) -> dict:
+        satellite = estimate["satellite"]
+        key = telemetry.key(satellite, kind)
+        return {"satellite": satellite, "time": estimate["time"], "t_s": estimate["t_s"],
+                "session": self.sender.session, "sequence": self.sender.stamp(key),
+                "source": estimate["source"], **body}
+
+    def feed_bytes(self, key: str, payload: bytes) -> Output:
+        """One raw message (offline, from a file): decoded and validated first."""
+        parsed = telemetry.parse_key(key)
+        if parsed is None or parsed[1] != "estimate":
+            return Output()
+        try:
+            message = telemetry.decode("estimate", payload)
+        except telemetry.DecodeError as exc:
+            self.dropped[exc.reason] += 1
+            return Output()
+        return self.feed(key, message)
+
+    def feed(self, key: str, message: dict) -> Output:
+        """One decoded estimate message from `key`."""
         out = Output()
         parsed = telemetry.parse_key(key)
         if parsed is None or parsed[1] != "estimate":
             return out
-        satellite, kind = parsed
-        try:
-            message = telemetry.decode(kind, payload)
-        except telemetry.DecodeError as exc:
-            self.dropped[exc.reason] += 1
-            return out
+        satellite = parsed[0]
         if message["satellite"] != satellite:
             self.dropped["key_mismatch"] += 1
             return out
-        sat = self.satellites.get(satellite)
-        if sat is None:
-            detector = self.detector_factory()
-            sat = self.satellites[satellite] = _Satellite(satellite, detector, self.policy)
-        seq = message["sequence"]
-        if seq == sat.last_sequence:
-            self.dropped["duplicate"] += 1
+        sat = self._satellite(satellite)
+        reason = sat.guard.check(message["session"], message["sequence"], message["t_s"],
+                                 message["source"]["session"])
+        if reason is not None:
+            self.dropped[reason] += 1
+            if reason == DUPLICATE:  # a lock-step resend: its watermark may have been lost
+                out.diagnosed = self._stamp(message, "diagnosed", {"commands": 0})
             return out
-        if seq < sat.last_sequence:
-            self.dropped["out_of_order"] += 1
-            return out
-        sat.last_sequence = seq
+        threshold = getattr(sat.detector, "threshold", 0.0)
+        source_session = message["source"]["session"]
+        if sat.source_session is not None and source_session != sat.source_session:
+            log.info("%s: new satellite session %s; its open alerts close", satellite,
+                     source_session)
+            out.events += sat.machine.close_all("the satellite restarted (new session)",
+                                                threshold)
+            sat.detector = self.detector_factory()
+        elif sat.estimator_session is not None and message["session"] != sat.estimator_session:
+            log.info("%s: new estimator session %s; the detector starts afresh", satellite,
+                     message["session"])
+            sat.detector = self.detector_factory()
+        sat.source_session = source_session
+        sat.estimator_session = message["session"]
+        for alert in sat.resumed:
+            out.events.append(sat.machine.resume(alert["sensor"], alert["id"],
+                                                 alert["severity"], alert["threshold"]))
+        sat.resumed.clear()
         self.samples += 1
-        decision = sat.detector.update(message["innovations"])
-        out.events, commands = sat.machine.step(message["t_s"], seq, decision)
-        for command in commands:
-            command.update(satellite=satellite, sequence=seq,
-                           model_version=sat.detector.model_version)
-        out.commands = commands
+        decision = sat.detector.update(message)
+        out.events += sat.machine.step(decision)
+        out.events = [self._stamp(message, "alerts", e) for e in out.events]
+        out.commands = sat.exclusions.reconcile(message, sat.machine.wanted(),
+                                                sat.detector.model_version)
+        out.diagnosed = self._stamp(message, "diagnosed", {"commands": len(out.commands)})
         return out
+
+    def on_reply(self, command: dict, reply: dict | None):
+        sat = self.satellites.get(command["satellite"])
+        if sat is not None:
+            sat.exclusions.on_reply(command, reply)
+
+    def close_unresumed(self, satellite: str, reason: str) -> list[dict]:
+        """Close the alerts resumed for a satellite that has not come back; their events."""
+        sat = self.satellites.get(satellite)
+        if sat is None or not sat.resumed:
+            return []
+        events = []
+        for alert in sat.resumed:
+            events.append({"satellite": satellite, "time": alert["updated_time"],
+                           "t_s": alert["updated_t_s"], "session": self.sender.session,
+                           "sequence": self.sender.stamp(telemetry.key(satellite, "alerts")),
+                           "source": alert["source"], "alert_id": alert["id"],
+                           "event": "closed", "sensor": alert["sensor"],
+                           "severity": alert["severity"], "status": "closed", "statistic": 0.0,
+                           "threshold": alert["threshold"], "detector": alert["detector"],
+                           "reason": reason})
+        sat.resumed.clear()
+        return events

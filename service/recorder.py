@@ -10,7 +10,7 @@ from pathlib import Path
 
 import zenoh
 
-from fdir.simulator import telemetry
+from fdir import telemetry
 
 from .mcap_io import McapRecorder, read_messages
 
@@ -24,6 +24,10 @@ class Recorder:
         self._file = McapRecorder(path)
         self.count = 0
         self._sub = session.declare_subscriber(f"fdir/@{telemetry.VERSION}/**", self._on_sample)
+        # declared after the subscriber, so a lock-step satellite that waits for it
+        # (`--wait-for record`) misses nothing
+        self._token = session.liveliness().declare_token(
+            telemetry.process_liveliness_key("record", telemetry.new_session()))
 
     def _on_sample(self, sample: zenoh.Sample):
         key = str(sample.key_expr)
@@ -37,6 +41,7 @@ class Recorder:
             self.count += 1
 
     def close(self):
+        self._token.undeclare()
         self._sub.undeclare()
         with self._lock:
             if self._file is not None:

@@ -1,5 +1,6 @@
 """Alert and command history in SQL: SQLite in WAL mode, one file, shared by the diagnosis
-process (writer) and the API (reader, plus acknowledgements)."""
+process (writer) and the API (reader, plus acknowledgements). A file written by an earlier
+version gains the newer columns when opened (PRAGMA user_version numbers the schema)."""
 
 from __future__ import annotations
 
@@ -26,6 +27,15 @@ CREATE TABLE IF NOT EXISTS commands (
     reply_status TEXT, reply_reason TEXT, latency_ms REAL);
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
 """
+# Columns added since the first release of the store, added in place to an older file.
+COLUMNS_ADDED = {
+    "alerts": [("opened_time", "TEXT"), ("updated_time", "TEXT"), ("source_session", "TEXT"),
+               ("source_sequence", "INTEGER"), ("close_reason", "TEXT")],
+    "commands": [("expires_at", "TEXT"), ("source_sequence", "INTEGER"),
+                 ("attempts", "INTEGER NOT NULL DEFAULT 0"), ("replied_at", "TEXT")],
+}
+SCHEMA_VERSION = 2
+REPLY_STATUSES = ("ack", "refused", "no_reply")
 
 
 def _now() -> str:
@@ -41,47 +51,75 @@ class AlertStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.executescript(SCHEMA)
+        self._migrate()
         self._db.commit()
+
+    def _migrate(self):
+        if self._db.execute("PRAGMA user_version").fetchone()[0] >= SCHEMA_VERSION:
+            return
+        for table, columns in COLUMNS_ADDED.items():
+            have = {r["name"] for r in self._db.execute(f"PRAGMA table_info({table})")}
+            for name, kind in columns:
+                if name not in have:
+                    self._db.execute(f"ALTER TABLE {table} ADD COLUMN {name} {kind}")
+        self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
 
     def close(self):
         with self._lock:
             self._db.close()
 
     def record_event(self, event: dict):
+        """One alert event. An alert row is created once, by its `opened` event, and never
+        replaced (alert ids are unique), so its acknowledgement is never lost."""
         with self._lock, self._db:
             self._db.execute("INSERT INTO alert_events VALUES (?, ?, ?, ?)",
                              (event["alert_id"], event["event"], event["t_s"],
                               json.dumps(event)))
             if event["event"] == "opened":
                 self._db.execute(
-                    "INSERT OR REPLACE INTO alerts (id, satellite, sensor, severity, status,"
-                    " detector, opened_t_s, updated_t_s, opened_sequence, peak_statistic,"
-                    " threshold, reason, created_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    "INSERT INTO alerts (id, satellite, sensor, severity, status, detector,"
+                    " opened_t_s, updated_t_s, opened_time, updated_time, opened_sequence,"
+                    " source_session, source_sequence, peak_statistic, threshold, reason,"
+                    " created_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
+                    " ON CONFLICT (id) DO NOTHING",
                     (event["alert_id"], event["satellite"], event["sensor"], event["severity"],
-                     "open", event["detector"], event["t_s"], event["t_s"], event["sequence"],
-                     event["statistic"], event["threshold"], event["reason"], _now()))
+                     "open", event["detector"], event["t_s"], event["t_s"], event["time"],
+                     event["time"], event["source"]["sequence"], event["source"]["session"],
+                     event["source"]["sequence"], event["statistic"], event["threshold"],
+                     event["reason"], _now()))
             else:
+                closed = event["event"] == "closed"
                 self._db.execute(
                     "UPDATE alerts SET severity = ?, status = ?, updated_t_s = ?,"
+                    " updated_time = ?, source_session = ?, source_sequence = ?,"
                     " peak_statistic = MAX(peak_statistic, ?),"
-                    " closed_t_s = CASE WHEN ? = 'closed' THEN ? ELSE closed_t_s END"
-                    " WHERE id = ?",
-                    (event["severity"], event["status"], event["t_s"], event["statistic"],
-                     event["status"], event["t_s"], event["alert_id"]))
+                    " closed_t_s = CASE WHEN ? THEN ? ELSE closed_t_s END,"
+                    " close_reason = CASE WHEN ? THEN ? ELSE close_reason END WHERE id = ?",
+                    (event["severity"], event["status"], event["t_s"], event["time"],
+                     event["source"]["session"], event["source"]["sequence"],
+                     event["statistic"], closed, event["t_s"], closed, event["reason"],
+                     event["alert_id"]))
 
     def record_command(self, command: dict):
+        """A command as sent; sending it again (same id) changes nothing here."""
         with self._lock, self._db:
             self._db.execute(
-                "INSERT OR REPLACE INTO commands (id, alert_id, satellite, sensor, action,"
-                " issued_at, payload) VALUES (?,?,?,?,?,?,?)",
+                "INSERT INTO commands (id, alert_id, satellite, sensor, action, issued_at,"
+                " expires_at, source_sequence, payload) VALUES (?,?,?,?,?,?,?,?,?)"
+                " ON CONFLICT (id) DO NOTHING",
                 (command["command_id"], command["alert_id"], command["satellite"],
-                 command["sensor"], command["action"], command["issued_at"], json.dumps(command)))
+                 command["sensor"], command["action"], command["issued_at"],
+                 command["expires_at"], command["source"]["sequence"], json.dumps(command)))
 
     def record_reply(self, command_id: str, status: str, reason: str, latency_ms: float | None):
+        """The outcome of one attempt: ack, refused, or no_reply (nothing came back)."""
+        if status not in REPLY_STATUSES:
+            raise ValueError(f"reply status must be one of {REPLY_STATUSES}")
         with self._lock, self._db:
             self._db.execute("UPDATE commands SET reply_status = ?, reply_reason = ?,"
-                             " latency_ms = ? WHERE id = ?",
-                             (status, reason, latency_ms, command_id))
+                             " latency_ms = ?, attempts = attempts + 1, replied_at = ?"
+                             " WHERE id = ?",
+                             (status, reason, latency_ms, _now(), command_id))
 
     def set_counters(self, counters: dict):
         with self._lock, self._db:
@@ -114,6 +152,10 @@ class AlertStore:
                 args + [limit, offset]).fetchall()
         return [_alert(r) for r in rows], total
 
+    def open_alerts(self) -> list[dict]:
+        """Every alert still open (what a restarted diagnosis takes over)."""
+        return self.alerts(status="open", limit=1_000_000)[0]
+
     def alert(self, alert_id: str) -> dict | None:
         with self._lock:
             row = self._db.execute("SELECT * FROM alerts WHERE id = ?", (alert_id,)).fetchone()
@@ -137,11 +179,18 @@ class AlertStore:
 
     def commands(self) -> list[dict]:
         with self._lock:
-            rows = self._db.execute("SELECT * FROM commands ORDER BY issued_at").fetchall()
+            rows = self._db.execute("SELECT * FROM commands ORDER BY issued_at, rowid").fetchall()
         return [{k: r[k] for k in r.keys() if k != "payload"} for r in rows]
+
+    def events(self) -> list[dict]:
+        """Every alert event, in the order they were recorded."""
+        with self._lock:
+            rows = self._db.execute("SELECT payload FROM alert_events ORDER BY rowid").fetchall()
+        return [json.loads(r["payload"]) for r in rows]
 
 
 def _alert(row) -> dict:
     out = {k: row[k] for k in row.keys()}
     out["acked"] = bool(out["acked"])
+    out["source"] = {"session": out.pop("source_session"), "sequence": out.pop("source_sequence")}
     return out

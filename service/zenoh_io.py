@@ -1,15 +1,23 @@
-"""Zenoh sessions as the processes open them: peer mode on loopback by default, multicast
-scouting off, explicit endpoints; router mode by configuration. Also the signal handling
-every process shares."""
+"""Zenoh sessions as the processes open them (peer mode on loopback by default, multicast
+scouting off, explicit endpoints; router mode by configuration), the bus over a session, and
+the signal handling every process shares."""
 
 from __future__ import annotations
 
 import json
+import logging
+import queue
 import signal
 import socket
 import threading
+from collections import Counter
+from typing import Callable
 
 import zenoh
+
+from fdir import telemetry
+
+log = logging.getLogger("fdir.bus")
 
 
 def free_port() -> int:
@@ -57,3 +65,144 @@ def stop_event() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return event
+
+
+class _Closer:
+    def __init__(self, close: Callable[[], None]):
+        self._close = close
+
+    def close(self):
+        if self._close is not None:
+            close, self._close = self._close, None
+            close()
+
+
+class ZenohBus:
+    """service.bus.Bus over a Zenoh session. Messages are encoded on publish and decoded and
+    validated on arrival (what cannot be used is counted in `dropped` by reason and dropped).
+    Every subscriber and liveliness handler runs on one dispatcher thread, in arrival order,
+    so a process sees its inputs one at a time; a query's server runs on Zenoh's thread and
+    must guard what it shares."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self.dropped: Counter = Counter()
+        self._publishers: dict = {}
+        self._queue: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._handles: list = []
+        self._thread = threading.Thread(target=self._dispatch, name="bus", daemon=True)
+        self._thread.start()
+
+    def _dispatch(self):
+        while not self._stop.is_set():
+            try:
+                item = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                item()
+            except Exception:  # a process never dies of one message
+                self.dropped["internal_error"] += 1
+                log.exception("handler failed")
+            finally:
+                self._queue.task_done()
+
+    def idle(self) -> bool:
+        """Nothing received is waiting to be handled."""
+        return self._queue.unfinished_tasks == 0
+
+    def _decoded(self, key: str, payload: bytes) -> dict | None:
+        parsed = telemetry.parse_key(key)
+        if parsed is None:
+            self.dropped["unknown_key"] += 1
+            return None
+        try:
+            return telemetry.decode(parsed[1], payload)
+        except telemetry.DecodeError as exc:
+            self.dropped[exc.reason] += 1
+            return None
+
+    def publish(self, key: str, message: dict) -> None:
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self._publishers[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK)
+        publisher.put(telemetry.encode(message))
+
+    def subscribe(self, key_expr: str, handler) -> _Closer:
+        def deliver(key, payload):
+            message = self._decoded(key, payload)
+            if message is not None:
+                handler(key, message)
+
+        sub = self.session.declare_subscriber(
+            key_expr, lambda s: self._queue.put(
+                lambda k=str(s.key_expr), p=s.payload.to_bytes(): deliver(k, p)))
+        return self._keep(sub.undeclare)
+
+    def serve(self, key_expr: str, server) -> _Closer:
+        def on_query(query: zenoh.Query):
+            key = str(query.key_expr)
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            parsed = telemetry.parse_key(key)
+            try:
+                message, error = telemetry.decode(parsed[1] if parsed else "", payload), None
+            except (telemetry.DecodeError, KeyError) as exc:
+                message, error = None, getattr(exc, "reason", "unknown_key")
+            try:
+                reply = server(key, message, error)
+            except Exception:
+                log.exception("query server failed")
+                return
+            query.reply(query.key_expr, telemetry.encode(reply))
+
+        queryable = self.session.declare_queryable(key_expr, on_query)
+        return self._keep(queryable.undeclare)
+
+    def request(self, key: str, message: dict, timeout_s: float) -> dict | None:
+        try:
+            replies = self.session.get(key, payload=telemetry.encode(message), timeout=timeout_s)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                return telemetry.decode("command/reply", reply.ok.payload.to_bytes())
+        except telemetry.DecodeError as exc:
+            self.dropped[f"reply_{exc.reason}"] += 1
+        except zenoh.ZError as exc:
+            log.warning("request on %s failed: %s", key, exc)
+        return None
+
+    def declare_alive(self, key: str) -> _Closer:
+        token = self.session.liveliness().declare_token(key)
+        return self._keep(token.undeclare)
+
+    def watch_alive(self, key_expr: str, handler) -> _Closer:
+        def on_sample(sample: zenoh.Sample):
+            alive = sample.kind == zenoh.SampleKind.PUT
+            self._queue.put(lambda k=str(sample.key_expr): handler(k, alive))
+
+        sub = self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+        return self._keep(sub.undeclare)
+
+    def _keep(self, undeclare) -> _Closer:
+        def close():
+            try:
+                undeclare()
+            except zenoh.ZError:
+                pass
+        handle = _Closer(close)
+        self._handles.append(handle)
+        return handle
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        for handle in self._handles:
+            handle.close()
+        for publisher in self._publishers.values():
+            try:
+                publisher.undeclare()
+            except zenoh.ZError:
+                pass
+        self._publishers.clear()

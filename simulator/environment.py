@@ -59,10 +59,18 @@ class Environment:
         self.epoch = epoch
         self.step_s = float(step_s)
         self._chunk = lru_cache(maxsize=4)(self._compute_chunk)
+        self._current = (-1, None)  # (chunk index, table) of the last row asked for
 
     def _compute_chunk(self, index: int) -> np.ndarray:
         steps = np.arange(index * CHUNK_STEPS, (index + 1) * CHUNK_STEPS)
         return environment_table(self.orbit, self.epoch, steps * self.step_s)
+
+    def row(self, step: int) -> np.ndarray:
+        """The row of one step (a view into the cached chunk: read it, do not write it)."""
+        index, offset = divmod(step, CHUNK_STEPS)
+        if index != self._current[0]:
+            self._current = (index, self._chunk(index))
+        return self._current[1][offset]
 
     def rows(self, first_step: int, count: int) -> np.ndarray:
         """Rows for steps first_step .. first_step + count - 1."""

@@ -119,8 +119,10 @@ def _update(s, out, index, x, p, v_b, v_o, sigma):
 
 
 @njit
-def fsw_step(s, fp, sample, ref, out):
-    """One sample through the flight software; `ref` is the on-board environment row."""
+def _estimate(s, fp, sample, ref, out):
+    """Model update and measurement updates of one sample, and the mode bookkeeping; writes
+    the new estimate into `s` and returns (field in body axes for the controller, wheel
+    momentum)."""
     a_io = ref[env.A_IO].reshape(3, 3)
     omega_o = ref[env.OMEGA_O]
     h_w = sample[WHEEL] * fp.wheel_inertia
@@ -157,29 +159,95 @@ def fsw_step(s, fp, sample, ref, out):
     else:
         s.misc[2] += fp.step_s
     s.misc[1] = mode
-    q_hat = x[3:7]
-    w_hat = x[0:3]
-    if mode == NADIR_MODE:
-        q_c = np.array([0.0, 0.0, 0.0, 1.0])
-        w_ref = orbit_rate_in_body(q_hat, omega_o)
-    else:
-        q_c = sun_pointing_command(sun_o, fp.panel_normal)
-        w_ref = np.zeros(3)
-    torque_cmd, _ = quaternion_feedback(q_hat, w_hat, h_w, q_c, w_ref, fp.inertia,
-                                        fp.natural_freq, fp.damping)
-    wheel = limit_wheel_torque(torque_cmd, h_w, fp.step_s, fp.max_torque_nm, fp.max_momentum_nms)
-    if mag_usable and not s.excluded[MAGNETOMETER]:
-        field_b = sample[MAG]
-    else:
-        field_b = mv(quat_to_dcm(q_hat), b_o)
-    dipole = np.zeros(3)
-    if s.misc[2] >= fp.dump_delay_s:
-        dipole = limit_dipole(momentum_dumping_dipole(h_w, np.zeros(3), field_b, fp.dump_gain),
-                              fp.max_dipole_am2)
     s.x[:] = x
     s.p[:] = p
+    if mag_usable and not s.excluded[MAGNETOMETER]:
+        field_b = sample[MAG].copy()
+    else:
+        field_b = mv(quat_to_dcm(x[3:7]), b_o)
+    return field_b, h_w
+
+
+@njit
+def _command(s, wheel, dipole, field_b, h_w):
+    """The commands that act until the next sample, and the torque the next model update
+    assumes they apply: N_c = N_m - N_w."""
     s.wheel_cmd[:] = wheel
     s.dipole_cmd[:] = dipole
     s.torque_model[:] = np.cross(dipole, field_b) - wheel
     s.h_prev[:] = h_w
     s.misc[0] = 1.0
+
+
+@njit
+def fsw_step(s, fp, sample, ref, out):
+    """One sample through the flight software; `ref` is the on-board environment row."""
+    field_b, h_w = _estimate(s, fp, sample, ref, out)
+    a_io = ref[env.A_IO].reshape(3, 3)
+    q_hat = s.x[3:7]
+    w_hat = s.x[0:3]
+    if int(s.misc[1]) == NADIR_MODE:
+        q_c = np.array([0.0, 0.0, 0.0, 1.0])
+        w_ref = orbit_rate_in_body(q_hat, ref[env.OMEGA_O])
+    else:
+        q_c = sun_pointing_command(mv(a_io, ref[env.SUN]), fp.panel_normal)
+        w_ref = np.zeros(3)
+    torque_cmd, _ = quaternion_feedback(q_hat, w_hat, h_w, q_c, w_ref, fp.inertia,
+                                        fp.natural_freq, fp.damping)
+    wheel = limit_wheel_torque(torque_cmd, h_w, fp.step_s, fp.max_torque_nm, fp.max_momentum_nms)
+    dipole = np.zeros(3)
+    if s.misc[2] >= fp.dump_delay_s:
+        dipole = limit_dipole(momentum_dumping_dipole(h_w, np.zeros(3), field_b, fp.dump_gain),
+                              fp.max_dipole_am2)
+    _command(s, wheel, dipole, field_b, h_w)
+
+
+@njit
+def fsw_replay_step(s, fp, sample, ref, out, wheel, dipole):
+    """One buffered sample again, with the commands that were actually applied after it the
+    first time (an EKF reset re-estimates the past; it cannot re-command it)."""
+    field_b, h_w = _estimate(s, fp, sample, ref, out)
+    _command(s, wheel, dipole, field_b, h_w)
+
+
+def new_ring(n: int) -> FswState:
+    """n saved flight-software states (the EKF-reset buffer), as FswState of stacked arrays."""
+    return FswState(x=np.zeros((n, 7)), p=np.zeros((n, 7, 7)), wheel_cmd=np.zeros((n, 3)),
+                    dipole_cmd=np.zeros((n, 3)), torque_model=np.zeros((n, 3)),
+                    h_prev=np.zeros((n, 3)), excluded=np.zeros((n, N_SENSORS), dtype=np.bool_),
+                    misc=np.zeros((n, 3)))
+
+
+@njit
+def save_state(s, ring, i):
+    ring.x[i] = s.x
+    ring.p[i] = s.p
+    ring.wheel_cmd[i] = s.wheel_cmd
+    ring.dipole_cmd[i] = s.dipole_cmd
+    ring.torque_model[i] = s.torque_model
+    ring.h_prev[i] = s.h_prev
+    ring.excluded[i] = s.excluded
+    ring.misc[i] = s.misc
+
+
+@njit
+def load_state(ring, i, s):
+    """State i of the ring into `s`, all but the exclusions, which stay as they are now."""
+    s.x[:] = ring.x[i]
+    s.p[:] = ring.p[i]
+    s.wheel_cmd[:] = ring.wheel_cmd[i]
+    s.dipole_cmd[:] = ring.dipole_cmd[i]
+    s.torque_model[:] = ring.torque_model[i]
+    s.h_prev[:] = ring.h_prev[i]
+    s.misc[:] = ring.misc[i]
+
+
+@njit
+def buffered_step(s, fp, sample, ref, out, ring, samples, applied, slot):
+    """fsw_step, keeping in slot `slot` of the reset buffer the state before it, the sample
+    and the commands it issued (which are what gets applied)."""
+    save_state(s, ring, slot)
+    fsw_step(s, fp, sample, ref, out)
+    samples[slot] = sample
+    applied[slot, 0:3] = s.wheel_cmd
+    applied[slot, 3:6] = s.dipole_cmd

@@ -6,19 +6,22 @@ of them over Zenoh, a step at a time, through the same compiled kernels.
 
 from __future__ import annotations
 
-from collections import deque
 from functools import lru_cache
 
 import numpy as np
 
 from . import anomalies
 from . import environment as env
-from .flight_software import FswParams, FswState, fsw_step, new_output, new_state
+from ._jit import bind
+from .flight_software import (HOR, HOR_OK, MAG, MAG_OK, SAMPLE_SIZE, STAR_OK, SUN, SUN_OK,
+                              FswParams, FswState, buffered_step, fsw_replay_step, fsw_step,
+                              load_state, new_output, new_ring, new_state, save_state)
 from .frames import dcm_to_quat, quat_to_dcm, sensor_basis
 from .horizon_sensor import pixel_angles
 from .plant import NOISE_WIDTH, SensorParams, advance, initial_state, orbit_attitude, sense
 from .scenario import Scenario
-from .spacecraft import SENSORS
+from .spacecraft import SENSORS, STAR_TRACKER
+from .triad import triad
 
 STAR_REFERENCE_ECI = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
@@ -38,6 +41,12 @@ def noise_rows(seed: int, first_step: int, count: int) -> np.ndarray:
         out[step - first_step: step - first_step + take] = _noise_chunk(seed, index)[offset: offset + take]
         step += take
     return out
+
+
+def noise_row(seed: int, step: int) -> np.ndarray:
+    """The standard normals of one step (a view of the cached chunk)."""
+    index, offset = divmod(step, env.CHUNK_STEPS)
+    return _noise_chunk(seed, index)[offset]
 
 
 def _random_axis(rng: np.random.Generator) -> np.ndarray:
@@ -87,43 +96,59 @@ class Plant:
         self.frozen = np.zeros((3, 4))
         ini = scenario.initial
         rng = np.random.default_rng([self.seed, 2**31 - 1])
-        row = self.env.rows(0, 1)[0]
+        row = self.env.row(0)
         w_true = (np.array([0.0, -row[env.OMEGA_O], 0.0])
                   + np.deg2rad(ini.rate_error_deg_s) * _random_axis(rng))
         self.state = initial_state(dcm_to_quat(row[env.A_IO].reshape(3, 3)), w_true,
                                    np.asarray(ini.wheel_momentum_nms, float))
         self.k = 0
         self._pending_dipole = np.zeros(3)
+        self._sense = bind(sense, self.state, row, noise_row(self.seed, 0), self.sensor_params,
+                           self.anomaly_params, 0, self.step_s, self.frozen)
+        self._advance = bind(advance, self.state, np.zeros(3), np.zeros(3), row,
+                             self.plant_params, self.max_dipole, self.step_s, self.substeps,
+                             self.anomaly_params, 0, self._pending_dipole)
+        self._orbit_attitude = bind(orbit_attitude, self.state[0:4], row)
 
     def sense(self):
         """Step k's sample and truth: (sample, active anomaly slots, truth dict)."""
-        row = self.env.rows(self.k, 1)[0]
-        noise = noise_rows(self.seed, self.k, 1)[0]
-        sample, active, self._pending_dipole = sense(
-            self.state, row, noise, self.sensor_params, self.anomaly_params, self.k, self.step_s,
-            self.frozen)
-        truth = {"q": orbit_attitude(self.state[0:4], row), "w": self.state[4:7].copy(),
-                 "h": self.state[7:10].copy(), "eclipse": bool(row[env.ECLIPSE])}
+        row = self.env.row(self.k)
+        sample, active, self._pending_dipole = self._sense(
+            self.state, row, noise_row(self.seed, self.k), self.sensor_params,
+            self.anomaly_params, self.k, self.step_s, self.frozen)
+        truth = {"q": self._orbit_attitude(self.state[0:4], row), "q_eci": self.state[0:4].copy(),
+                 "w": self.state[4:7].copy(), "h": self.state[7:10].copy(),
+                 "eclipse": bool(row[env.ECLIPSE])}
         return sample, active, truth
 
     def advance(self, wheel_cmd, dipole_cmd) -> np.ndarray:
         """Apply the commands from step k to k+1 (after `sense`); returns the wheel torque."""
-        row = self.env.rows(self.k, 1)[0]
-        self.state, wheel = advance(self.state, np.asarray(wheel_cmd, float),
-                                    np.asarray(dipole_cmd, float), row, self.plant_params,
-                                    self.max_dipole, self.step_s, self.substeps,
-                                    self.anomaly_params, self.k, self._pending_dipole)
+        self.state, wheel = self._advance(
+            self.state, np.asarray(wheel_cmd, float), np.asarray(dipole_cmd, float),
+            self.env.row(self.k), self.plant_params, self.max_dipole, self.step_s,
+            self.substeps, self.anomaly_params, self.k, self._pending_dipole)
         self.k += 1
         return wheel
+
+
+VECTORS_NEEDED = 2
+_SAMPLE_VALID = (MAG_OK, HOR_OK, SUN_OK, STAR_OK)
+_NONE_EXCLUDED = bytes(len(SENSORS))
 
 
 class FlightSoftware:
     """On-board software of one satellite: EKF, control, sensor exclusions and recovery.
 
     Recovery modes (thesis chapter 7): `ignore` leaves an excluded sensor out from the next
-    update on; `reset` also re-runs the buffered last N samples without it, from the state
-    saved N steps back; `combination` ignores, and resets only once the same sensor has been
-    excluded `combination_after` times.
+    update on; `reset` also goes back to the state saved before the oldest of the last N
+    buffered samples and runs them again without the sensor, each with the actuator commands
+    that were really applied after it (the estimate of the past changes; what was commanded
+    then does not), and when the sensor is restored runs them again with it back in, since
+    the diagnosis restores a sensor only after its recent readings were found normal;
+    `combination` ignores, and resets only once the same sensor has been excluded
+    `combination_after` times. An exclusion that lapses (its lease ran out, or it had to be
+    lifted to keep the attitude observable) ends without a re-run: nobody vouched for the
+    buffered readings.
     """
 
     RECOVERY_MODES = ("ignore", "reset", "combination")
@@ -153,69 +178,164 @@ class FlightSoftware:
             max_dipole_am2=float(sc.magnetorquer_max_dipole_am2),
             wheel_inertia=float(sc.wheel_inertia_kg_m2), star_ref_eci=STAR_REFERENCE_ECI,
         )
+        self._initial_rate_sigma = float(est.initial_rate_sigma_rad_s)
         # initial estimate: off by [initial] attitude_error_deg about a random axis from the
         # nadir attitude, rate assumed at rest in the orbit frame
         rng = np.random.default_rng([int(scenario.run.seed), 2**31 - 2])
         angle = np.deg2rad(scenario.initial.attitude_error_deg)
         q_hat = np.concatenate([np.sin(angle / 2) * _random_axis(rng), [np.cos(angle / 2)]])
-        omega_o = self.env.rows(0, 1)[0][env.OMEGA_O]
+        omega_o = self.env.row(0)[env.OMEGA_O]
         w_hat = quat_to_dcm(q_hat) @ np.array([0.0, -omega_o, 0.0])
-        p0 = np.diag([est.initial_rate_sigma_rad_s**2] * 3 + [(angle / 2) ** 2 + 1e-6] * 4)
+        p0 = np.diag([self._initial_rate_sigma**2] * 3 + [(angle / 2) ** 2 + 1e-6] * 4)
         self.state: FswState = new_state(np.concatenate([w_hat, q_hat]), p0)
         self.out = new_output()
         self.k = 0
         self.recovery = recovery
         self.combination_after = combination_after
         self.exclusions_seen = dict.fromkeys(SENSORS, 0)
-        self._buffer: deque = deque(maxlen=max(1, buffer_steps))
+        self.resets = 0
+        self._reset_sensors: set[str] = set()
+        n = max(1, buffer_steps)
+        self._ring = new_ring(n)  # the reset buffer: state before each buffered sample,
+        self._samples = np.zeros((n, SAMPLE_SIZE))  # the sample,
+        self._applied = np.zeros((n, 6))  # the wheel torque and dipole commanded after it,
+        self._steps = np.zeros(n, dtype=np.int64)  # its step
+        self._buffered = 0
+        self._next_slot = 0
+        row = self.env.row(0)
+        zero = np.zeros(SAMPLE_SIZE)
+        self._step = bind(fsw_step, self.state, self.params, zero, row, self.out)
+        self._buffered_step = bind(buffered_step, self.state, self.params, zero, row, self.out,
+                                   self._ring, self._samples, self._applied, 0)
+        self._replay = bind(fsw_replay_step, self.state, self.params, zero, row, self.out,
+                            np.zeros(3), np.zeros(3))
+        self._save = bind(save_state, self.state, self._ring, 0)
+        self._load = bind(load_state, self._ring, 0, self.state)
 
     def step(self, k: int, sample: np.ndarray):
         """Run the flight software on step k's sample; commands are in self.state after."""
-        if self.recovery != "ignore":
-            self._buffer.append((k, np.array(sample, dtype=float), _copy_state(self.state)))
-        fsw_step(self.state, self.params, np.asarray(sample, dtype=float),
-                 self.env.rows(k, 1)[0], self.out)
+        sample = np.asarray(sample, dtype=float)
+        if self.recovery == "ignore":
+            self._step(self.state, self.params, sample, self.env.row(k), self.out)
+        else:
+            slot = self._next_slot
+            self._buffered_step(self.state, self.params, sample, self.env.row(k), self.out,
+                                self._ring, self._samples, self._applied, slot)
+            self._steps[slot] = k
+            self._next_slot = (slot + 1) % self._steps.size
+            self._buffered = min(self._buffered + 1, self._steps.size)
         self.k = k + 1
 
-    def set_excluded(self, sensor: str, excluded: bool) -> bool:
-        """Exclude or restore a sensor; returns whether the past was re-run (reset)."""
-        index = SENSORS.index(sensor)
-        was = bool(self.state.excluded[index])
-        self.state.excluded[index] = excluded
-        if not excluded or was:
+    def start_mid_pass(self, k: int, sample: np.ndarray) -> bool:
+        """Before a first sample that is not the pass's first (a restarted or late estimator):
+        the scenario's initial estimate is for step 0, so start from TRIAD on the two most
+        precise valid vectors of this sample instead. False if it has fewer than two."""
+        row = self.env.row(k)
+        a_io = row[env.A_IO].reshape(3, 3)
+        b_o = a_io @ row[env.B]
+        candidates = []
+        for index, (vec, ok, ref) in enumerate((
+                (sample[MAG], MAG_OK, b_o), (sample[HOR], HOR_OK, np.array([0.0, 0.0, 1.0])),
+                (sample[SUN], SUN_OK, a_io @ row[env.SUN]))):
+            if sample[ok] != 0.0:
+                candidates.append((self.params.sensor_sigma[index], vec, ref))
+        if len(candidates) < 2:
             return False
-        self.exclusions_seen[sensor] += 1
-        reset = self.recovery == "reset" or (
-            self.recovery == "combination"
-            and self.exclusions_seen[sensor] >= self.combination_after)
-        if reset and self._buffer:
+        (sigma1, v1, r1), (sigma2, v2, r2) = sorted(candidates, key=lambda c: c[0])[:2]
+        try:
+            a = triad(v1, v2, r1, r2)
+        except ValueError:
+            return False
+        q = dcm_to_quat(a)
+        half_angle = max(3.0 * sigma2, np.deg2rad(1.0)) / 2.0
+        self.state.x[0:3] = a @ np.array([0.0, -row[env.OMEGA_O], 0.0])
+        self.state.x[3:7] = q
+        self.state.p[...] = np.diag([self._initial_rate_sigma**2] * 3 + [half_angle**2] * 4)
+        return True
+
+    def any_excluded(self) -> bool:
+        return self.state.excluded.tobytes() != _NONE_EXCLUDED
+
+    def excluded(self) -> list[str]:
+        if not self.any_excluded():
+            return []
+        return [name for i, name in enumerate(SENSORS) if self.state.excluded[i]]
+
+    def set_excluded(self, sensor: str, excluded: bool, rerun: bool = True) -> bool:
+        """Exclude or restore a sensor; returns whether the buffer was run again (reset).
+        `rerun=False` is a lapse: the flag changes, the past is left as it is."""
+        index = SENSORS.index(sensor)
+        if bool(self.state.excluded[index]) == excluded:
+            return False
+        self.state.excluded[index] = excluded
+        if excluded:
+            self.exclusions_seen[sensor] += 1
+            reset = self.recovery == "reset" or (
+                self.recovery == "combination"
+                and self.exclusions_seen[sensor] >= self.combination_after)
+            if reset:
+                self._reset_sensors.add(sensor)
+        else:
+            reset = sensor in self._reset_sensors
+            self._reset_sensors.discard(sensor)
+        if reset and rerun and self._buffered:
             self._rerun_buffer()
-        return reset
+            return True
+        return False
 
     def _rerun_buffer(self):
-        """EKF-reset: back to the state before the oldest buffered sample, then through the
-        buffered samples again with the current exclusions."""
-        first_k, _, saved = self._buffer[0]
-        excluded = self.state.excluded.copy()
-        for name, array in zip(saved._fields, saved):
-            getattr(self.state, name)[...] = array
-        self.state.excluded[:] = excluded
-        for k, sample, _ in list(self._buffer):
-            fsw_step(self.state, self.params, sample, self.env.rows(k, 1)[0], self.out)
+        """EKF reset: back to the state before the oldest buffered sample, then through the
+        buffered samples again with the current exclusions and the applied commands. Each
+        entry's saved state becomes the re-estimated one, so a later reset starts from it."""
+        n = self._steps.size
+        oldest = (self._next_slot - self._buffered) % n
+        self._load(self._ring, oldest, self.state)
+        for j in range(self._buffered):
+            slot = (oldest + j) % n
+            if j:
+                self._save(self.state, self._ring, slot)
+            self._replay(self.state, self.params, self._samples[slot],
+                         self.env.row(int(self._steps[slot])), self.out,
+                         self._applied[slot, 0:3], self._applied[slot, 3:6])
+        self.resets += 1
 
-    def observable_without(self, sensor: str) -> bool:
-        """Would the attitude stay observable with `sensor` excluded too? It needs two
-        non-parallel reference vectors: two vector sensors, or the star tracker (two stars)."""
-        vectors = 0
+    def valid_vectors(self, valid, excluded) -> int:
+        """Reference vectors the EKF would have: each valid, not excluded vector sensor gives
+        one, the star tracker two."""
+        count = 0
         for i, name in enumerate(SENSORS):
-            if name == sensor or self.state.excluded[i]:
-                continue
-            if name == "star_tracker":
-                vectors += 2 if self.star_tracker else 0
-            else:
-                vectors += 1
-        return vectors >= 2
+            if valid[i] and not excluded[i]:
+                count += 2 if i == STAR_TRACKER else 1
+        return count
 
+    def observable_without(self, sensor: str) -> tuple[bool, str]:
+        """Would the attitude stay observable with `sensor` excluded too, with the sensors
+        valid at the last sample? It needs two non-parallel reference vectors. (ok, why)"""
+        excluded = self.state.excluded.copy()
+        excluded[SENSORS.index(sensor)] = True
+        left = self.valid_vectors(self.out.valid, excluded)
+        if left >= VECTORS_NEEDED:
+            return True, ""
+        notes = [f"{n} excluded" if excluded[i] and n != sensor else f"{n} not valid now"
+                 for i, n in enumerate(SENSORS)
+                 if n != sensor and (excluded[i] or not self.out.valid[i])
+                 and (n != "star_tracker" or self.star_tracker)]
+        return False, (f"excluding {sensor} would leave {left} valid reference vector"
+                       f"{'' if left == 1 else 's'} ({', '.join(notes)}); the attitude needs "
+                       f"{VECTORS_NEEDED}")
 
-def _copy_state(state: FswState) -> FswState:
-    return FswState(*(np.array(a, copy=True) for a in state))
+    def lift_for_observability(self, sample: np.ndarray) -> list[str]:
+        """Before a sample: lift exclusions (lapses, no re-run) while the sensors valid in it,
+        minus the excluded ones, would give fewer than two reference vectors."""
+        if not self.any_excluded():
+            return []
+        valid = [sample[i] != 0.0 for i in _SAMPLE_VALID]
+        lifted = []
+        for i, name in enumerate(SENSORS):
+            if self.valid_vectors(valid, self.state.excluded) >= VECTORS_NEEDED:
+                break
+            if self.state.excluded[i] and valid[i]:
+                self.set_excluded(name, False, rerun=False)
+                lifted.append(name)
+        return lifted
+

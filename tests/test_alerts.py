@@ -1,8 +1,10 @@
-"""The alert state machine on synthetic detector decisions: transitions and the number of
-emissions, including "nothing changed, nothing emitted"."""
+"""The alert state machine on synthetic detector decisions (transitions, the number of
+emissions, including "nothing changed, nothing emitted", and which sensors it wants out), the
+chi-square detector's persistence and gross rules, and the exclusion reconciler."""
 
 from fdir.models.baseline import Decision, InnovationChiSquare, chi2_3dof_quantile
 from fdir.service.alerts import AlertMachine, AlertPolicy, severity_of
+from fdir.service.exclusions import Exclusions
 
 T = 10.0
 
@@ -15,58 +17,115 @@ def decision(sun=None, mag=1.0, failing=()):
     return Decision(statistic=stats, failing=set(failing), isolated=isolated, threshold=T)
 
 
+def machine(**policy):
+    ids = iter(range(1000))
+    return AlertMachine("test", lambda sensor: f"{sensor}-{next(ids)}", AlertPolicy(**policy))
+
+
 def test_chi2_quantile_matches_tables():
     assert abs(chi2_3dof_quantile(0.95) - 7.815) < 1e-3
     assert abs(chi2_3dof_quantile(0.999) - 16.266) < 1e-3
 
 
-def test_transitions_and_emissions():
-    m = AlertMachine("sat-1", "test", AlertPolicy(clear_steps=3, clear_fraction=0.5))
-    events, commands = m.step(0, 0, decision(sun=2.0))
-    assert events == [] and commands == []  # nothing changed, nothing emitted
-    events, commands = m.step(1, 1, decision(sun=25.0, failing=["sun_sensor"]))
+def test_transitions_emissions_and_what_is_wanted_out():
+    m = machine(clear_steps=3, clear_fraction=0.5)
+    assert m.step(decision(sun=2.0)) == []  # nothing changed, nothing emitted
+    events = m.step(decision(sun=25.0, failing=["sun_sensor"]))
     assert [e["event"] for e in events] == ["opened"] and events[0]["severity"] == "WATCH"
-    assert commands == []  # WATCH does not exclude
-    events, commands = m.step(2, 2, decision(sun=25.0, failing=["sun_sensor"]))
-    assert events == [] and commands == []  # still open, same severity: silence
-    events, commands = m.step(3, 3, decision(sun=500.0, failing=["sun_sensor"]))
+    assert m.wanted() == {}  # WATCH does not exclude
+    assert m.step(decision(sun=25.0, failing=["sun_sensor"])) == []  # same severity: silence
+    events = m.step(decision(sun=500.0, failing=["sun_sensor"]))
     assert [(e["event"], e["severity"]) for e in events] == [("updated", "DISTRESS")]
-    assert [c["action"] for c in commands] == ["exclude"]
-    events, commands = m.step(4, 4, decision(sun=None))  # no reading (eclipse): no evidence
-    assert events == [] and commands == []
-    for k in (5, 6):
-        events, commands = m.step(k, k, decision(sun=1.0))
-        assert commands == []
+    assert list(m.wanted()) == ["sun_sensor"]
+    assert m.step(decision(sun=None)) == []  # no reading (eclipse): no evidence
+    for _ in range(2):
         # the peak of the window still holds the severity: no update, no close yet
-        assert events == []
-    events, commands = m.step(7, 7, decision(sun=1.0))
-    assert [e["event"] for e in events] == ["closed"]
-    assert [c["action"] for c in commands] == ["restore"]
-    events, commands = m.step(8, 8, decision(sun=1.0))
-    assert events == [] and commands == []
+        assert m.step(decision(sun=1.0)) == []
+        assert list(m.wanted()) == ["sun_sensor"]
+    events = m.step(decision(sun=1.0))
+    assert [e["event"] for e in events] == ["closed"] and m.wanted() == {}
+    assert m.step(decision(sun=1.0)) == []
 
 
 def test_hysteresis_a_reading_between_clear_and_open_levels_keeps_it_open():
-    m = AlertMachine("sat-1", "test", AlertPolicy(clear_steps=2, clear_fraction=0.5))
-    m.step(0, 0, decision(sun=40.0, failing=["sun_sensor"]))
-    for k in range(1, 10):
-        events, _ = m.step(k, k, decision(sun=7.0))  # below the threshold, above half of it
+    m = machine(clear_steps=2, clear_fraction=0.5)
+    m.step(decision(sun=40.0, failing=["sun_sensor"]))
+    for _ in range(1, 10):
+        events = m.step(decision(sun=7.0))  # below the threshold, above half of it
         assert all(e["event"] != "closed" for e in events)
     assert "sun_sensor" in m.open
 
 
-def test_only_the_isolated_sensor_opens_an_alert():
-    m = AlertMachine("sat-1", "test")
-    events, _ = m.step(0, 0, decision(sun=1e6, mag=50.0, failing=["sun_sensor", "magnetometer"]))
+def test_only_the_isolated_sensor_opens_an_alert_and_ids_are_new_each_time():
+    m = machine(clear_steps=1)
+    events = m.step(decision(sun=1e6, mag=50.0, failing=["sun_sensor", "magnetometer"]))
     assert [(e["event"], e["sensor"], e["severity"]) for e in events] == [
         ("opened", "sun_sensor", "CRITICAL")]
+    first = events[0]["alert_id"]
+    m.step(decision(sun=0.0, mag=0.0))
+    again = m.step(decision(sun=1e6, failing=["sun_sensor"]))
+    assert again[0]["event"] == "opened" and again[0]["alert_id"] != first
 
 
-def test_k_of_n_persistence():
+def test_a_resumed_alert_keeps_its_id_and_wants_its_sensor_out():
+    m = machine()
+    event = m.resume("sun_sensor", "old-id", "CRITICAL", T)
+    assert event["event"] == "resumed" and event["alert_id"] == "old-id"
+    assert list(m.wanted()) == ["sun_sensor"]
+    assert m.step(decision(sun=1e6, failing=["sun_sensor"])) == []  # no second alert
+
+
+def test_persistence_debounces_marginal_innovations_only():
     d = InnovationChiSquare(probability=0.999, k=3, n=5)
-    big = {"residual": [0.1, 0.0, 0.0], "covariance": [[1e-6, 0, 0], [0, 1e-6, 0], [0, 0, 1e-6]],
-           "valid": True}
-    small = {"residual": [0.0, 0.0, 0.0], "covariance": big["covariance"], "valid": True}
-    verdicts = [d.update({"sun_sensor": e}).isolated for e in (big, small, big, small, big)]
+    cov = [[1e-6, 0, 0], [0, 1e-6, 0], [0, 0, 1e-6]]
+
+    def estimate(residual):
+        return {"innovations": {"sun_sensor": {"residual": residual, "covariance": cov,
+                                               "valid": True, "applied": True}}}
+
+    marginal = [0.005, 0.0, 0.0]  # NIS 25: above the threshold (16.3), below 10x
+    quiet = [0.0, 0.0, 0.0]
+    verdicts = [d.update(estimate(e)).isolated for e in (marginal, quiet, marginal, quiet,
+                                                         marginal)]
     assert verdicts == [None, None, None, None, "sun_sensor"]
+    fresh = InnovationChiSquare(probability=0.999, k=3, n=5)
+    gross = [0.1, 0.0, 0.0]  # NIS 10 000: acted on at once
+    assert fresh.update(estimate(gross)).isolated == "sun_sensor"
     assert severity_of(2.0) == "WATCH" and severity_of(1e4) == "CRITICAL"
+
+
+def _estimate(t_s, excluded=(), leases=None):
+    from datetime import datetime, timedelta, timezone
+    at = datetime(2026, 6, 21, tzinfo=timezone.utc) + timedelta(seconds=t_s)
+    return {"time": at.isoformat().replace("+00:00", "Z"), "excluded": list(excluded),
+            "leases": leases or {}, "source": {"session": "s", "sequence": int(t_s)}}
+
+
+class _Alert:
+    alert_id, reason = "a-1", "CRITICAL"
+
+
+def test_reconciler_sends_what_differs_retries_renews_and_restores_only_what_is_out():
+    ids = iter(range(1000))
+    x = Exclusions("sat", "diag", lambda: f"c{next(ids)}", lease_s=60, retry_after_s=5)
+    want = {"sun_sensor": _Alert()}
+    [first] = x.reconcile(_estimate(0), want, "v")
+    assert (first["action"], first["sensor"]) == ("exclude", "sun_sensor")
+    assert first["expires_at"] == "2026-06-21T00:01:00Z"
+    x.on_reply(first, None)  # no reply: the same command again, same id
+    [again] = x.reconcile(_estimate(1), want, "v")
+    assert again["command_id"] == first["command_id"]
+    x.on_reply(again, {"status": "refused"})
+    assert x.reconcile(_estimate(2), want, "v") == []  # refused: wait retry_after_s
+    [retry] = x.reconcile(_estimate(7), want, "v")
+    assert retry["command_id"] != first["command_id"]
+    x.on_reply(retry, {"status": "ack"})
+    lease = {"sun_sensor": "2026-06-21T00:01:07Z"}
+    assert x.reconcile(_estimate(8, ["sun_sensor"], lease), want, "v") == []
+    [renew] = x.reconcile(_estimate(40, ["sun_sensor"], lease), want, "v")  # 27 s left
+    assert renew["action"] == "exclude" and "renewal" in renew["reason"]
+    x.on_reply(renew, {"status": "ack"})
+    [restore] = x.reconcile(_estimate(41, ["sun_sensor"], lease), {}, "v")
+    assert restore["action"] == "restore" and restore["alert_id"] is None
+    x.on_reply(restore, {"status": "ack"})
+    assert x.reconcile(_estimate(42), {}, "v") == []  # not excluded: no restore

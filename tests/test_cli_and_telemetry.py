@@ -9,7 +9,9 @@ import jsonschema
 import numpy as np
 
 from fdir.service.mcap_io import read_messages
-from fdir.simulator import telemetry
+from fdir import telemetry
+from fdir.service.messages import sample_array, step_messages
+from fdir.simulator.spacecraft import SENSORS
 
 SUMMARY_FIELDS = {"steps", "sim_seconds", "wall_seconds", "steps_per_second",
                   "attitude_error_deg", "pointing_error_deg"}
@@ -54,6 +56,20 @@ def test_bad_scenario_is_a_clear_error_not_a_traceback(tmp_path):
     assert "unknown key 'orbitz'" in done.stderr and "Traceback" not in done.stderr
 
 
+def test_the_wire_names_the_sensors_in_the_kernels_order():
+    assert telemetry.SENSORS == SENSORS
+
+
+def test_encode_refuses_non_finite_numbers_and_keeps_real_nulls():
+    assert telemetry.encode({"a": None, "b": "null"}) == b'{"a":null,"b":"null"}'
+    for bad in (float("nan"), float("inf")):
+        try:
+            telemetry.encode({"x": [1.0, bad]})
+        except ValueError:
+            continue
+        raise AssertionError(f"{bad} encoded")
+
+
 def test_key_expressions():
     assert telemetry.key("cubesat-1", "estimate") == "fdir/@v1/cubesat-1/estimate"
     for bad in ("CubeSat", "a/b", ""):
@@ -67,11 +83,11 @@ def test_key_expressions():
 def test_messages_reflect_the_records(run_records):
     sim, rec = run_records(orbits=1.0)
     i = 1234
-    messages = telemetry.step_messages(rec, i, "cubesat-1", sim.epoch)
+    messages = step_messages(rec, i, "cubesat-1", sim.epoch)
     assert messages["sensors"]["sequence"] == i
     assert np.allclose(messages["estimate"]["quaternion"], rec.x[i, 3:7])
     truth_q = np.array(messages["truth"]["quaternion"])
     error = np.degrees(2 * np.arccos(min(1.0, abs(truth_q @ messages["estimate"]["quaternion"]))))
     assert abs(error - rec.attitude_error_deg()[i]) < 1e-6
-    assert np.array_equal(telemetry.sample_array(messages["sensors"]), rec.sample[i])
+    assert np.array_equal(sample_array(messages["sensors"]), rec.sample[i])
     jsonschema.validate(messages["estimate"], telemetry.SCHEMAS["estimate"])

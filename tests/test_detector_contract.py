@@ -7,24 +7,23 @@ from fdir.models import DETECTORS
 from fdir.models.baseline import Decision
 from fdir.simulator.scenario import from_dict
 from fdir.simulator.simulation import Simulation
-from fdir.simulator import telemetry
+from fdir.service.messages import step_messages
 
 
-def _innovations(seconds, anomaly=None):
+def _estimates(seconds, anomaly=None):
     data = {"run": {"duration_s": seconds}}
     if anomaly:
         data["anomaly"] = [anomaly]
     sc = from_dict(data)
     rec = Simulation(sc).run()
-    return [telemetry.step_messages(rec, i, sc.satellite_id, sc.epoch)["estimate"]["innovations"]
-            for i in range(len(rec))]
+    return [step_messages(rec, i, sc.satellite_id, sc.epoch)["estimate"] for i in range(len(rec))]
 
 
 @pytest.fixture(scope="module")
 def passes():
-    return {"nominal": _innovations(1500),
-            "dropout": _innovations(1500, {"kind": "dropout", "sensor": "horizon_sensor"}),
-            "bias": _innovations(1500, {"kind": "bias", "sensor": "magnetometer",
+    return {"nominal": _estimates(1500),
+            "dropout": _estimates(1500, {"kind": "dropout", "sensor": "horizon_sensor"}),
+            "bias": _estimates(1500, {"kind": "bias", "sensor": "magnetometer",
                                         "bias_deg": 8.0, "start_s": 1000})}
 
 

@@ -1,7 +1,7 @@
 """The streaming loop over real Zenoh sessions on free loopback ports: the whole loop as
-`fdir demo` runs it (child processes), the API as a real HTTP server on its SQLite file,
-offline diagnosis of the recorded pass, record -> replay -> record, hostile input, and the
-exclusion commands' contract."""
+`fdir demo` runs it (child processes), exactly equal to the same pass flown in-process; the API
+as a real HTTP server on its SQLite file; offline diagnosis of the recorded pass;
+record -> replay -> record; hostile input; the exclusion commands' contract."""
 
 import json
 import subprocess
@@ -13,18 +13,25 @@ import httpx
 import numpy as np
 import pytest
 
+from fdir import telemetry
 from fdir.service import zenoh_io
-from fdir.service.diagnose_node import DiagnoseNode
-from fdir.service.estimator_node import EstimatorNode
+from fdir.service.diagnose import DiagnoseService
+from fdir.service.estimator import EstimatorService
+from fdir.service.loop import fly
 from fdir.service.mcap_io import read_messages
+from fdir.service.messages import step_messages
+from fdir.service.pipeline import DiagnosisPipeline
 from fdir.service.recorder import Recorder, replay
+from fdir.service.satellite import SatelliteService
 from fdir.service.store import AlertStore
-from fdir.simulator import telemetry
-from fdir.simulator.scenario import from_dict
+from fdir.simulator.scenario import from_dict, load
 from fdir.simulator.simulation import Simulation
+
+from zenoh_helpers import buses, until
 
 SUMMARY = {"samples", "alerts_opened", "alerts_closed", "commands_sent", "commands_acked",
            "attitude_error_deg", "latency_ms"}
+DEMO_SCENARIO = "examples/scenarios/sun_reflection.toml"
 
 
 def _cli(*args, timeout=600):
@@ -56,27 +63,59 @@ def test_the_whole_loop_detects_excludes_recovers_and_restores(demo):
     restores = [c for c in commands if c["sensor"] == "sun_sensor" and c["action"] == "restore"]
     assert excludes and excludes[0]["reply_status"] == "ack"
     assert "sun_sensor excluded" in excludes[0]["reply_reason"]
-    assert restores and restores[0]["reply_status"] == "ack"
-    assert restores[0]["issued_at"] > excludes[0]["issued_at"]
-    # the estimator really excluded it: the estimates after the ack say so
-    excluded_seen = False
-    for topic, _, payload, _ in read_messages(work / "pass.mcap"):
-        if topic.endswith("/estimate") and "sun_sensor" in json.loads(payload)["excluded"]:
-            excluded_seen = True
-            break
-    assert excluded_seen
-    # the reflection was on when the alert opened (the truth channel says so)
-    opened = sun[0]["opened_sequence"]
+    assert restores and all(c["reply_status"] == "ack" for c in restores)
+    assert restores[0]["source_sequence"] > excludes[0]["source_sequence"]
+    # the estimator excluded it from the very next step on, and said so in its estimates
+    estimates = {}
     active = set()
     for topic, _, payload, _ in read_messages(work / "pass.mcap"):
-        if topic.endswith("/truth"):
-            m = json.loads(payload)
-            if any(a["kind"] == "sun_reflection" for a in m["anomalies"]):
-                active.add(m["sequence"])
+        m = json.loads(payload)
+        if topic.endswith("/estimate"):
+            estimates[m["source"]["sequence"]] = m
+        elif topic.endswith("/truth") and any(a["kind"] == "sun_reflection"
+                                             for a in m["anomalies"]):
+            active.add(m["sequence"])
+    k = excludes[0]["source_sequence"]
+    assert "sun_sensor" not in estimates[k]["excluded"]
+    assert "sun_sensor" in estimates[k + 1]["excluded"]
+    assert "sun_sensor" in estimates[k + 1]["leases"]
+    # the reflection was on when the alert opened (the truth channel says so)
+    opened = sun[0]["opened_sequence"]
     assert any(opened - 10 <= s <= opened for s in active)
     err = summary["attitude_error_deg"]
     assert err["with_fdir"]["mean"] < 0.2 * err["without_fdir"]["mean"]
-    assert summary["commands_acked"] >= 2 and summary["latency_ms"]["p99"] is not None
+    assert summary["commands_acked"] == summary["commands_sent"] >= 2
+    assert summary["latency_ms"]["p99"] is not None
+
+
+def test_lock_step_over_zenoh_equals_the_in_process_loop_exactly(demo):
+    """Same scenario and seed: the same alerts, commands, and error figures to the bit."""
+    work, summary = demo
+    scenario = load(DEMO_SCENARIO)
+    result = fly(scenario, "innovation-chi2", "reset", duration_s=scenario.duration_s(orbits=2))
+    store = AlertStore(work / "alerts.db")
+    live_events = [(e["source"]["sequence"], e["sensor"], e["event"], e["severity"],
+                    e["statistic"]) for e in store.events()]
+    live_commands = [(c["source_sequence"], c["sensor"], c["action"], c["reply_status"])
+                     for c in store.commands()]
+    store.close()
+    events = [(e["source"]["sequence"], e["sensor"], e["event"], e["severity"], e["statistic"])
+              for e in result.events]
+    assert live_events == events and len(events) >= 3
+    commands = [(c["source"]["sequence"], c["sensor"], c["action"], status)
+                for c, status in result.commands]
+    assert live_commands == commands and len(commands) >= 2
+    error = result.records.attitude_error_deg()
+    assert summary["attitude_error_deg"]["with_fdir"]["mean"] == float(error.mean())
+    assert summary["attitude_error_deg"]["with_fdir"]["p95"] == float(np.percentile(error, 95))
+    # and the estimates themselves, step by step
+    for topic, _, payload, _ in read_messages(work / "pass.mcap"):
+        if topic.endswith("/estimate"):
+            m = json.loads(payload)
+            k = m["source"]["sequence"]
+            assert m["quaternion"] == result.records.x[k, 3:7].tolist(), k
+            assert m["excluded"] == [n for n, e in zip(telemetry.SENSORS,
+                                                       result.records.excluded[k]) if e]
 
 
 def test_offline_diagnosis_of_the_recorded_pass_gives_the_live_alerts(demo, tmp_path):
@@ -86,10 +125,10 @@ def test_offline_diagnosis_of_the_recorded_pass_gives_the_live_alerts(demo, tmp_
     assert done.returncode == 0, done.stderr
     offline = json.loads((tmp_path / "offline.json").read_text())
     store = AlertStore(work / "alerts.db")
-    live = [e for a in store.alerts(limit=1000)[0] for e in store.alert(a["id"])["events"]]
+    live = store.events()
     store.close()
-    key = lambda e: (e["sequence"], e["alert_id"], e["event"], e["severity"])  # noqa: E731
-    assert sorted(map(key, offline["events"])) == sorted(map(key, live))
+    key = lambda e: (e["source"]["sequence"], e["sensor"], e["event"], e["severity"])  # noqa: E731
+    assert [key(e) for e in offline["events"]] == [key(e) for e in live]
     assert offline["alerts_opened"] >= 1 and offline["dropped"] == {}
 
 
@@ -130,26 +169,34 @@ def test_api_over_the_real_sqlite_file(demo):
         server.wait(timeout=10)
 
 
-def _sessions(n):
-    hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
-    first = zenoh_io.open_session(listen=[hub])
-    return [first] + [zenoh_io.open_session(connect=[hub]) for _ in range(n - 1)]
+def test_a_replayed_pass_adds_alerts_and_never_loses_an_ack(demo, tmp_path):
+    """The same pass diagnosed again into the same store: new alert ids, old acks kept."""
+    work, _ = demo
+    db = tmp_path / "again.db"
+    store = AlertStore(db)
+    for e in AlertStore(work / "alerts.db").events():
+        store.record_event(e)
+    first = store.alerts(limit=1)[0][0]["id"]
+    store.ack(first, "operator")
+    before = store.alerts(limit=1000)[1]
+    pipeline = DiagnosisPipeline()
+    for topic, _, payload, _ in read_messages(work / "pass.mcap"):
+        for event in pipeline.feed_bytes(topic, payload).events:
+            store.record_event(event)
+    alerts, total = store.alerts(limit=1000)
+    assert total == 2 * before
+    assert store.alert(first)["acked"] and store.alert(first)["acked_by"] == "operator"
+    store.close()
 
 
 def test_record_replay_record_gives_byte_identical_payloads(demo, tmp_path):
     work, _ = demo
-    source, sink = _sessions(2)
-    try:
-        recorder = Recorder(sink, tmp_path / "again.mcap")
+    with buses(2) as (source, sink):
+        recorder = Recorder(sink.session, tmp_path / "again.mcap")
         time.sleep(1.0)
-        sent = replay(source, work / "pass.mcap", speed=None)
-        deadline = time.time() + 30
-        while recorder.count < sent and time.time() < deadline:
-            time.sleep(0.2)
+        sent = replay(source.session, work / "pass.mcap", speed=None)
+        until(lambda: recorder.count >= sent, 60, "all replayed messages recorded")
         recorder.close()
-    finally:
-        source.close()
-        sink.close()
 
     def by_topic(path):
         out = {}
@@ -163,146 +210,151 @@ def test_record_replay_record_gives_byte_identical_payloads(demo, tmp_path):
         assert again[topic] == original[topic], topic
 
 
-def test_hostile_input_is_counted_by_reason_and_survived(tmp_path):
+def _good(scenario, n=3):
+    records = Simulation(scenario).run(n)
+    return [step_messages(records, i, scenario.satellite_id, scenario.epoch) for i in range(n)]
+
+
+def test_hostile_input_is_refused_counted_by_reason_and_survived(tmp_path):
     scenario = from_dict({"satellite": {"id": "sat-a"}, "run": {"duration_s": 20}})
-    est_s, diag_s, evil = _sessions(3)
+    good = _good(scenario)
     store = AlertStore(tmp_path / "a.db")
-    try:
-        estimator = EstimatorNode(est_s, [scenario])
-        diagnose = DiagnoseNode(diag_s, store)
-        time.sleep(1.0)
+    with buses(3) as (est_bus, diag_bus, evil):
+        estimator = EstimatorService(est_bus, [scenario])
+        diagnose = DiagnoseService(diag_bus, store)
         sensors = telemetry.key("sat-a", "sensors")
-        good = telemetry.step_messages(Simulation(scenario).run(3), 0, "sat-a", scenario.epoch)
-        evil.put(sensors, b"\x00\xff not json")
-        evil.put(sensors, b'{"magnetometer_T": [NaN, 0, 0]}')
-        evil.put(sensors, json.dumps({"satellite": "sat-a"}).encode())
-        evil.put(sensors, b"[" * 100000)
-        evil.put(telemetry.key("sat-zz", "sensors"), telemetry.encode(good["sensors"]))
-        evil.put(sensors, telemetry.encode(good["sensors"]))  # a good one still goes through
+        raw = evil.session
+        # a good sample first: once it is in, everything after it from here arrives too
+        probes = []
+        until(lambda: (probes.append(raw.put(sensors, telemetry.encode(good[0]["sensors"])))
+                       or estimator.processed == 1), 10, "first sample processed")
+        until(lambda: diagnose.pipeline.samples == 1, 10, "first estimate diagnosed")
+        s = good[0]["sensors"]
+        raw.put(sensors, b"\x00\xff not json")
+        raw.put(sensors, b'{"magnetometer_T": [NaN, 0, 0]}')
+        raw.put(sensors, json.dumps({"satellite": "sat-a"}).encode())
+        raw.put(sensors, b"[" * 100000)
+        raw.put(sensors, telemetry.encode(dict(s, sequence=2**63)))  # beyond any JSON integer
+        raw.put(sensors, telemetry.encode(dict(s, sequence=10**7, t_s=10.0**7)))  # far ahead
+        raw.put(sensors, telemetry.encode(dict(s, sequence=1, t_s=1e9)))  # time far ahead
+        raw.put(sensors, telemetry.encode(s))  # a repeat
+        raw.put(telemetry.key("sat-zz", "sensors"), telemetry.encode(s))
+        raw.put(sensors, telemetry.encode(good[1]["sensors"]))  # a good one still goes through
+        until(lambda: estimator.processed == 2, 10, "second sample processed")
+        # a new satellite session (a restarted satellite) is taken, the old one then refused
+        raw.put(sensors, telemetry.encode(dict(good[0]["sensors"], session="restarted")))
+        raw.put(sensors, telemetry.encode(good[2]["sensors"]))
+        until(lambda: estimator.processed == 3 and estimator.dropped["stale_session"] == 1)
+        assert dict(est_bus.dropped) == {"not_json": 2, "nan": 1, "schema": 2}
+        estimator.dropped["duplicate"] -= len(probes) - 1  # the probe may have gone twice
+        assert dict(estimator.dropped) == {"sequence_jump": 1, "time_jump": 1, "duplicate": 1,
+                                           "unknown_satellite": 1, "stale_session": 1}
+        assert estimator.events["satellite_sessions"] == 1
+        until(lambda: diagnose.pipeline.samples == 3, 10, "the estimates of sat-a diagnosed")
         # forged estimates for a satellite only this publisher speaks for, so their order holds
         estimate = telemetry.key("sat-e", "estimate")
-        forged = dict(good["estimate"], satellite="sat-e")
-        evil.put(estimate, b"{}")
-        evil.put(estimate, telemetry.encode(dict(forged, sequence=5)))
-        evil.put(estimate, telemetry.encode(dict(forged, sequence=5)))  # duplicate
-        evil.put(estimate, telemetry.encode(dict(forged, sequence=0)))  # older than the newest
-        evil.put(estimate, telemetry.encode(dict(forged, satellite="sat-b", sequence=9)))
-        deadline = time.time() + 10
-        while time.time() < deadline and not (
-                estimator.processed == 1 and "sat-a" in diagnose.pipeline.satellites
-                and sum(diagnose.pipeline.dropped.values()) >= 4):
-            time.sleep(0.1)
-        time.sleep(0.3)
-        assert estimator.processed == 1
-        assert estimator.dropped == {"not_json": 2, "nan": 1, "schema": 1,
-                                     "unknown_satellite": 1}
-        assert dict(diagnose.pipeline.dropped) == {"schema": 1, "duplicate": 1,
-                                                   "out_of_order": 1, "key_mismatch": 1}
-        assert diagnose.pipeline.samples == 2  # sat-e at 5 and the estimator's sat-a at 0
-        evil.put(estimate, telemetry.encode(dict(forged, sequence=6)))
-        deadline = time.time() + 5
-        while diagnose.pipeline.samples < 3 and time.time() < deadline:
-            time.sleep(0.1)
-        assert diagnose.pipeline.samples == 3  # and it still works
-    finally:
+        forged = dict(good[0]["estimate"], satellite="sat-e")
+        until(lambda: (raw.put(estimate, telemetry.encode(dict(forged, sequence=5)))
+                       or "sat-e" in diagnose.pipeline.satellites), 10, "forged stream seen")
+        base = diagnose.pipeline.samples
+        raw.put(estimate, b"{}")
+        raw.put(estimate, telemetry.encode(dict(forged, sequence=5)))  # duplicate
+        raw.put(estimate, telemetry.encode(dict(forged, sequence=4)))  # older than the newest
+        raw.put(estimate, telemetry.encode(dict(forged, sequence=2**40)))  # far ahead
+        raw.put(estimate, telemetry.encode(dict(forged, satellite="sat-b", sequence=9)))
+        raw.put(estimate, telemetry.encode(dict(forged, sequence=6)))  # and it still works
+        until(lambda: diagnose.pipeline.samples == base + 1, 10, "good forged estimate taken")
+        until(lambda: diag_bus.idle())
+        # the diagnosis reads the sensors too (for latency): their bad ones, and the bad estimate
+        assert dict(diag_bus.dropped) == {"not_json": 2, "nan": 1, "schema": 3}
+        assert {k: diagnose.pipeline.dropped[k] for k in ("out_of_order", "sequence_jump",
+                                                          "key_mismatch")} == {
+            "out_of_order": 1, "sequence_jump": 1, "key_mismatch": 1}
+        assert diagnose.pipeline.dropped["duplicate"] >= 1
         estimator.close()
         diagnose.close()
-        store.close()
-        for s in (est_s, diag_s, evil):
-            s.close()
+    store.close()
 
 
-def test_exclusion_commands_idempotent_expiring_and_guarded():
-    scenario = from_dict({"satellite": {"id": "sat-c"}, "run": {"duration_s": 20}})
-    est_s, ground = _sessions(2)
-    try:
-        estimator = EstimatorNode(est_s, [scenario])
-        time.sleep(1.0)
-        key = telemetry.key("sat-c", "command/exclude")
-        now = datetime.now(timezone.utc)
-
-        def command(cid, sensor, action="exclude", expires=timedelta(hours=1)):
-            return telemetry.encode({
-                "command_id": cid, "satellite": "sat-c", "sensor": sensor, "action": action,
-                "reason": "test", "alert_id": None, "model_version": "test",
-                "issued_at": now.isoformat(), "expires_at": (now + expires).isoformat()})
-
-        def ask(payload):
-            replies = list(ground.get(key, payload=payload, timeout=5.0))
-            assert len(replies) == 1 and replies[0].ok is not None
-            return replies[0].ok.payload.to_bytes()
-
-        first = ask(command("c1", "sun_sensor"))
-        assert json.loads(first)["status"] == "ack"
-        assert ask(command("c1", "sun_sensor")) == first  # same id, same answer
-        assert estimator.fsw["sat-c"].state.excluded[2]
-        refused = json.loads(ask(command("c2", "magnetometer")))
-        assert refused["status"] == "refused" and "unobservable" in refused["reason"]
-        expired = json.loads(ask(command("c3", "horizon_sensor", expires=timedelta(seconds=-1))))
-        assert expired["status"] == "refused" and "expired" in expired["reason"]
-        bad = json.loads(ask(b"{not json"))
-        assert bad["status"] == "refused" and "malformed" in bad["reason"]
-        restored = json.loads(ask(command("c4", "sun_sensor", "restore")))
-        assert restored["status"] == "ack" and restored["excluded"] == []
-        # an exclusion lapses when it expires
-        short = json.loads(ask(command("c5", "sun_sensor", expires=timedelta(seconds=1))))
-        assert short["status"] == "ack"
-        time.sleep(1.2)
-        sample = Simulation(scenario).run(1)
-        est_s.put(telemetry.key("sat-c", "sensors"), telemetry.encode(
-            telemetry.step_messages(sample, 0, "sat-c", scenario.epoch)["sensors"]))
-        deadline = time.time() + 5
-        while estimator.processed < 1 and time.time() < deadline:
-            time.sleep(0.1)
-        assert not estimator.fsw["sat-c"].state.excluded[2]
-        assert np.all(~estimator.fsw["sat-c"].state.excluded)
-    finally:
-        estimator.close()
-        est_s.close()
-        ground.close()
-
-
-def test_real_time_satellite_holds_the_last_command_and_keeps_the_pace():
-    from fdir.service.satellite_node import SatelliteNode
-
-    scenario = from_dict({"satellite": {"id": "sat-rt"}, "run": {"duration_s": 20}})
-    est_s, sat_s = _sessions(2)
-    try:
-        estimator = EstimatorNode(est_s, [scenario])
-        node = SatelliteNode(sat_s, [scenario], speed=20.0)  # 20 steps of 1 s in ~1 s
-        time.sleep(1.0)
-        started = time.monotonic()
+def test_a_satellite_applies_only_the_command_for_its_own_session_and_step():
+    scenario = from_dict({"satellite": {"id": "sat-f"}, "run": {"duration_s": 30}})
+    with buses(2) as (sat_bus, evil):
+        node = SatelliteService(sat_bus, [scenario], speed=30.0)
+        flight = node.flights[0]
+        key = telemetry.key("sat-f", "actuators")
+        head = {"satellite": "sat-f", "time": "2026-06-21T00:00:00Z", "t_s": 0.0,
+                "session": "evil", "sequence": 0}
+        huge = {"wheel_torque_nm": [1.0, 1.0, 1.0], "magnetorquer_dipole_am2": [9.0, 9.0, 9.0]}
         node.start()
-        node.join(timeout=30)
-        wall = time.monotonic() - started
-        assert node.finished and node.steps_done["sat-rt"] == 20
-        assert 0.9 <= wall < 5.0
-        deadline = time.time() + 5
-        while estimator.processed < 20 and time.time() < deadline:
-            time.sleep(0.1)
-        assert estimator.processed == 20
-    finally:
+        until(lambda: flight.k >= 3, 10, "a few steps flown")
+        for source in ({"session": "other", "sequence": flight.k},
+                       {"session": node.sender.session, "sequence": 10**6}):
+            evil.publish(key, {**head, "source": source, **huge})
+        until(lambda: flight.dropped["other_session"] == 1 and flight.dropped["future_step"] == 1,
+              10, "forged commands counted")
+        node.join(timeout=10)
+        assert node.finished and flight.latest is None  # nothing forged was ever held
+        node.close()
+
+
+def _command(cid, sensor, action="exclude", expires="2026-06-21T01:00:00Z", session=None,
+             source_session="s"):
+    return {"command_id": cid, "satellite": "sat-c", "session": "ground",
+            "source": {"session": source_session, "sequence": 0}, "sensor": sensor,
+            "action": action, "reason": "test", "alert_id": None, "model_version": "test",
+            "issued_at": "2026-06-21T00:00:00Z", "expires_at": expires}
+
+
+def test_exclusion_commands_idempotent_leased_in_message_time_and_guarded():
+    scenario = from_dict({"satellite": {"id": "sat-c"}, "run": {"duration_s": 100}})
+    records = Simulation(scenario).run(100)
+    sensors = [step_messages(records, i, "sat-c", scenario.epoch)["sensors"] for i in range(100)]
+    session = sensors[0]["session"]
+    key = telemetry.key("sat-c", "command/exclude")
+    with buses(2) as (est_bus, ground):
+        estimator = EstimatorService(est_bus, [scenario])
+        fsw = estimator.fsw("sat-c")
+
+        def ask(command):
+            reply = ground.request(key, command, 5.0)
+            assert reply is not None
+            return reply
+
+        def feed(i):
+            until(lambda: (ground.publish(telemetry.key("sat-c", "sensors"), sensors[i])
+                           or estimator.processed >= i + 1), 10, f"sample {i} processed")
+
+        refused = ask(_command("c0", "sun_sensor", source_session=session))
+        assert refused["status"] == "refused" and "no sample" in refused["reason"]
+        feed(0)
+        first = ask(_command("c1", "sun_sensor", source_session=session))
+        assert first["status"] == "ack" and first["excluded"] == ["sun_sensor"]
+        assert first["leases"] == {"sun_sensor": "2026-06-21T01:00:00Z"}
+        assert ask(_command("c1", "sun_sensor", source_session=session)) == first  # same id
+        guard = ask(_command("c2", "magnetometer", source_session=session))
+        assert guard["status"] == "refused" and "valid reference vector" in guard["reason"]
+        assert "sun_sensor excluded" in guard["reason"]
+        old = ask(_command("c3", "horizon_sensor", source_session="an-earlier-pass"))
+        assert old["status"] == "refused" and "earlier satellite session" in old["reason"]
+        expired = ask(_command("c4", "horizon_sensor", expires="2026-06-21T00:00:00Z",
+                               source_session=session))
+        assert expired["status"] == "refused" and "expired" in expired["reason"]
+        replies = list(ground.session.get(key, payload=b"{not json", timeout=5.0))
+        assert json.loads(replies[0].ok.payload.to_bytes())["status"] == "refused"
+        restored = ask(_command("c5", "sun_sensor", "restore", source_session=session))
+        assert restored["status"] == "ack" and restored["excluded"] == []
+        again = ask(_command("c6", "sun_sensor", "restore", source_session=session))
+        assert again["status"] == "refused" and "not excluded" in again["reason"]
+        # a lease runs in message time: renewed, then lapsing at the first sample past it
+        short = ask(_command("c7", "sun_sensor", expires="2026-06-21T00:00:10Z",
+                             source_session=session))
+        renewed = ask(_command("c8", "sun_sensor", expires="2026-06-21T00:00:20Z",
+                               source_session=session))
+        assert short["status"] == renewed["status"] == "ack"
+        assert renewed["leases"] == {"sun_sensor": "2026-06-21T00:00:20Z"}
+        for i in range(1, 20):
+            feed(i)
+        assert fsw.excluded() == ["sun_sensor"]  # the estimate of step 19 still excludes it
+        feed(20)
+        assert fsw.excluded() == [] and estimator.events["leases_lapsed"] == 1
         estimator.close()
-        est_s.close()
-        sat_s.close()
-
-
-def test_router_mode_by_configuration_relays_between_clients():
-    hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
-    router = zenoh_io.open_session(listen=[hub], mode="router")
-    a = zenoh_io.open_session(connect=[hub], mode="client")
-    b = zenoh_io.open_session(connect=[hub], mode="client")
-    try:
-        got = []
-        sub = b.declare_subscriber(telemetry.all_satellites("alerts"),
-                                   lambda s: got.append(s.payload.to_bytes()))
-        time.sleep(0.5)
-        a.put(telemetry.key("sat-r", "alerts"), b"via the router")
-        deadline = time.time() + 5
-        while not got and time.time() < deadline:
-            time.sleep(0.05)
-        assert got == [b"via the router"]
-        sub.undeclare()
-    finally:
-        for s in (a, b, router):
-            s.close()

@@ -1,33 +1,39 @@
-"""The telemetry contract (ARCHITECTURE.md, "Wire contract"): key expressions, one JSON Schema
-per message kind, and the messages a run produces.
+"""The wire contract every process shares: key expressions, one JSON Schema per message kind,
+the codec, and the session and sequence every message carries.
 
 Keys are `fdir/@v1/<satellite>/<kind>`; the schemas are versioned by their `$id`
-(`fdir.<kind>/1`), and the same schemas name the MCAP channels, so a recorded pass opens in
+(`fdir.<kind>/2`), and the same schemas name the MCAP channels, so a recorded pass opens in
 Foxglove and replays byte for byte. Times are UTC (ISO 8601) plus `t_s`, seconds since the
 scenario epoch; units are SI unless a field name says otherwise. Quaternions are scalar last,
-ORC -> body (frames.py).
+ORC -> body.
+
+Every message names its sender's `session` (a random id drawn at each process start) and a
+`sequence` that counts that sender's messages on that key from 0. A message computed from a
+sensor sample (estimate, actuators, alerts, diagnosed) also names the sample in `source`
+(the satellite's session and sequence), which is how a step is identified end to end.
 """
 
 from __future__ import annotations
 
 import json
 import re
-from datetime import datetime, timedelta
+import secrets
+from functools import lru_cache
 
 import jsonschema_rs
-import numpy as np
 import orjson
-
-from . import flight_software as fsw
-from .spacecraft import SENSORS
 
 VERSION = "v1"
 KINDS = ("sensors", "actuators", "estimate", "truth")
-GROUND_KINDS = ("alerts", "command/exclude", "command/reply")
+GROUND_KINDS = ("alerts", "command/exclude", "command/reply", "diagnosed")
 SEVERITIES = ("WATCH", "WARNING", "DISTRESS", "CRITICAL")
+SENSORS = ("magnetometer", "horizon_sensor", "sun_sensor", "star_tracker")
+"""Sensor names on the wire; the simulator's kernels index them in this same order."""
 SATELLITE_ID = re.compile(r"^[a-z0-9-]+$")
+MAX_SEQUENCE = 2**53 - 1  # the largest integer every JSON reader holds exactly
 
 
+@lru_cache(maxsize=65536)
 def key(satellite: str, kind: str) -> str:
     """Key expression of one satellite's messages of one kind."""
     if not SATELLITE_ID.match(satellite):
@@ -42,6 +48,7 @@ def all_satellites(kind: str) -> str:
     return f"fdir/@{VERSION}/*/{kind}"
 
 
+@lru_cache(maxsize=65536)
 def parse_key(key_expr: str) -> tuple[str, str] | None:
     """(satellite, kind) of a concrete key, or None if it is not one of ours."""
     parts = str(key_expr).split("/")
@@ -53,6 +60,36 @@ def parse_key(key_expr: str) -> tuple[str, str] | None:
     return parts[2], kind
 
 
+def liveliness_key(satellite: str, role: str) -> str:
+    """Liveliness token of the process that flies (`satellite`) or estimates (`estimator`)
+    one satellite."""
+    return f"fdir/@{VERSION}/{satellite}/alive/{role}"
+
+
+def process_liveliness_key(process: str, session: str = "*") -> str:
+    """Liveliness token of a ground process (`diagnose`), one per running process."""
+    return f"fdir/@{VERSION}/alive/{process}/{session}"
+
+
+def new_session() -> str:
+    """A fresh session id: 16 random hex digits."""
+    return secrets.token_hex(8)
+
+
+class Sender:
+    """What a process stamps on the messages it sends: its session id and, per key, the
+    next sequence number."""
+
+    def __init__(self, session: str | None = None):
+        self.session = session or new_session()
+        self._next: dict[str, int] = {}
+
+    def stamp(self, key_expr: str) -> int:
+        sequence = self._next.get(key_expr, 0)
+        self._next[key_expr] = sequence + 1
+        return sequence
+
+
 def _vec(n: int, description: str = "") -> dict:
     out = {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
     if description:
@@ -60,23 +97,31 @@ def _vec(n: int, description: str = "") -> dict:
     return out
 
 
+_SESSION = {"type": "string", "pattern": "^[0-9a-z-]{1,64}$",
+            "description": "the sender's session id, new at each process start"}
+_SEQUENCE = {"type": "integer", "minimum": 0, "maximum": MAX_SEQUENCE,
+             "description": "the sender's count of messages on this key in this session"}
+_TIME = {"type": "string", "format": "date-time", "description": "UTC"}
+_SOURCE = {"type": "object", "description": "the sensor sample this message answers",
+           "properties": {"session": _SESSION, "sequence": _SEQUENCE},
+           "required": ["session", "sequence"], "additionalProperties": False}
 _HEADER = {
     "satellite": {"type": "string", "pattern": SATELLITE_ID.pattern},
-    "time": {"type": "string", "format": "date-time", "description": "UTC"},
+    "time": _TIME,
     "t_s": {"type": "number", "description": "seconds since the scenario epoch"},
-    "sequence": {"type": "integer", "minimum": 0},
+    "session": _SESSION,
+    "sequence": _SEQUENCE,
 }
-_HEADER_KEYS = list(_HEADER)
 
 
 def _schema(kind: str, title: str, properties: dict) -> dict:
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "$id": f"fdir.{kind}/1",
+        "$id": f"fdir.{kind.replace('/', '.')}/2",
         "title": title,
         "type": "object",
         "properties": {**_HEADER, **properties},
-        "required": _HEADER_KEYS + list(properties),
+        "required": list(_HEADER) + list(properties),
         "additionalProperties": False,
     }
 
@@ -93,6 +138,11 @@ _INNOVATION = {
     "required": ["valid", "applied", "residual", "covariance"],
     "additionalProperties": False,
 }
+_SENSOR_NAME = {"enum": list(SENSORS)}
+_SENSOR_LIST = {"type": "array", "items": _SENSOR_NAME, "uniqueItems": True}
+_LEASES = {"type": "object", "description": "when each exclusion lapses unless renewed "
+                                            "(message time, UTC)",
+           "propertyNames": _SENSOR_NAME, "additionalProperties": _TIME}
 
 SCHEMAS = {
     "sensors": _schema("sensors", "Sensor readings of one step", {
@@ -108,17 +158,20 @@ SCHEMAS = {
         "wheel_speed_rad_s": _vec(3),
     }),
     "actuators": _schema("actuators", "Actuator commands for the next step", {
+        "source": _SOURCE,
         "wheel_torque_nm": _vec(3, "torque on the wheels N_w, body axes"),
         "magnetorquer_dipole_am2": _vec(3),
     }),
     "estimate": _schema("estimate", "On-board attitude estimate after the step's updates", {
+        "source": _SOURCE,
         "quaternion": _vec(4, "ORC -> body, scalar last"),
         "rate_rad_s": _vec(3, "body rate relative to inertial space, body axes"),
         "covariance_diagonal": _vec(7, "P diagonal, state [w (3), q (4)]"),
         "innovations": {"type": "object",
                         "properties": {name: _INNOVATION for name in SENSORS},
                         "additionalProperties": False},
-        "excluded": {"type": "array", "items": {"enum": list(SENSORS)}, "uniqueItems": True},
+        "excluded": _SENSOR_LIST,
+        "leases": _LEASES,
         "mode": {"enum": ["nadir", "sun"]},
     }),
     "truth": _schema("truth", "Simulator truth, for evaluation only", {
@@ -134,48 +187,48 @@ SCHEMAS = {
                                 "required": ["kind", "affects"],
                                 "additionalProperties": False}},
     }),
-}
-
-
-_SENSOR_NAMES = {"enum": list(SENSORS)}
-_TIME = {"type": "string", "format": "date-time"}
-SCHEMAS["alerts"] = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema", "$id": "fdir.alerts/1",
-    "title": "Alert opened, updated (severity changed) or closed", "type": "object",
-    "properties": {
-        "satellite": _HEADER["satellite"], "t_s": _HEADER["t_s"], "sequence": _HEADER["sequence"],
-        "alert_id": {"type": "string"}, "event": {"enum": ["opened", "updated", "closed"]},
-        "sensor": _SENSOR_NAMES, "severity": {"enum": list(SEVERITIES)},
+    "alerts": _schema("alerts", "Alert opened, updated (severity changed), resumed by a "
+                                "restarted diagnosis, or closed", {
+        "source": _SOURCE,
+        "alert_id": {"type": "string", "minLength": 1},
+        "event": {"enum": ["opened", "updated", "resumed", "closed"]},
+        "sensor": _SENSOR_NAME, "severity": {"enum": list(SEVERITIES)},
         "status": {"enum": ["open", "closed"]}, "statistic": {"type": "number"},
         "threshold": {"type": "number"}, "detector": {"type": "string"},
         "reason": {"type": "string"},
-    },
-    "required": ["satellite", "t_s", "sequence", "alert_id", "event", "sensor", "severity",
-                 "status", "statistic", "threshold", "detector", "reason"],
-    "additionalProperties": False,
+    }),
+    "diagnosed": _schema("diagnosed", "The diagnosis has handled this sample and its "
+                                      "commands have been answered (lock-step pacing)", {
+        "source": _SOURCE,
+        "commands": {"type": "integer", "minimum": 0},
+    }),
 }
 SCHEMAS["command/exclude"] = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema", "$id": "fdir.command.exclude/1",
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "$id": "fdir.command.exclude/2",
     "title": "Exclude a sensor from, or restore it to, the on-board EKF", "type": "object",
     "properties": {
-        "command_id": {"type": "string", "minLength": 1}, "satellite": _HEADER["satellite"],
-        "sensor": _SENSOR_NAMES, "action": {"enum": ["exclude", "restore"]},
+        "command_id": {"type": "string", "minLength": 1, "maxLength": 200},
+        "satellite": _HEADER["satellite"], "session": _SESSION, "source": _SOURCE,
+        "sensor": _SENSOR_NAME, "action": {"enum": ["exclude", "restore"]},
         "reason": {"type": "string"}, "alert_id": {"type": ["string", "null"]},
-        "model_version": {"type": "string"}, "issued_at": _TIME, "expires_at": _TIME,
+        "model_version": {"type": "string"},
+        "issued_at": {**_TIME, "description": "message time of the sample it was issued on"},
+        "expires_at": {**_TIME, "description": "message time after which the command is void "
+                                               "and an exclusion lapses unless renewed"},
     },
-    "required": ["command_id", "satellite", "sensor", "action", "reason", "alert_id",
-                 "model_version", "issued_at", "expires_at"],
+    "required": ["command_id", "satellite", "session", "source", "sensor", "action", "reason",
+                 "alert_id", "model_version", "issued_at", "expires_at"],
     "additionalProperties": False,
 }
 SCHEMAS["command/reply"] = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema", "$id": "fdir.command.reply/1",
+    "$schema": "https://json-schema.org/draft/2020-12/schema", "$id": "fdir.command.reply/2",
     "title": "The estimator's answer to an exclusion command", "type": "object",
     "properties": {
-        "command_id": {"type": "string"}, "status": {"enum": ["ack", "refused"]},
-        "reason": {"type": "string"}, "excluded": {"type": "array", "items": _SENSOR_NAMES},
-        "recovery": {"type": "string"},
+        "command_id": {"type": "string"}, "session": _SESSION,
+        "status": {"enum": ["ack", "refused"]}, "reason": {"type": "string"},
+        "excluded": _SENSOR_LIST, "leases": _LEASES, "recovery": {"type": "string"},
     },
-    "required": ["command_id", "status", "reason", "excluded", "recovery"],
+    "required": ["command_id", "session", "status", "reason", "excluded", "leases", "recovery"],
     "additionalProperties": False,
 }
 
@@ -221,85 +274,16 @@ def decode(kind: str, payload: bytes) -> dict:
     return message
 
 
+def encode(message: dict) -> bytes:
+    """Compact JSON bytes of one message (the payload on the wire and in MCAP). orjson writes
+    a NaN or an infinity as null, so a payload holding null is written again by the standard
+    library, which refuses non-finite numbers (ValueError) and keeps a genuine null."""
+    out = orjson.dumps(message)
+    if b"null" in out:
+        out = json.dumps(message, separators=(",", ":"), allow_nan=False,
+                         ensure_ascii=False).encode()
+    return out
+
+
 def schema_bytes(kind: str) -> bytes:
     return json.dumps(SCHEMAS[kind], separators=(",", ":"), sort_keys=True).encode()
-
-
-def _floats(values) -> list:
-    return [float(v) for v in np.asarray(values, dtype=float).ravel()]
-
-
-def header(satellite: str, epoch: datetime, step_s: float, k: int) -> dict:
-    t_s = k * step_s
-    return {"satellite": satellite,
-            "time": (epoch + timedelta(seconds=t_s)).isoformat().replace("+00:00", "Z"),
-            "t_s": t_s, "sequence": int(k)}
-
-
-def sensors_message(head: dict, s: np.ndarray) -> dict:
-    star = [_floats(s[15:18]), _floats(s[18:21])] if s[fsw.STAR_OK] else []
-    return {**head,
-            "magnetometer_T": _floats(s[fsw.MAG]), "magnetometer_valid": bool(s[fsw.MAG_OK]),
-            "sun_sensor": _floats(s[fsw.SUN]), "sun_sensor_valid": bool(s[fsw.SUN_OK]),
-            "horizon_sensor": _floats(s[fsw.HOR]), "horizon_sensor_valid": bool(s[fsw.HOR_OK]),
-            "star_tracker": star, "wheel_speed_rad_s": _floats(s[fsw.WHEEL])}
-
-
-def sample_array(message: dict) -> np.ndarray:
-    """The flight software's sample layout from a sensors message (inverse of the above)."""
-    s = np.zeros(fsw.SAMPLE_SIZE)
-    s[fsw.MAG] = message["magnetometer_T"]
-    s[fsw.MAG_OK] = float(message["magnetometer_valid"])
-    s[fsw.SUN] = message["sun_sensor"]
-    s[fsw.SUN_OK] = float(message["sun_sensor_valid"])
-    s[fsw.HOR] = message["horizon_sensor"]
-    s[fsw.HOR_OK] = float(message["horizon_sensor_valid"])
-    s[fsw.WHEEL] = message["wheel_speed_rad_s"]
-    if len(message["star_tracker"]) == 2:
-        s[15:21] = np.ravel(message["star_tracker"])
-        s[fsw.STAR_OK] = 1.0
-    return s
-
-
-def actuators_message(head: dict, wheel_cmd, dipole_cmd) -> dict:
-    return {**head, "wheel_torque_nm": _floats(wheel_cmd),
-            "magnetorquer_dipole_am2": _floats(dipole_cmd)}
-
-
-def estimate_message(head: dict, x, p_diag, innovation, cov, valid, applied, excluded,
-                     mode) -> dict:
-    innovations = {
-        name: {"valid": bool(valid[j]), "applied": bool(applied[j]),
-               "residual": _floats(innovation[j]),
-               "covariance": [_floats(row) for row in cov[j]]}
-        for j, name in enumerate(SENSORS)}
-    return {**head, "quaternion": _floats(x[3:7]), "rate_rad_s": _floats(x[0:3]),
-            "covariance_diagonal": _floats(p_diag), "innovations": innovations,
-            "excluded": [n for j, n in enumerate(SENSORS) if excluded[j]],
-            "mode": "sun" if mode == fsw.SUN_MODE else "nadir"}
-
-
-def truth_message(head: dict, q, w, h, eclipse, anomalies: list) -> dict:
-    return {**head, "quaternion": _floats(q), "rate_rad_s": _floats(w),
-            "wheel_momentum_nms": _floats(h), "eclipse": bool(eclipse), "anomalies": anomalies}
-
-
-def step_messages(records, i: int, satellite: str, epoch: datetime) -> dict:
-    """The four messages of record row i, as dicts keyed by kind."""
-    head = header(satellite, epoch, records.step_s, records.first_step + i)
-    return {
-        "sensors": sensors_message(head, records.sample[i]),
-        "actuators": actuators_message(head, records.wheel_cmd[i], records.dipole_cmd[i]),
-        "estimate": estimate_message(head, records.x[i], records.p_diag[i],
-                                     records.innovation[i], records.innovation_cov[i],
-                                     records.valid[i], records.applied[i], records.excluded[i],
-                                     records.mode[i]),
-        "truth": truth_message(head, records.truth_q[i], records.truth_w[i],
-                               records.truth_h[i], records.eclipse[i],
-                               records.active_labels(i)),
-    }
-
-
-def encode(message: dict) -> bytes:
-    """Compact JSON bytes of one message (the payload on the wire and in MCAP)."""
-    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()

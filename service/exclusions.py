@@ -1,0 +1,106 @@
+"""The diagnosis side of sensor exclusion: commands that bring the estimator's exclusions to
+what the alerts want, reconciled with every estimate.
+
+The estimator is the single source of truth: each estimate lists the excluded sensors and
+when each exclusion's lease lapses (message time). For each sensor, on each estimate:
+
+* wanted out and not excluded: send `exclude`;
+* excluded and not wanted: send `restore` (only ever for a sensor the estimator excludes);
+* wanted out, excluded, and its lease lapses within `renew_before_s` (default half the
+  lease): send `exclude` again, which renews the lease to `lease_s` from now.
+
+A command stays pending until an estimate shows its effect. Unanswered (`no_reply`), the same
+command (same id, so the estimator applies it once) is sent again on the next estimate until
+it expires; refused, or acknowledged but not seen in effect, a new one goes out after
+`retry_after_s`. Times are message times (the estimate's `time`), so a lock-step run issues the
+same commands at the same samples whatever the machine is doing, and neither a dead diagnosis
+(leases lapse) nor a restarted estimator (its exclusions are gone from its estimates, so they
+are sent again) leaves the satellite with the wrong sensor set for longer than a lease.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from typing import Callable
+
+from fdir.telemetry import SENSORS
+
+
+def posix(text: str) -> float:
+    return datetime.fromisoformat(text).timestamp()
+
+
+def iso(seconds: float) -> str:
+    return datetime.fromtimestamp(seconds, timezone.utc).isoformat().replace("+00:00", "Z")
+
+
+@dataclass
+class _Pending:
+    command: dict
+    sent_at: float
+    expires_at: float
+    status: str | None = None  # None (not answered yet), ack, refused, no_reply
+
+
+class Exclusions:
+    def __init__(self, satellite: str, session: str, new_id: Callable[[], str],
+                 lease_s: float = 60.0, renew_before_s: float | None = None,
+                 retry_after_s: float = 5.0):
+        renew_before_s = lease_s / 2.0 if renew_before_s is None else renew_before_s
+        if not 0.0 < renew_before_s < lease_s:
+            raise ValueError("need 0 < renew_before_s < lease_s")
+        self.satellite = satellite
+        self.session = session
+        self.new_id = new_id
+        self.lease_s = lease_s
+        self.renew_before_s = renew_before_s
+        self.retry_after_s = retry_after_s
+        self.pending: dict[str, _Pending] = {}
+
+    def reconcile(self, estimate: dict, wanted: dict, model_version: str) -> list[dict]:
+        """Commands to send after this estimate. `wanted` maps a sensor to its open alert
+        (alert_id, reason)."""
+        if not wanted and not estimate["excluded"] and not self.pending:
+            return []
+        now = posix(estimate["time"])
+        excluded = set(estimate["excluded"])
+        leases = estimate["leases"]
+        commands = []
+        for sensor in SENSORS:
+            want, have = sensor in wanted, sensor in excluded
+            if want and not have:
+                action, why = "exclude", wanted[sensor].reason
+            elif have and not want:
+                action, why = "restore", "no open alert wants it excluded"
+            elif want and have and (sensor not in leases or
+                                    posix(leases[sensor]) - now <= self.renew_before_s):
+                action, why = "exclude", f"lease renewal: alert {wanted[sensor].alert_id} open"
+            else:
+                self.pending.pop(sensor, None)
+                continue
+            pending = self.pending.get(sensor)
+            if pending is not None and pending.command["action"] == action:
+                if pending.status == "no_reply":
+                    if now < pending.expires_at:
+                        commands.append(pending.command)
+                        continue
+                elif pending.status is None or now - pending.sent_at < self.retry_after_s:
+                    continue
+            alert = wanted.get(sensor)
+            command = {
+                "command_id": self.new_id(), "satellite": self.satellite,
+                "session": self.session, "source": estimate["source"], "sensor": sensor,
+                "action": action, "reason": why,
+                "alert_id": alert.alert_id if alert is not None else None,
+                "model_version": model_version, "issued_at": estimate["time"],
+                "expires_at": iso(now + self.lease_s)}
+            self.pending[sensor] = _Pending(command, now, now + self.lease_s)
+            commands.append(command)
+        return commands
+
+    def on_reply(self, command: dict, reply: dict | None):
+        """The estimator's answer (None: no reply in time)."""
+        pending = self.pending.get(command["sensor"])
+        if pending is not None and pending.command["command_id"] == command["command_id"]:
+            pending.status = "no_reply" if reply is None else reply["status"]

@@ -1,0 +1,269 @@
+"""The satellite process's logic (`fdir satellite`, and in-process runs): the plant of one or
+more satellites behind a bus.
+
+Each satellite publishes its truth and sensors every step, under a session drawn at start
+(so a restarted satellite is a new pass to everyone else), and applies actuator commands.
+`speed` is a factor of real time (1: one 1 s step per second; the latest command for a step
+up to the current one is held between arrivals) or "max": lock-step, where each step waits
+for the actuator command of that very step (`source` = this session and step: no other
+command is ever applied) and, while a diagnosis process is alive, for its `diagnosed`
+watermark of that step, which it publishes once the step's exclusion commands have been
+answered. So a command issued on step k's estimate takes effect at step k + 1, whatever the
+load. A step waited on is asked again (its sensors published again) every `resend_s`; if a
+live diagnosis stays silent for `diagnosis_timeout_s` the step goes on without it (counted
+and logged: from then on the run is no longer reproducible).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+
+from fdir import telemetry
+from fdir.simulator.satellite import Plant
+
+from .messages import sensors_message, truth_message, utc
+
+log = logging.getLogger("fdir.satellite")
+
+
+class Flight:
+    """One satellite flying: its plant, the step it is on, the commands for it."""
+
+    def __init__(self, service: "SatelliteService", plant: Plant):
+        self.service = service
+        self.plant = plant
+        self.satellite = plant.satellite_id
+        self.k = 0
+        self.done = 0
+        self.command: tuple[np.ndarray, np.ndarray] | None = None  # for step k (lock-step)
+        self.latest: tuple[int, np.ndarray, np.ndarray] | None = None  # real time
+        self.diagnosed_step = -1
+        self.estimator_alive = False
+        self.dropped: Counter = Counter()
+        bus = service.bus
+        self._handles = [
+            bus.subscribe(telemetry.key(self.satellite, "actuators"), self._on_actuators),
+            bus.subscribe(telemetry.key(self.satellite, "diagnosed"), self._on_diagnosed),
+            bus.watch_alive(telemetry.liveliness_key(self.satellite, "estimator"),
+                            self._on_estimator)]
+
+    @property
+    def session(self) -> str:
+        return self.service.sender.session
+
+    def _on_estimator(self, key: str, alive: bool):
+        with self.service.cond:
+            self.estimator_alive = alive
+            self.service.cond.notify_all()
+
+    def _on_actuators(self, key: str, message: dict):
+        source = message["source"]
+        if source["session"] != self.session:
+            self.dropped["other_session"] += 1
+            return
+        wheel = np.array(message["wheel_torque_nm"])
+        dipole = np.array(message["magnetorquer_dipole_am2"])
+        with self.service.cond:
+            step = source["sequence"]
+            if self.service.lockstep:
+                if step != self.k:
+                    self.dropped["not_this_step"] += 1
+                    return
+                if self.command is None:
+                    self.command = (wheel, dipole)
+            elif step > self.k:
+                self.dropped["future_step"] += 1
+                return
+            elif self.latest is None or step >= self.latest[0]:
+                self.latest = (step, wheel, dipole)
+            self.service.cond.notify_all()
+
+    def _on_diagnosed(self, key: str, message: dict):
+        source = message["source"]
+        if source["session"] == self.session:
+            with self.service.cond:
+                self.diagnosed_step = max(self.diagnosed_step, source["sequence"])
+                self.service.cond.notify_all()
+
+    def _ready(self) -> bool:
+        return self.command is not None and (
+            not self.service.diagnosis_alive() or self.diagnosed_step >= self.k)
+
+    def step(self) -> bool:
+        """Fly one step; False when the run is over or stopped."""
+        service, plant = self.service, self.plant
+        if self.k >= plant.n_steps or service.stop.is_set():
+            return False
+        k = self.k
+        sample, active, truth = plant.sense()
+        t_s = k * plant.step_s
+        labels = [{"kind": lab.kind, "affects": list(lab.affects)}
+                  for lab in plant.labels if active[lab.slot]]
+        truth_key = telemetry.key(self.satellite, "truth")
+        sensors_key = telemetry.key(self.satellite, "sensors")
+        head = {"satellite": self.satellite, "time": utc(plant.epoch, t_s), "t_s": t_s,
+                "session": self.session}
+        truth_msg = truth_message({**head, "sequence": service.sender.stamp(truth_key)},
+                                  truth["q"], truth["w"], truth["h"], truth["eclipse"], labels)
+        sensors_msg = sensors_message({**head, "sequence": service.sender.stamp(sensors_key)},
+                                      sample)
+        service.bus.publish(truth_key, truth_msg)
+        service.bus.publish(sensors_key, sensors_msg)
+        if service.lockstep:
+            wheel, dipole = self._wait_for_step(sensors_key, sensors_msg)
+        else:
+            wheel, dipole = self._hold_until_tick(k)
+        if service.stop.is_set() and wheel is None:
+            return False
+        applied = plant.advance(wheel, dipole)
+        if service.observer is not None:
+            service.observer(self, k, sample, truth, active, wheel, dipole, applied)
+        with service.cond:
+            self.command = None
+            self.k = k + 1
+        self.done = k + 1
+        return True
+
+    def _wait_for_step(self, sensors_key: str, sensors_msg: dict):
+        service = self.service
+        started = time.monotonic()
+        late = False
+        with service.cond:
+            while not self._ready() and not service.stop.is_set():
+                if (self.command is not None and not late
+                        and time.monotonic() - started > service.diagnosis_timeout_s):
+                    late = True
+                    service.events["diagnosis_late"] += 1
+                    log.warning("%s: no diagnosis of step %d after %g s: going on without it",
+                                self.satellite, self.k, service.diagnosis_timeout_s)
+                    break
+                if not service.cond.wait(timeout=service.resend_s):
+                    service.cond.release()
+                    try:
+                        service.bus.publish(sensors_key, sensors_msg)  # lost on the way: ask again
+                    finally:
+                        service.cond.acquire()
+                    service.events["resent"] += 1
+            command = self.command
+        if command is None:
+            return None, None
+        return command
+
+    def _hold_until_tick(self, k: int):
+        service, plant = self.service, self.plant
+        due = service.started + (k + 1) * plant.step_s / float(service.speed)
+        with service.cond:
+            while not service.stop.is_set():
+                left = due - time.monotonic()
+                if left <= 0:
+                    break
+                service.cond.wait(timeout=left)
+            if self.latest is None:
+                return np.zeros(3), np.zeros(3)
+            return self.latest[1], self.latest[2]
+
+    def close(self):
+        for handle in self._handles:
+            handle.close()
+
+
+class SatelliteService:
+    def __init__(self, bus, scenarios: list, speed="max", duration_s: float | None = None,
+                 wait_for: tuple[str, ...] = (), wait_s: float = 300.0, resend_s: float = 0.2,
+                 diagnosis_timeout_s: float = 5.0, sender: telemetry.Sender | None = None,
+                 observer=None):
+        """`wait_for`: ground processes (liveliness names, e.g. "diagnose") that must be alive
+        before the first lock-step step, besides each satellite's estimator.
+        `observer(flight, step, sample, truth, active, wheel, dipole, wheel_applied)` is
+        called after every step (in-process runs record with it)."""
+        self.bus = bus
+        self.speed = speed
+        self.lockstep = speed == "max"
+        self.sender = sender or telemetry.Sender()
+        self.wait_for = tuple(wait_for)
+        self.wait_s = wait_s
+        self.resend_s = resend_s
+        self.diagnosis_timeout_s = diagnosis_timeout_s
+        self.observer = observer
+        self.stop = threading.Event()
+        self.cond = threading.Condition()
+        self.events: Counter = Counter()
+        self._alive: dict[str, set] = {}
+        self._handles = []
+        for name in {"diagnose", *self.wait_for}:
+            self._alive[name] = set()
+            self._handles.append(bus.watch_alive(telemetry.process_liveliness_key(name),
+                                                 self._watcher(name)))
+        self.flights = [Flight(self, Plant(s, duration_s)) for s in scenarios]
+        self._handles += [bus.declare_alive(telemetry.liveliness_key(f.satellite, "satellite"))
+                          for f in self.flights]
+        self.started = time.monotonic()
+        self._threads: list[threading.Thread] = []
+
+    def _watcher(self, name: str):
+        def on_change(key: str, alive: bool):
+            with self.cond:
+                (self._alive[name].add if alive else self._alive[name].discard)(key)
+                self.cond.notify_all()
+        return on_change
+
+    def diagnosis_alive(self) -> bool:
+        return bool(self._alive["diagnose"])
+
+    def wait_until_ready(self) -> None:
+        """Lock-step: until every estimator and every `wait_for` process is alive; raises
+        RuntimeError after `wait_s`."""
+        if not self.lockstep:
+            return
+        deadline = time.monotonic() + self.wait_s
+        with self.cond:
+            while not self.stop.is_set():
+                missing = [f"estimator of {f.satellite}" for f in self.flights
+                           if not f.estimator_alive]
+                missing += [name for name in self.wait_for if not self._alive[name]]
+                if not missing:
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise RuntimeError(f"not alive after {self.wait_s:g} s: {', '.join(missing)}")
+                self.cond.wait(timeout=min(left, 0.2))
+
+    def _fly(self, flight: Flight):
+        try:
+            while flight.step():
+                pass
+        except Exception:
+            log.exception("%s: the flight failed", flight.satellite)
+            self.events["failed"] += 1
+
+    def start(self):
+        """Fly every satellite on a thread of its own (processes)."""
+        self.wait_until_ready()
+        self.started = time.monotonic()
+        self._threads = [threading.Thread(target=self._fly, args=(f,), daemon=True,
+                                          name=f"satellite-{f.satellite}") for f in self.flights]
+        for t in self._threads:
+            t.start()
+
+    def join(self, timeout=None):
+        for t in self._threads:
+            t.join(timeout)
+
+    @property
+    def finished(self) -> bool:
+        return not any(t.is_alive() for t in self._threads)
+
+    def close(self):
+        self.stop.set()
+        with self.cond:
+            self.cond.notify_all()
+        self.join(timeout=5)
+        for flight in self.flights:
+            flight.close()
+        for handle in self._handles:
+            handle.close()
