@@ -1,18 +1,31 @@
 """Model-based baseline detector and isolator: the normalised innovation squared (NIS) of each
-sensor's EKF update, tested against a chi-square quantile with k-of-n persistence.
+sensor's EKF update, tested against chi-square quantiles.
 
 For a consistent filter the innovation e of a 3-vector measurement with covariance S gives
-NIS = e^T S^-1 e ~ chi-square with 3 degrees of freedom (Bar-Shalom, Li & Kirubarajan,
-Estimation with Applications to Tracking and Navigation, 5.4). (A unit-vector residual has
-almost no component along the vector, so nominal NIS is closer to 2 degrees of freedom and
-the test errs on the quiet side.)
+NIS = e^T S^-1 e ~ chi-square with 3 degrees of freedom, and the sum of N independent ones
+(the time-averaged NIS test) chi-square with 3N (Bar-Shalom, Li & Kirubarajan, Estimation
+with Applications to Tracking and Navigation, 5.4.2). A unit-vector residual has almost no
+component along the vector, so the nominal NIS is closer to 2 degrees of freedom (measured
+mean 1.9-2.0) and both tests err on the quiet side.
 
-The rule: a sensor's test fails on the very sample whose NIS exceeds `gross_factor` times the
-threshold (a gross innovation: at the default 10x, about 16 sigma, something no noise
-produces, and every sample it stays in the filter corrupts the estimate), and otherwise when
-at least k of its last n valid readings exceed the threshold (persistence only debounces the
-marginal ones). The isolated sensor is the failing one with the largest NIS-to-threshold
-ratio.
+The rule, per sensor with a reading:
+* gross: its NIS exceeds `gross_factor` times the threshold (at the default 10x, about 16
+  sigma, which no noise produces; every sample it stays in the filter corrupts the estimate)
+  and it had a reading at the previous sample too: the test fails on that very sample. A
+  sensor that has just come back (the sun sensor leaving eclipse) is spared the gross rule
+  on its first reading, since a large innovation then is more often the estimate's drift
+  while it was away than the sensor's fault;
+* persistent: at least k of its last n readings exceed the threshold (persistence only
+  debounces the marginal ones);
+* sustained: the sum of its last `window` NIS exceeds the chi-square quantile with
+  3 x window degrees of freedom at `window_probability`, which sees a bias a few sigma large
+  that no single reading shows (the panel dipole on the magnetometer). Its probability is
+  stricter (1 - 1e-9: 195 for 30 readings, against a nominal maximum of 126 over 30 orbits)
+  because an unmodelled torque, such as the dipole's, biases every sensor's innovations a
+  little, and the most precise sensor, the sun sensor, then sums to 172 over 30 readings
+  while it is right.
+Both windows count readings since the sensor's last gap (a step without a reading).
+The isolated sensor is the failing one whose test is failed by the largest factor.
 """
 
 from __future__ import annotations
@@ -24,23 +37,60 @@ from dataclasses import dataclass, field
 from fdir.telemetry import SENSORS
 
 
-def chi2_3dof_quantile(probability: float) -> float:
-    """Inverse of the chi-square CDF with 3 degrees of freedom,
-    F(x) = erf(sqrt(x/2)) - sqrt(2x/pi) exp(-x/2), by bisection."""
+def _lower_gamma_regularized(a: float, x: float) -> float:
+    """P(a, x), by its series below a + 1 and Lentz's continued fraction for Q above it
+    (Press et al., Numerical Recipes, 6.2)."""
+    if x <= 0.0:
+        return 0.0
+    log_front = a * math.log(x) - x - math.lgamma(a)
+    if x < a + 1.0:
+        term = total = 1.0 / a
+        n = a
+        while abs(term) > abs(total) * 1e-15:
+            n += 1.0
+            term *= x / n
+            total += term
+        return total * math.exp(log_front)
+    tiny = 1e-300
+    b = x + 1.0 - a
+    c = 1.0 / tiny
+    d = 1.0 / b
+    h = d
+    i = 1
+    while True:
+        an = -i * (i - a)
+        b += 2.0
+        d = an * d + b
+        d = tiny if abs(d) < tiny else d
+        c = b + an / c
+        c = tiny if abs(c) < tiny else c
+        d = 1.0 / d
+        delta = d * c
+        h *= delta
+        i += 1
+        if abs(delta - 1.0) < 1e-15 or i > 10_000:
+            break
+    return 1.0 - math.exp(log_front) * h
+
+
+def chi2_quantile(probability: float, dof: int) -> float:
+    """Inverse of the chi-square CDF P(dof/2, x/2) by bisection."""
     if not 0.0 < probability < 1.0:
         raise ValueError("probability must be in (0, 1)")
-    lo, hi = 0.0, 1000.0
+    lo, hi = 0.0, dof + 100.0 * math.sqrt(2.0 * dof) + 100.0
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        cdf = math.erf(math.sqrt(mid / 2)) - math.sqrt(2 * mid / math.pi) * math.exp(-mid / 2)
-        lo, hi = (mid, hi) if cdf < probability else (lo, mid)
+        if _lower_gamma_regularized(dof / 2.0, mid / 2.0) < probability:
+            lo = mid
+        else:
+            hi = mid
     return 0.5 * (lo + hi)
 
 
 @dataclass
 class Decision:
-    """One sample's verdict: NIS per tested sensor, which tests fail after persistence, and
-    the isolated sensor (None when no test fails)."""
+    """One sample's verdict: NIS per tested sensor, which tests fail, and the isolated sensor
+    (None when no test fails)."""
 
     statistic: dict
     failing: set
@@ -56,9 +106,12 @@ class InnovationChiSquare:
     k: int = 5
     n: int = 10
     gross_factor: float = 10.0
+    window: int = 30
+    window_probability: float = 0.999999999
     name: str = "innovation-chi2"
-    version: str = "1"
+    version: str = "2"
     threshold: float = field(init=False)
+    window_threshold: float = field(init=False)
     model_version: str = field(init=False)
 
     def __post_init__(self):
@@ -66,10 +119,16 @@ class InnovationChiSquare:
             raise ValueError("need 1 <= k <= n")
         if self.gross_factor < 1.0:
             raise ValueError("need gross_factor >= 1")
-        self.threshold = chi2_3dof_quantile(self.probability)
+        if self.window < 1:
+            raise ValueError("need window >= 1")
+        self.threshold = chi2_quantile(self.probability, 3)
+        self.window_threshold = chi2_quantile(self.window_probability, 3 * self.window)
         self._history = {s: deque(maxlen=self.n) for s in SENSORS}
+        self._recent = {s: deque(maxlen=self.window) for s in SENSORS}
+        self._had_reading = dict.fromkeys(SENSORS, False)
         self.model_version = (f"{self.name}/{self.version}(p={self.probability},k={self.k},"
-                              f"n={self.n},gross={self.gross_factor:g})")
+                              f"n={self.n},gross={self.gross_factor:g},window={self.window},"
+                              f"p_window={self.window_probability})")
 
     @staticmethod
     def nis(residual, covariance) -> float:
@@ -91,18 +150,29 @@ class InnovationChiSquare:
     def update(self, estimate: dict) -> Decision:
         """One estimate message's verdict (its `innovations` are what is tested)."""
         innovations = estimate["innovations"]
-        statistic, failing = {}, set()
+        statistic, failing, factor = {}, set(), {}
         gross = self.gross_factor * self.threshold
         for sensor in SENSORS:
             entry = innovations.get(sensor)
             if entry is None or not entry["valid"]:
+                if self._had_reading[sensor]:  # a gap: the tests start again after it
+                    self._history[sensor].clear()
+                    self._recent[sensor].clear()
+                self._had_reading[sensor] = False
                 continue
             value = self.nis(entry["residual"], entry["covariance"])
             statistic[sensor] = value
-            history = self._history[sensor]
+            history, recent = self._history[sensor], self._recent[sensor]
             history.append(value > self.threshold)
-            if value > gross or sum(history) >= self.k:
+            recent.append(value)
+            ratio = value / self.threshold
+            sustained = (len(recent) == self.window
+                         and sum(recent) > self.window_threshold)
+            if ((value > gross and self._had_reading[sensor]) or sum(history) >= self.k
+                    or sustained):
                 failing.add(sensor)
-        isolated = max(failing, key=lambda s: statistic[s]) if failing else None
+                factor[sensor] = max(ratio, sum(recent) / self.window_threshold)
+            self._had_reading[sensor] = True
+        isolated = max(failing, key=factor.__getitem__) if failing else None
         return Decision(statistic=statistic, failing=failing, isolated=isolated,
                         threshold=self.threshold)

@@ -2,15 +2,20 @@
 
     closed --(the detector isolates this sensor)--------------------------------> open [opened]
     open   --(severity class of the recent peak statistic changes)-------------> open [updated]
-    open   --(clear_steps valid readings in a row below clear_fraction x threshold)--> closed
+    open   --(clear_steps valid readings in a row below clear_fraction x threshold, the
+              detector's test passing)---------------------------------------------> closed
                                                                                    [closed]
     (a restarted diagnosis finds it open in the store) -------------------------> open [resumed]
 
 Severity is the class of the peak statistic over the last `window` readings against the
-threshold: WATCH below 3x, WARNING below 10x, DISTRESS below 100x, CRITICAL above. An event is
+threshold: WATCH below 3x, WARNING below 10x, DISTRESS below 100x, CRITICAL above; it rises
+at once and falls only when the peak is a fifth under the lower class's limit, so a statistic
+that hovers at a limit does not flap. An event is
 emitted only on a transition or a severity change: nothing changed, nothing emitted. From the
-first time an open alert reaches `exclude_from` (WARNING) until it closes, its sensor is
-wanted out of the estimator (`wanted`); the commands that get it there are exclusions.py's.
+first time an open alert reaches `exclude_from` (by default WATCH: every alert, since an alert
+is a failed test and a sensor that fails its test is better out of the filter) until it
+closes, its sensor is wanted out of the estimator (`wanted`); the commands that get it there
+are exclusions.py's. Severity ranks alerts for the operator.
 Events never depend on command replies, so a recorded pass diagnosed offline gives the same
 alerts as it did live.
 """
@@ -24,6 +29,7 @@ from typing import Callable
 from fdir.telemetry import SEVERITIES
 
 SEVERITY_LIMITS = (3.0, 10.0, 100.0)
+DOWNGRADE_MARGIN = 0.8  # a severity falls only once the peak is 20 % under its class's limit
 
 
 def severity_of(ratio: float) -> str:
@@ -37,7 +43,7 @@ def severity_of(ratio: float) -> str:
 class AlertPolicy:
     clear_steps: int = 30
     clear_fraction: float = 0.5
-    exclude_from: str = "WARNING"
+    exclude_from: str = "WATCH"
     window: int = 10
 
 
@@ -99,7 +105,8 @@ class AlertMachine:
             if value is None:
                 continue  # no reading: no evidence either way
             state.peak.append(value)
-            if value < self.policy.clear_fraction * threshold:
+            if (value < self.policy.clear_fraction * threshold
+                    and sensor not in decision.failing):
                 state.calm += 1
             else:
                 state.calm = 0
@@ -109,7 +116,11 @@ class AlertMachine:
                                           f"{state.calm} readings in a row below "
                                           f"{self.policy.clear_fraction:g} x threshold"))
                 continue
-            severity = severity_of(max(state.peak) / threshold)
+            ratio = max(state.peak) / threshold
+            severity = severity_of(ratio)
+            if (SEVERITIES.index(severity) < SEVERITIES.index(state.severity)
+                    and severity_of(ratio / DOWNGRADE_MARGIN) == state.severity):
+                severity = state.severity
             if severity != state.severity:
                 state.severity = severity
                 events.append(self._event("updated", sensor, state, value, threshold,

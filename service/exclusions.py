@@ -9,6 +9,10 @@ when each exclusion's lease lapses (message time). For each sensor, on each esti
 * wanted out, excluded, and its lease lapses within `renew_before_s` (default half the
   lease): send `exclude` again, which renews the lease to `lease_s` from now.
 
+An exclusion the estimator would refuse because it would leave fewer than two valid reference
+vectors (its guard, flight software) is not asked for while that holds: the estimate says
+which sensors have readings. The estimator decides; this only spares it the asking.
+
 A command stays pending until an estimate shows its effect. Unanswered (`no_reply`), the same
 command (same id, so the estimator applies it once) is sent again on the next estimate until
 it expires; refused, or acknowledged but not seen in effect, a new one goes out after
@@ -25,6 +29,8 @@ from datetime import datetime, timezone
 from typing import Callable
 
 from fdir.telemetry import SENSORS
+
+VECTORS_NEEDED = 2
 
 
 def posix(text: str) -> float:
@@ -66,9 +72,16 @@ class Exclusions:
         now = posix(estimate["time"])
         excluded = set(estimate["excluded"])
         leases = estimate["leases"]
+        innovations = estimate["innovations"]
+        vectors = {s: (2 if s == "star_tracker" else 1)
+                   for s in SENSORS if s in innovations and innovations[s]["valid"]}
+        usable = sum(v for s, v in vectors.items() if s not in excluded)
         commands = []
         for sensor in SENSORS:
             want, have = sensor in wanted, sensor in excluded
+            if want and not have and usable - vectors.get(sensor, 0) < VECTORS_NEEDED:
+                self.pending.pop(sensor, None)
+                continue
             if want and not have:
                 action, why = "exclude", wanted[sensor].reason
             elif have and not want:

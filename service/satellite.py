@@ -44,6 +44,7 @@ class Flight:
         self.latest: tuple[int, np.ndarray, np.ndarray] | None = None  # real time
         self.diagnosed_step = -1
         self.estimator_alive = False
+        self.held = 0  # real time: steps flown in a row on an older command than their own
         self.dropped: Counter = Counter()
         bus = service.bus
         self._handles = [
@@ -163,9 +164,20 @@ class Flight:
                 if left <= 0:
                     break
                 service.cond.wait(timeout=left)
-            if self.latest is None:
-                return np.zeros(3), np.zeros(3)
-            return self.latest[1], self.latest[2]
+            latest = self.latest
+        if latest is None or latest[0] != k:
+            if self.held == 0:
+                log.warning("%s: no command for step %d in time: holding %s", self.satellite, k,
+                            "none" if latest is None else f"the one for step {latest[0]}")
+            self.held += 1
+            service.events["held_commands"] += 1
+        elif self.held:
+            log.warning("%s: commands back at step %d after %d steps held", self.satellite, k,
+                        self.held)
+            self.held = 0
+        if latest is None:
+            return np.zeros(3), np.zeros(3)
+        return latest[1], latest[2]
 
     def close(self):
         for handle in self._handles:

@@ -8,13 +8,22 @@ project's reading of Tables 3.1-3.2, stated once:
   orbit frame, so +z_B points to nadir. The centre of mass is the body's geometric centre.
 * The sun sensor sits at (0.15, 0, 0.2) m on the +x face with its boresight along +x_B.
 * Two deployable solar panels (0.3 x 0.3 x 0.002 m) are hinged on the +-y edges of the +x face
-  (x = 0.15 m, y = +-0.15 m, centred on z = `panel_centre_z_m`, so they span z = -0.1..0.2 m,
-  level with the sun sensor at the top) and canted forward by `panel_cant_deg` (60 deg) from the
-  face plane into a V that opens towards +x, cells facing inwards and forwards. Their mean
-  normal, +x_B, is the "main solar panel" direction u_sp that sun-pointing aligns with the sun
-  (eq 4.40-4.41). With a cant above 45 deg the panels mirror sunlight from the boresight back
-  onto the +x face, so, as in the thesis (5.1.1), the reflection anomaly can strike in the
-  sun-pointing attitude itself; at 30 deg it would need the sun 30-60 deg off the boresight.
+  (x = 0.15 m, y = +-0.15 m, centred on z = `panel_centre_z_m` = 0.075 m, so they span
+  z = -0.075..0.225 m and cover the height of the sun sensor's aperture, which sits on the
+  face's top edge at z = 0.2 m, Table 3.2) and are canted forward by `panel_cant_deg` (44 deg)
+  from the face plane into a V that opens towards +x, cells facing inwards and forwards. Their
+  mean normal, +x_B, is the "main solar panel" direction u_sp that sun-pointing aligns with
+  the sun (eq 4.40-4.41). Thesis 5.1 has the panels' hinge corners C, D in the sensor's plane
+  (C' = C, D' = D), which is this layout; the cant is ours. A panel canted by c mirrors a sun
+  that is a across the hinge from the boresight back onto the +x face when 2c + a > 90 deg:
+  at c above 45 deg that includes the sun on the boresight, so the reflection would strike in
+  the sun-pointing attitude itself (at 60 deg on 98 % of sunlit steps); at 44 deg it needs the
+  sun a few degrees off the boresight towards a panel, which the slew to the sun after each
+  eclipse exit gives for a minute or so, and any loss of pointing gives at once. The reflection
+  then strikes on 0.3-1.4 % of sunlit steps at nominal pointing, depending on the season
+  (docs/scenarios.md), "does not occur frequently" as thesis 6.1.1 says, and runs away as soon
+  as the estimate it corrupts turns the satellite. At 30 deg it would need the sun 30-60 deg
+  off the boresight and never strikes in nominal flight.
 * The IR horizon sensor sits at (0.15, 0, -0.2) m with its boresight along +z_B (nadir).
 * The reaction wheels are along the body axes; their positions (needed only for the static
   imbalance lever arm, eq 4.23) are not given in the thesis and are set near the body centre.
@@ -64,8 +73,8 @@ class Spacecraft:
     body_size_m: tuple[float, float, float] = (0.3, 0.3, 0.4)
     inertia_kg_m2: tuple[float, float, float] = (0.4, 0.45, 0.3)
     panel_size_m: tuple[float, float] = (0.3, 0.3)
-    panel_cant_deg: float = 60.0
-    panel_centre_z_m: float = 0.05
+    panel_cant_deg: float = 44.0
+    panel_centre_z_m: float = 0.075
     sun_sensor_position_m: tuple[float, float, float] = (0.15, 0.0, 0.2)
     sun_sensor_boresight: tuple[float, float, float] = (1.0, 0.0, 0.0)
     sun_sensor_aperture_m: tuple[float, float] = (0.028, 0.023)

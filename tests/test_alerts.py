@@ -2,7 +2,7 @@
 emissions, including "nothing changed, nothing emitted", and which sensors it wants out), the
 chi-square detector's persistence and gross rules, and the exclusion reconciler."""
 
-from fdir.models.baseline import Decision, InnovationChiSquare, chi2_3dof_quantile
+from fdir.models.baseline import Decision, InnovationChiSquare, chi2_quantile
 from fdir.service.alerts import AlertMachine, AlertPolicy, severity_of
 from fdir.service.exclusions import Exclusions
 
@@ -19,12 +19,15 @@ def decision(sun=None, mag=1.0, failing=()):
 
 def machine(**policy):
     ids = iter(range(1000))
+    policy.setdefault("exclude_from", "WARNING")
     return AlertMachine("test", lambda sensor: f"{sensor}-{next(ids)}", AlertPolicy(**policy))
 
 
 def test_chi2_quantile_matches_tables():
-    assert abs(chi2_3dof_quantile(0.95) - 7.815) < 1e-3
-    assert abs(chi2_3dof_quantile(0.999) - 16.266) < 1e-3
+    # Abramowitz & Stegun table 26.8 / NIST handbook values
+    for p, dof, value in ((0.95, 3, 7.815), (0.999, 3, 16.266), (0.999, 30, 59.703),
+                          (0.99, 90, 124.116), (0.05, 10, 3.940), (0.5, 1, 0.4549)):
+        assert abs(chi2_quantile(p, dof) - value) < 2e-3 * max(1.0, value / 10), (p, dof)
 
 
 def test_transitions_emissions_and_what_is_wanted_out():
@@ -89,16 +92,35 @@ def test_persistence_debounces_marginal_innovations_only():
                                                          marginal)]
     assert verdicts == [None, None, None, None, "sun_sensor"]
     fresh = InnovationChiSquare(probability=0.999, k=3, n=5)
-    gross = [0.1, 0.0, 0.0]  # NIS 10 000: acted on at once
-    assert fresh.update(estimate(gross)).isolated == "sun_sensor"
+    gross = [0.1, 0.0, 0.0]  # NIS 10 000
+    # the first reading after a gap is spared the gross rule (the estimate may have drifted)
+    assert fresh.update(estimate(gross)).isolated is None
+    assert fresh.update({"innovations": {}}).isolated is None  # no reading: a gap
+    assert fresh.update(estimate(quiet)).isolated is None
+    assert fresh.update(estimate(gross)).isolated == "sun_sensor"  # acted on at once
     assert severity_of(2.0) == "WATCH" and severity_of(1e4) == "CRITICAL"
 
 
-def _estimate(t_s, excluded=(), leases=None):
+def test_a_sustained_small_bias_fails_the_windowed_test():
+    d = InnovationChiSquare(probability=0.99999, window=30)
+    cov = [[1e-6, 0, 0], [0, 1e-6, 0], [0, 0, 1e-6]]
+    small = {"innovations": {"magnetometer": {"residual": [0.0027, 0.0, 0.0],  # NIS 7.29
+                                              "covariance": cov, "valid": True,
+                                              "applied": True}}}
+    verdicts = [d.update(small).isolated for _ in range(40)]
+    assert small["innovations"]["magnetometer"]["residual"][0] ** 2 / 1e-6 < d.threshold
+    assert verdicts[:29] == [None] * 29  # no single reading fails, nor a short window
+    assert set(verdicts[29:]) == {"magnetometer"}  # 30 x 7.29 = 219 > 195
+
+
+def _estimate(t_s, excluded=(), leases=None, sun_valid=True):
     from datetime import datetime, timedelta, timezone
     at = datetime(2026, 6, 21, tzinfo=timezone.utc) + timedelta(seconds=t_s)
+    valid = {"valid": True}
     return {"time": at.isoformat().replace("+00:00", "Z"), "excluded": list(excluded),
-            "leases": leases or {}, "source": {"session": "s", "sequence": int(t_s)}}
+            "leases": leases or {}, "source": {"session": "s", "sequence": int(t_s)},
+            "innovations": {"magnetometer": valid, "horizon_sensor": valid,
+                            "sun_sensor": valid if sun_valid else {"valid": False}}}
 
 
 class _Alert:
@@ -129,3 +151,9 @@ def test_reconciler_sends_what_differs_retries_renews_and_restores_only_what_is_
     assert restore["action"] == "restore" and restore["alert_id"] is None
     x.on_reply(restore, {"status": "ack"})
     assert x.reconcile(_estimate(42), {}, "v") == []  # not excluded: no restore
+    # what the estimator's guard would refuse is not asked for: in eclipse (no sun reading)
+    # the magnetometer cannot go, the horizon sensor would be the last vector
+    mag = {"magnetometer": _Alert()}
+    assert x.reconcile(_estimate(50, sun_valid=False), mag, "v") == []
+    [out] = x.reconcile(_estimate(51), mag, "v")
+    assert (out["action"], out["sensor"]) == ("exclude", "magnetometer")
