@@ -125,6 +125,8 @@ class InnovationChiSquare:
         self.window_threshold = chi2_quantile(self.window_probability, 3 * self.window)
         self._history = {s: deque(maxlen=self.n) for s in SENSORS}
         self._recent = {s: deque(maxlen=self.window) for s in SENSORS}
+        self._violations = dict.fromkeys(SENSORS, 0)  # readings over the threshold in history
+        self._recent_sum = dict.fromkeys(SENSORS, 0.0)  # running sum of recent
         self._had_reading = dict.fromkeys(SENSORS, False)
         self.model_version = (f"{self.name}/{self.version}(p={self.probability},k={self.k},"
                               f"n={self.n},gross={self.gross_factor:g},window={self.window},"
@@ -151,28 +153,35 @@ class InnovationChiSquare:
         """One estimate message's verdict (its `innovations` are what is tested)."""
         innovations = estimate["innovations"]
         statistic, failing, factor = {}, set(), {}
-        gross = self.gross_factor * self.threshold
+        threshold = self.threshold
+        gross = self.gross_factor * threshold
         for sensor in SENSORS:
             entry = innovations.get(sensor)
             if entry is None or not entry["valid"]:
                 if self._had_reading[sensor]:  # a gap: the tests start again after it
                     self._history[sensor].clear()
                     self._recent[sensor].clear()
-                self._had_reading[sensor] = False
+                    self._violations[sensor] = 0
+                    self._recent_sum[sensor] = 0.0
+                    self._had_reading[sensor] = False
                 continue
             value = self.nis(entry["residual"], entry["covariance"])
             statistic[sensor] = value
             history, recent = self._history[sensor], self._recent[sensor]
-            history.append(value > self.threshold)
+            if len(history) == self.n:
+                self._violations[sensor] -= history[0]
+            history.append(value > threshold)
+            violations = self._violations[sensor] = self._violations[sensor] + history[-1]
+            total = self._recent_sum[sensor]
+            if len(recent) == self.window:
+                total -= recent[0]
             recent.append(value)
-            ratio = value / self.threshold
-            sustained = (len(recent) == self.window
-                         and sum(recent) > self.window_threshold)
-            if ((value > gross and self._had_reading[sensor]) or sum(history) >= self.k
-                    or sustained):
+            total = self._recent_sum[sensor] = total + value
+            sustained = len(recent) == self.window and total > self.window_threshold
+            if (value > gross and self._had_reading[sensor]) or violations >= self.k or sustained:
                 failing.add(sensor)
-                factor[sensor] = max(ratio, sum(recent) / self.window_threshold)
+                factor[sensor] = max(value / threshold, total / self.window_threshold)
             self._had_reading[sensor] = True
         isolated = max(failing, key=factor.__getitem__) if failing else None
         return Decision(statistic=statistic, failing=failing, isolated=isolated,
-                        threshold=self.threshold)
+                        threshold=threshold)

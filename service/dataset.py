@@ -50,7 +50,8 @@ def run_pass(p: PassPlan, out_dir: str) -> dict:
     scenario.epoch = scenario.epoch + timedelta(seconds=p.epoch_offset_s)
     sim = Simulation(scenario, duration_s=scenario.duration_s(orbits=p.orbits))
     records = sim.run()
-    messages = write_run(Path(out_dir) / p.file, records, scenario.satellite_id, scenario.epoch)
+    messages = write_run(Path(out_dir) / p.file, records, scenario.satellite_id, scenario.epoch,
+                         p.seed)
     summary = records.summary()
     return {
         "file": p.file,

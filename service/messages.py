@@ -54,12 +54,15 @@ def actuators_message(head: dict, source: dict, wheel_cmd, dipole_cmd) -> dict:
 
 
 def estimate_message(head: dict, source: dict, x, p_diag, innovation, cov, valid, applied,
-                     excluded, mode, leases: dict | None = None) -> dict:
+                     excluded, mode, leases: dict | None = None, sensors=SENSORS) -> dict:
+    """`sensors`: those the satellite carries (the star tracker is optional); the others are
+    left out of `innovations`."""
     residual = np.asarray(innovation, float).tolist()
     covariance = np.asarray(cov, float).tolist()
-    innovations = {name: {"valid": bool(valid[j]), "applied": bool(applied[j]),
+    valid, applied = np.asarray(valid).tolist(), np.asarray(applied).tolist()
+    innovations = {name: {"valid": valid[j], "applied": applied[j],
                           "residual": residual[j], "covariance": covariance[j]}
-                   for j, name in enumerate(SENSORS)}
+                   for j, name in enumerate(SENSORS) if name in sensors}
     x = np.asarray(x, float).tolist()
     return {**head, "source": source, "quaternion": x[3:7], "rate_rad_s": x[0:3],
             "covariance_diagonal": np.asarray(p_diag, float).tolist(),
