@@ -14,20 +14,20 @@ triggers, less the diagnosis pipeline's own time (bench/throughput.py: about 13 
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
 import threading
 import time
 import uuid
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timedelta
 from pathlib import Path
 
 import numpy as np
 
+from fdir import telemetry
 from fdir.service import zenoh_io
-from fdir.simulator import telemetry
+from fdir.service.messages import step_messages
 from fdir.simulator.scenario import load
 from fdir.simulator.simulation import Simulation
 
@@ -49,32 +49,33 @@ def main():
     sat = scenario.satellite_id
     n = args.samples + args.burst + 10
     records = Simulation(scenario, duration_s=n).run()
-    sensors = [telemetry.encode(telemetry.step_messages(records, i, sat, scenario.epoch)["sensors"])
-               for i in range(n)]
+    sensors = [step_messages(records, i, sat, scenario.epoch)["sensors"] for i in range(n)]
     work = Path(tempfile.mkdtemp(prefix="fdir-latency-"))
     hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
+    router = zenoh_io.open_session(listen=[hub], mode="router")
+    bus = zenoh_io.ZenohBus(router)
     cli = [sys.executable, "-m", "fdir.service.cli"]
-    procs = [subprocess.Popen(cli + ["diagnose", "--db", str(work / "a.db"), "--listen", hub]),
-             subprocess.Popen(cli + ["estimator", "--scenario", str(SCENARIO), "--connect", hub])]
-    session = zenoh_io.open_session(connect=[hub])
+    client = ["--mode", "client", "--connect", hub]
+    procs = [subprocess.Popen(cli + ["diagnose", "--db", str(work / "a.db"), *client],
+                              stderr=subprocess.DEVNULL),
+             subprocess.Popen(cli + ["estimator", "--scenario", str(SCENARIO), *client],
+                              stderr=subprocess.DEVNULL)]
     arrived = {}
     cond = threading.Condition()
 
-    def on_estimate(sample):
-        seq = json.loads(sample.payload.to_bytes())["sequence"]
+    def on_estimate(key, message):
         with cond:
-            arrived[seq] = time.perf_counter()
+            arrived[message["source"]["sequence"]] = time.perf_counter()
             cond.notify_all()
 
-    sub = session.declare_subscriber(telemetry.key(sat, "estimate"), on_estimate)
-    pub = session.declare_publisher(telemetry.key(sat, "sensors"))
+    bus.subscribe(telemetry.key(sat, "estimate"), on_estimate)
     time.sleep(3.0)
     k = 0
 
     def one_sample():
         nonlocal k
         sent = time.perf_counter()
-        pub.put(sensors[k])
+        bus.publish(telemetry.key(sat, "sensors"), sensors[k])
         with cond:
             cond.wait_for(lambda: k in arrived, timeout=5.0)
         got = arrived.get(k)
@@ -82,18 +83,21 @@ def main():
         return None if got is None else got - sent
 
     def one_command(i):
-        now = datetime.now(timezone.utc)
-        payload = telemetry.encode({
-            "command_id": str(uuid.uuid4()), "satellite": sat, "sensor": "sun_sensor",
-            "action": "exclude" if i % 2 == 0 else "restore", "reason": "bench",
-            "alert_id": None, "model_version": "bench", "issued_at": now.isoformat(),
-            "expires_at": (now + timedelta(hours=1)).isoformat()})
+        last = sensors[k - 1]
+        expires = (datetime.fromisoformat(last["time"]) + timedelta(hours=1)).isoformat()
+        command = {
+            "command_id": str(uuid.uuid4()), "satellite": sat, "session": "bench",
+            "source": {"session": last["session"], "sequence": last["sequence"]},
+            "sensor": "sun_sensor", "action": "exclude" if i % 2 == 0 else "restore",
+            "reason": "bench", "alert_id": None, "model_version": "bench",
+            "issued_at": last["time"], "expires_at": expires}
         sent = time.perf_counter()
-        replies = list(session.get(telemetry.key(sat, "command/exclude"), payload=payload,
-                                   timeout=5.0))
-        return time.perf_counter() - sent if replies and replies[0].ok is not None else None
+        reply = bus.request(telemetry.key(sat, "command/exclude"), command, 5.0)
+        return time.perf_counter() - sent if reply is not None else None
 
     try:
+        while one_sample() is None:  # until the estimator is up
+            pass
         for _ in range(5):
             one_sample()  # warm-up
         slow = []
@@ -113,11 +117,11 @@ def main():
         lost = sum(v is None for v in slow + fast + slow_cmd + fast_cmd)
         print(f"lost or timed out: {lost}")
     finally:
-        sub.undeclare()
-        session.close()
+        bus.close()
         for p in procs:
             p.terminate()
             p.wait(timeout=20)
+        router.close()
 
 
 if __name__ == "__main__":

@@ -6,13 +6,16 @@
 offline: one pass of the reflection scenario is simulated, its estimate messages encoded as
 they travel, and fed to the diagnosis pipeline (decode, validate, detect, alert) in one
 process; prints samples/s (median of 3). live: `fdir satellite` (N satellites, lock-step),
-`fdir estimator` and `fdir diagnose` as processes over Zenoh; prints the samples/s the
-diagnosis process took in over the run.
+`fdir estimator` and `fdir diagnose` as processes over Zenoh, clients of a router in this
+process; the satellite waits for the diagnosis's watermark of each step; prints the samples/s
+the diagnosis process took in over the flight (the satellite's own count of its flying time,
+start-up excluded).
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 import subprocess
 import sys
@@ -20,10 +23,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from fdir import telemetry
 from fdir.service import zenoh_io
+from fdir.service.messages import step_messages
 from fdir.service.pipeline import DiagnosisPipeline
 from fdir.service.store import AlertStore
-from fdir.simulator import telemetry
 from fdir.simulator.scenario import load
 from fdir.simulator.simulation import Simulation
 
@@ -35,15 +39,15 @@ def offline(orbits: float):
     scenario = load(SCENARIO)
     records = Simulation(scenario, duration_s=scenario.duration_s(orbits=orbits)).run()
     key = telemetry.key(scenario.satellite_id, "estimate")
-    payloads = [telemetry.encode(telemetry.step_messages(records, i, scenario.satellite_id,
-                                                         scenario.epoch)["estimate"])
+    payloads = [telemetry.encode(step_messages(records, i, scenario.satellite_id,
+                                               scenario.epoch)["estimate"])
                 for i in range(len(records))]
     rates = []
     for _ in range(3):
         pipeline = DiagnosisPipeline()
         started = time.perf_counter()
         for payload in payloads:
-            pipeline.feed(key, payload)
+            pipeline.feed_bytes(key, payload)
         rates.append(len(payloads) / (time.perf_counter() - started))
     print(f"offline diagnose: {len(payloads)} samples, median {statistics.median(rates):,.0f} "
           f"samples/s (runs: {', '.join(f'{r:,.0f}' for r in rates)}); goal >= 50,000")
@@ -59,21 +63,25 @@ def live(satellites: list[int], orbits: float):
             path.write_text(text.replace('id = "cubesat-refl"', f'id = "bench-{i}"'))
             paths.append(str(path))
         hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
+        router = zenoh_io.open_session(listen=[hub], mode="router")
         db = work / "alerts.db"
         cli = [sys.executable, "-m", "fdir.service.cli"]
+        client = ["--mode", "client", "--connect", hub]
         scen = [a for p in paths for a in ("--scenario", p)]
-        procs = [subprocess.Popen(cli + ["diagnose", "--db", str(db), "--listen", hub]),
-                 subprocess.Popen(cli + ["estimator", *scen, "--connect", hub])]
-        time.sleep(2.0)
+        procs = [subprocess.Popen(cli + ["diagnose", "--db", str(db), *client],
+                                  stderr=subprocess.DEVNULL),
+                 subprocess.Popen(cli + ["estimator", *scen, *client], stderr=subprocess.DEVNULL)]
         duration = load(paths[0]).duration_s(orbits=orbits)
-        started = time.perf_counter()
         sat = subprocess.run(cli + ["satellite", *scen, "--duration-s", str(duration),
-                                    "--connect", hub], capture_output=True, text=True)
-        wall = time.perf_counter() - started
+                                    "--wait-for", "diagnose", *client],
+                             capture_output=True, text=True)
+        flown = [float(m) for m in re.findall(r"steps flown in ([0-9.]+) s", sat.stderr)]
+        wall = max(flown) if flown else float("nan")
         time.sleep(1.5)
         for p in procs:
             p.terminate()
             p.wait(timeout=20)
+        router.close()
         samples = AlertStore(db).counters().get("samples", 0)
         print(f"live, {n} satellite(s), lock-step: {samples} samples in {wall:.1f} s = "
               f"{samples / wall:,.0f} samples/s ({samples / wall / n:,.0f} per satellite)"

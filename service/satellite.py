@@ -246,12 +246,16 @@ class SatelliteService:
                 self.cond.wait(timeout=min(left, 0.2))
 
     def _fly(self, flight: Flight):
+        started = time.monotonic()
         try:
             while flight.step():
                 pass
         except Exception:
             log.exception("%s: the flight failed", flight.satellite)
             self.events["failed"] += 1
+        wall = time.monotonic() - started
+        log.info("%s: %d steps flown in %.2f s (%.0f steps/s)", flight.satellite, flight.done,
+                 wall, flight.done / wall if wall > 0 else 0.0)
 
     def start(self):
         """Fly every satellite on a thread of its own (processes)."""

@@ -27,7 +27,7 @@ from fdir.service.store import AlertStore
 from fdir.simulator.scenario import from_dict, load
 from fdir.simulator.simulation import Simulation
 
-from zenoh_helpers import buses, until
+from zenoh_helpers import buses, until, wait_alive
 
 SUMMARY = {"samples", "alerts_opened", "alerts_closed", "commands_sent", "commands_acked",
            "attitude_error_deg", "latency_ms"}
@@ -285,6 +285,7 @@ def test_a_satellite_applies_only_the_command_for_its_own_session_and_step():
         head = {"satellite": "sat-f", "time": "2026-06-21T00:00:00Z", "t_s": 0.0,
                 "session": "evil", "sequence": 0}
         huge = {"wheel_torque_nm": [1.0, 1.0, 1.0], "magnetorquer_dipole_am2": [9.0, 9.0, 9.0]}
+        wait_alive(evil, telemetry.liveliness_key("sat-f", "satellite"))
         node.start()
         until(lambda: flight.k >= 3, 10, "a few steps flown")
         for source in ({"session": "other", "sequence": flight.k},
@@ -314,6 +315,7 @@ def test_exclusion_commands_idempotent_leased_in_message_time_and_guarded():
     with buses(2) as (est_bus, ground):
         estimator = EstimatorService(est_bus, [scenario])
         fsw = estimator.fsw("sat-c")
+        wait_alive(ground, telemetry.liveliness_key("sat-c", "estimator"))
 
         def ask(command):
             reply = ground.request(key, command, 5.0)

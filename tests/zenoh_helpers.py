@@ -32,3 +32,14 @@ def until(predicate, timeout_s: float = 10.0, what: str = "condition") -> None:
         if time.monotonic() > deadline:
             raise AssertionError(f"{what} not reached within {timeout_s:g} s")
         time.sleep(0.02)
+
+
+def wait_alive(bus, key_expr: str, timeout_s: float = 10.0) -> None:
+    """Until a liveliness token matching key_expr is seen on `bus` (a process declares its
+    token after its subscriptions and queryables, so through a router they are in place)."""
+    seen = []
+    handle = bus.watch_alive(key_expr, lambda key, alive: seen.append(alive))
+    try:
+        until(lambda: any(seen), timeout_s, f"{key_expr} alive")
+    finally:
+        handle.close()
