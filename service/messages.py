@@ -12,7 +12,21 @@ from fdir.simulator import flight_software as fsw
 from fdir.telemetry import SENSORS
 
 
+_MINUTES: dict = {}  # (epoch, minute) -> "YYYY-MM-DDTHH:MM:" of the steps in that minute
+
+
 def utc(epoch: datetime, t_s: float) -> str:
+    """ISO 8601 UTC time of t_s after epoch; for whole seconds from a whole-second epoch (every
+    step of the default scenarios) from a per-minute prefix, six times faster."""
+    if t_s == int(t_s) and epoch.microsecond == 0 and t_s >= 0:
+        minute, second = divmod(int(t_s) + epoch.second, 60)
+        prefix = _MINUTES.get((epoch, minute))
+        if prefix is None:
+            if len(_MINUTES) > 100_000:
+                _MINUTES.clear()
+            start = epoch.replace(second=0) + timedelta(minutes=minute)
+            prefix = _MINUTES[(epoch, minute)] = start.strftime("%Y-%m-%dT%H:%M:")
+        return f"{prefix}{second:02d}Z"
     return (epoch + timedelta(seconds=t_s)).isoformat().replace("+00:00", "Z")
 
 

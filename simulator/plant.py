@@ -135,6 +135,14 @@ def sense(state, row, noise, sp, ap, k, step_s, frozen):
 
 
 @njit
+def sense_with_truth(state, row, noise, sp, ap, k, step_s, frozen):
+    """sense, and the true ORC->body attitude at step k: what a live plant needs each step in
+    one call."""
+    sample, active, panel_dipole = sense(state, row, noise, sp, ap, k, step_s, frozen)
+    return sample, active, panel_dipole, orbit_attitude(state[Q], row)
+
+
+@njit
 def advance(state, wheel_cmd, dipole_cmd, row, p, max_dipole, step_s, substeps, ap, k,
             panel_dipole):
     """Apply the commands over one step; returns (new state, wheel torque applied). A failed

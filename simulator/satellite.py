@@ -18,7 +18,7 @@ from .flight_software import (HOR, HOR_OK, MAG, MAG_OK, SAMPLE_SIZE, STAR_OK, SU
                               load_state, new_output, new_ring, new_state, save_state)
 from .frames import dcm_to_quat, quat_to_dcm, sensor_basis
 from .horizon_sensor import pixel_angles
-from .plant import NOISE_WIDTH, SensorParams, advance, initial_state, orbit_attitude, sense
+from .plant import NOISE_WIDTH, SensorParams, advance, initial_state, sense_with_truth
 from .scenario import Scenario
 from .spacecraft import SENSORS, STAR_TRACKER
 from .triad import triad
@@ -103,22 +103,26 @@ class Plant:
                                    np.asarray(ini.wheel_momentum_nms, float))
         self.k = 0
         self._pending_dipole = np.zeros(3)
-        self._sense = bind(sense, self.state, row, noise_row(self.seed, 0), self.sensor_params,
-                           self.anomaly_params, 0, self.step_s, self.frozen)
+        self._noise = (-1, None)  # (chunk index, table) of the last step's noise
+        self._sense = bind(sense_with_truth, self.state, row, noise_row(self.seed, 0),
+                           self.sensor_params, self.anomaly_params, 0, self.step_s, self.frozen)
         self._advance = bind(advance, self.state, np.zeros(3), np.zeros(3), row,
                              self.plant_params, self.max_dipole, self.step_s, self.substeps,
                              self.anomaly_params, 0, self._pending_dipole)
-        self._orbit_attitude = bind(orbit_attitude, self.state[0:4], row)
 
     def sense(self):
         """Step k's sample and truth: (sample, active anomaly slots, truth dict)."""
-        row = self.env.row(self.k)
-        sample, active, self._pending_dipole = self._sense(
-            self.state, row, noise_row(self.seed, self.k), self.sensor_params,
-            self.anomaly_params, self.k, self.step_s, self.frozen)
-        truth = {"q": self._orbit_attitude(self.state[0:4], row), "q_eci": self.state[0:4].copy(),
-                 "w": self.state[4:7].copy(), "h": self.state[7:10].copy(),
-                 "eclipse": bool(row[env.ECLIPSE])}
+        k = self.k
+        row = self.env.row(k)
+        index, offset = divmod(k, env.CHUNK_STEPS)
+        if index != self._noise[0]:
+            self._noise = (index, _noise_chunk(self.seed, index))
+        sample, active, self._pending_dipole, q = self._sense(
+            self.state, row, self._noise[1][offset], self.sensor_params, self.anomaly_params,
+            k, self.step_s, self.frozen)
+        state = self.state
+        truth = {"q": q, "q_eci": state[0:4].copy(), "w": state[4:7].copy(),
+                 "h": state[7:10].copy(), "eclipse": row[env.ECLIPSE] != 0.0}
         return sample, active, truth
 
     def advance(self, wheel_cmd, dipole_cmd) -> np.ndarray:
