@@ -151,10 +151,14 @@ class DiagnosisPipeline:
             return []
         events = []
         for alert in sat.resumed:
-            events.append({"satellite": satellite, "time": alert["updated_time"],
+            source = alert["source"]
+            if source["session"] is None:  # a row from a store older than sessions
+                source = {"session": "unknown", "sequence": alert["opened_sequence"]}
+            events.append({"satellite": satellite,
+                           "time": alert["updated_time"] or alert["created_at"],
                            "t_s": alert["updated_t_s"], "session": self.sender.session,
                            "sequence": self.sender.stamp(telemetry.key(satellite, "alerts")),
-                           "source": alert["source"], "alert_id": alert["id"],
+                           "source": source, "alert_id": alert["id"],
                            "event": "closed", "sensor": alert["sensor"],
                            "severity": alert["severity"], "status": "closed", "statistic": 0.0,
                            "threshold": alert["threshold"], "detector": alert["detector"],

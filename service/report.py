@@ -187,5 +187,12 @@ def _markdown(rows, orbits, seed, steps, eclipse_fraction) -> str:
               "activity; middle: estimation error there; bottom: the whole run):", ""]
     for r in rows:
         lines += [f"## {r['title']}", "", f"![{r['kind']}]({r['png']})", ""]
-    lines += [(Path(__file__).parent / "report_notes.md").read_text()]
+    by = {r["kind"]: r for r in rows}
+    nominal = by["sun_reflection"]["without"]
+    lines += [(Path(__file__).parent / "report_notes.md").read_text().format(
+        nominal_mean=nominal["mean"], nominal_p99=nominal["p99"],
+        reflection_max=by["sun_reflection"]["with"]["max"],
+        reflection_active=100 * by["sun_reflection"]["active_fraction"],
+        dipole_change=by["panel_dipole"]["vector_change_deg"] or 0.0,
+        dipole_ratio=by["panel_dipole"]["with"]["mean"] / by["panel_dipole"]["without"]["mean"])]
     return "\n".join(lines) + "\n"

@@ -1,0 +1,85 @@
+"""Sessions and sequences (fdir.streams), the in-memory bus, and the diagnosis process's
+housekeeping on it: resumed alerts of a satellite that never comes back are closed with a
+reason."""
+
+from datetime import datetime, timedelta, timezone
+
+from fdir import telemetry
+from fdir.service.bus import InMemoryBus, key_matches
+from fdir.service.diagnose import DiagnoseService
+from fdir.service.messages import utc
+from fdir.service.store import AlertStore
+from fdir.streams import StreamGuard
+
+
+def test_a_stream_takes_its_session_in_order_and_a_restarted_sender_anew():
+    g = StreamGuard(max_sequence_gap=100, max_time_gap_s=1000.0)
+    assert g.check("a", 5, 5.0) is None  # the first message is taken as it is
+    assert g.check("a", 5, 5.0) == "duplicate"
+    assert g.check("a", 4, 4.0) == "out_of_order"
+    assert g.check("a", 500, 6.0) == "sequence_jump"
+    assert g.check("a", 6, 5000.0) == "time_jump"
+    assert g.check("a", 6, 4.0) == "time_back"
+    assert g.check("a", 6, 4.0, time_base="new pass") is None  # a new time base may go back
+    assert g.check("b", 0, 0.0, time_base="new pass") is None  # a restarted sender
+    assert g.sessions_started == 2
+    assert g.check("a", 7, 7.0) == "stale_session"  # the old one cannot come back
+    assert g.check("c", 0, 1e6) == "time_jump"  # nor a new one far ahead
+    assert g.is_newest("b", 0)
+
+
+def test_key_expressions_match_as_zenoh_does():
+    assert key_matches("fdir/@v1/*/estimate", "fdir/@v1/sat-1/estimate")
+    assert not key_matches("fdir/@v1/*/estimate", "fdir/@v1/sat-1/command/exclude")
+    assert key_matches("fdir/@v1/*/command/exclude", "fdir/@v1/sat-1/command/exclude")
+    assert key_matches("fdir/@v1/**", "fdir/@v1/sat-1/command/exclude")
+    assert key_matches("fdir/@v1/alive/diagnose/*", "fdir/@v1/alive/diagnose/abc")
+    assert not key_matches("fdir/@v1/alive/diagnose/*", "fdir/@v1/alive/record/abc")
+
+
+def test_the_in_memory_bus_delivers_depth_first_and_announces_tokens():
+    bus = InMemoryBus()
+    seen = []
+    bus.subscribe("a/*", lambda k, m: (seen.append(("a", m["n"])),
+                                        bus.publish("b/x", {"n": m["n"] + 1})))
+    bus.subscribe("b/*", lambda k, m: seen.append(("b", m["n"])))
+    bus.publish("a/x", {"n": 1})
+    bus.publish("a/y", {"n": 10})
+    assert seen == [("a", 1), ("b", 2), ("a", 10), ("b", 11)]
+    alive = []
+    token = bus.declare_alive("p/1")
+    bus.watch_alive("p/*", lambda k, up: alive.append((k, up)))
+    token.close()
+    assert alive == [("p/1", True), ("p/1", False)]
+    bus.serve("q/*", lambda k, m, err: {"echo": m["n"]})
+    assert bus.request("q/1", {"n": 3}) == {"echo": 3}
+    assert bus.request("nobody/1", {"n": 3}) is None
+
+
+def test_utc_matches_the_standard_library():
+    epoch = datetime(2026, 6, 21, 0, 0, 7, tzinfo=timezone.utc)
+    for t_s in (0.0, 53.0, 3599.0, 86400.0 * 40 + 17, 12.5):
+        assert utc(epoch, t_s) == (epoch + timedelta(seconds=t_s)).isoformat().replace(
+            "+00:00", "Z")
+
+
+def test_resumed_alerts_of_a_satellite_that_never_returns_are_closed_with_a_reason(tmp_path):
+    store = AlertStore(tmp_path / "a.db")
+    store.record_event({"satellite": "sat-gone", "time": "2026-06-21T00:10:00Z", "t_s": 600.0,
+                        "session": "old", "sequence": 0,
+                        "source": {"session": "s", "sequence": 600}, "alert_id": "sat-gone-1",
+                        "event": "opened", "sensor": "sun_sensor", "severity": "CRITICAL",
+                        "status": "open", "statistic": 1e4, "threshold": 25.9,
+                        "detector": "test", "reason": "test"})
+    bus = InMemoryBus()
+    published = []
+    bus.subscribe(telemetry.all_satellites("alerts"), lambda k, m: published.append(m))
+    node = DiagnoseService(bus, store, measure_latency=False, resume_timeout_s=0.0)
+    node.tick()
+    alert = store.alert("sat-gone-1")
+    assert alert["status"] == "closed" and "no estimate from sat-gone" in alert["close_reason"]
+    assert [m["event"] for m in published] == ["closed"]
+    node.tick()  # closed once
+    assert len(published) == 1
+    node.close()
+    store.close()
