@@ -1,5 +1,7 @@
 """Per-step time of the batch loop (Simulation.run) against the Python-driven one
-(Plant.sense, FlightSoftware.step, Plant.advance), median of 3 runs each.
+(Plant.sense, FlightSoftware.step, Plant.advance, recovery "ignore" and "reset"): median of 3
+runs, each of `steps` steps per path taken in turns of 500, so that a noisy machine slows
+all paths alike.
 
     python bench/kernels.py [steps]
 """
@@ -13,56 +15,54 @@ from fdir.simulator.scenario import from_dict
 from fdir.simulator.simulation import Simulation
 
 STEPS = int(sys.argv[1]) if len(sys.argv) > 1 else 20000
+TURN = 500
+WARM_UP = 100
 REPEATS = 3
-SCENARIO = from_dict({"run": {"duration_s": 2 * STEPS + 200}})
+SCENARIO = from_dict({"run": {"duration_s": STEPS + WARM_UP}})
 
 
-def batch_us() -> float:
+def batch(steps: int):
     sim = Simulation(SCENARIO)
-    sim.run(100)
-    started = time.perf_counter()
-    sim.run(STEPS)
-    return (time.perf_counter() - started) / STEPS * 1e6
+    sim.run(WARM_UP)
+    while True:
+        sim.run(steps)
+        steps = yield
 
 
-def driven_us(recovery: str) -> dict:
-    """Per-step microseconds of each call and of the whole step."""
+def driven(recovery: str, steps: int):
     plant = Plant(SCENARIO)
     fsw = FlightSoftware(SCENARIO, plant.env, recovery=recovery)
-    clock = time.perf_counter
-    spent = {"sense": 0.0, "step": 0.0, "advance": 0.0}
-    for k in range(100 + STEPS):
-        if k == 100:
-            spent = dict.fromkeys(spent, 0.0)
-            started = clock()
-        t0 = clock()
-        sample, _, _ = plant.sense()
-        t1 = clock()
-        fsw.step(k, sample)
-        t2 = clock()
-        plant.advance(fsw.state.wheel_cmd, fsw.state.dipole_cmd)
-        t3 = clock()
-        spent["sense"] += t1 - t0
-        spent["step"] += t2 - t1
-        spent["advance"] += t3 - t2
-    spent["total"] = clock() - started
-    return {name: s / STEPS * 1e6 for name, s in spent.items()}
+    steps += WARM_UP
+    while True:
+        for _ in range(steps):
+            sample, _, _ = plant.sense()
+            fsw.step(plant.k, sample)
+            plant.advance(fsw.state.wheel_cmd, fsw.state.dipole_cmd)
+        steps = yield
+
+
+def one_run() -> dict[str, float]:
+    """Microseconds per step of each path."""
+    paths = {"batch": batch(0), "ignore": driven("ignore", 0), "reset": driven("reset", 0)}
+    for path in paths.values():
+        next(path)
+    spent = dict.fromkeys(paths, 0.0)
+    for _ in range(STEPS // TURN):
+        for name, path in paths.items():
+            started = time.perf_counter()
+            path.send(TURN)
+            spent[name] += time.perf_counter() - started
+    return {name: s / (STEPS // TURN * TURN) * 1e6 for name, s in spent.items()}
 
 
 def main():
-    batch, ignore, reset = [], [], []
-    for _ in range(REPEATS):
-        batch.append(batch_us())
-        ignore.append(driven_us("ignore"))
-        reset.append(driven_us("reset"))
-    b = statistics.median(batch)
-    print(f"{STEPS} steps, median of {REPEATS} (us per step)")
-    print(f"batch loop         {b:7.1f}")
-    for name, runs in (("ignore", ignore), ("reset", reset)):
-        med = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
-        print(f"driven, {name:6s}     {med['total']:7.1f}   ratio to batch {med['total'] / b:4.2f}"
-              f"   (sense {med['sense']:.1f}, step {med['step']:.1f}, "
-              f"advance {med['advance']:.1f}, timer and loop included)")
+    runs = [one_run() for _ in range(REPEATS)]
+    med = {name: statistics.median(r[name] for r in runs) for name in runs[0]}
+    print(f"{STEPS} steps a path, median of {REPEATS} runs (us per step)")
+    print(f"batch loop        {med['batch']:7.1f}")
+    for name in ("ignore", "reset"):
+        ratio = statistics.median(r[name] / r["batch"] for r in runs)
+        print(f"driven, {name:6s}    {med[name]:7.1f}   ratio to batch {ratio:4.2f}")
 
 
 if __name__ == "__main__":

@@ -7,9 +7,12 @@ Setting FDIR_NO_JIT=1 runs the kernels as plain Python, for debugging.
 
 import hashlib
 import os
+from collections import namedtuple
 from pathlib import Path
 
 import numba
+from numba.core import types
+from numba.experimental import structref
 
 _DISABLED = os.environ.get("FDIR_NO_JIT") == "1"
 
@@ -49,3 +52,26 @@ def bind(kernel, *args):
     signature = tuple(numba.typeof(a) for a in args)
     kernel.compile(signature)
     return kernel.overloads[signature].entry_point
+
+
+class StructType(types.StructRef):
+    """The numba type of a `struct`."""
+
+    def preprocess_fields(self, fields):
+        # typed by kind, not by value: a literal integer field would make each value a type
+        return tuple((name, types.unliteral(kind)) for name, kind in fields)
+
+
+def struct(type_class, fields):
+    """The Python class of a compiled struct of `fields`, of numba type `type_class` (a
+    StructType, named <Name>Type; the class is <Name>). A kernel takes the struct as one
+    pointer, where numba unboxes a named tuple field by field (about 0.1 us a field, 1.5 us
+    for the anomaly parameters) on every call from Python. The struct holds the arrays given,
+    not copies; its fields are not readable from Python. Under FDIR_NO_JIT, a named tuple."""
+    name = type_class.__name__.removesuffix("Type")
+    if _DISABLED:
+        return namedtuple(name, fields)
+    structref.register(type_class)
+    proxy = type(name, (structref.StructRefProxy,), {"__module__": type_class.__module__})
+    structref.define_proxy(proxy, type_class, fields)
+    return proxy

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import environment as env
-from ._jit import njit
+from ._jit import StructType, njit, struct
 from .linalg import mv, norm
 from .actuators import limit_dipole, limit_wheel_torque
 from .control import (momentum_dumping_dipole, orbit_rate_in_body, quaternion_feedback,
@@ -251,3 +251,29 @@ def buffered_step(s, fp, sample, ref, out, ring, samples, applied, slot):
     samples[slot] = sample
     applied[slot, 0:3] = s.wheel_cmd
     applied[slot, 3:6] = s.dipole_cmd
+
+
+class FswContextType(StructType):
+    """What a live flight software's kernels take on every call: its state, parameters, step
+    output and reset buffer, all changed in place, never replaced."""
+
+
+FswContext = struct(FswContextType, ("s", "fp", "out", "ring", "samples", "applied"))
+
+
+@njit
+def fsw_context(s, fp, out, ring, samples, applied):
+    """An FswContext, built in a cached kernel (see plant.plant_context)."""
+    return FswContext(s, fp, out, ring, samples, applied)
+
+
+@njit
+def context_step(c, sample, ref):
+    """fsw_step on the arrays of context `c`."""
+    fsw_step(c.s, c.fp, sample, ref, c.out)
+
+
+@njit
+def context_buffered_step(c, sample, ref, slot):
+    """buffered_step on the arrays of context `c`."""
+    buffered_step(c.s, c.fp, sample, ref, c.out, c.ring, c.samples, c.applied, slot)

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import environment as env
-from ._jit import njit
+from ._jit import StructType, njit, struct
 from .linalg import dot, mv, norm
 from .actuators import limit_dipole, limit_wheel_torque
 from .dynamics import ANGLE, H, Q, W, propagate
@@ -135,14 +135,6 @@ def sense(state, row, noise, sp, ap, k, step_s, frozen):
 
 
 @njit
-def sense_with_truth(state, row, noise, sp, ap, k, step_s, frozen):
-    """sense, and the true ORC->body attitude at step k: what a live plant needs each step in
-    one call."""
-    sample, active, panel_dipole = sense(state, row, noise, sp, ap, k, step_s, frozen)
-    return sample, active, panel_dipole, orbit_attitude(state[Q], row)
-
-
-@njit
 def advance(state, wheel_cmd, dipole_cmd, row, p, max_dipole, step_s, substeps, ap, k,
             panel_dipole):
     """Apply the commands over one step; returns (new state, wheel torque applied). A failed
@@ -155,6 +147,56 @@ def advance(state, wheel_cmd, dipole_cmd, row, p, max_dipole, step_s, substeps, 
     new = propagate(state, step_s, substeps, wheel, dipole, np.zeros(3), row[env.R],
                     row[env.VREL], row[env.RHO], row[env.B], p)
     return new, wheel
+
+
+class PlantContextType(StructType):
+    """What a live plant's kernels take on every call and never replace (`frozen` changes in
+    place)."""
+
+
+PlantContext = struct(PlantContextType,
+                      ("sp", "ap", "pp", "frozen", "max_dipole", "step_s", "substeps"))
+
+
+@njit
+def plant_context(sp, ap, pp, frozen, max_dipole, step_s, substeps):
+    """A PlantContext (built in a cached kernel: PlantContext(...) from Python compiles its
+    constructor anew in every process, about a second)."""
+    return PlantContext(sp, ap, pp, frozen, max_dipole, step_s, substeps)
+
+
+# Layout of `observe`'s reading: the sample, the panel dipole the plant adds over the step,
+# the true ORC->body quaternion, and the true state's q_ECI->B, w and h_w.
+READ_SAMPLE, READ_DIPOLE, READ_Q = slice(0, SAMPLE_SIZE), slice(22, 25), slice(25, 29)
+READ_Q_ECI, READ_W, READ_H = slice(29, 33), slice(33, 36), slice(36, 39)
+READING_SIZE = 39
+
+
+@njit
+def observe(c, state, row, noise, k):
+    """sense at step k for a live plant, with the truth it reports: (reading, active anomaly
+    slots). One array, which Python hands out in views: cheaper than copying the truth out of
+    the state in Python."""
+    sample, active, panel_dipole = sense(state, row, noise, c.sp, c.ap, k, c.step_s, c.frozen)
+    q = orbit_attitude(state[Q], row)
+    reading = np.empty(READING_SIZE)
+    # element loops: numba's slice assignment checks for aliasing, dearer than the copy
+    for i in range(SAMPLE_SIZE):
+        reading[i] = sample[i]
+    for i in range(3):
+        reading[22 + i] = panel_dipole[i]
+    for i in range(4):
+        reading[25 + i] = q[i]
+    for i in range(10):
+        reading[29 + i] = state[i]
+    return reading, active
+
+
+@njit
+def actuate(c, state, wheel_cmd, dipole_cmd, row, k, panel_dipole):
+    """advance for a live plant: (new state, wheel torque applied)."""
+    return advance(state, wheel_cmd, dipole_cmd, row, c.pp, c.max_dipole, c.step_s, c.substeps,
+                   c.ap, k, panel_dipole)
 
 
 def initial_state(q_ib: np.ndarray, w_b: np.ndarray, h_w: np.ndarray | None = None) -> np.ndarray:

@@ -14,11 +14,13 @@ from . import anomalies
 from . import environment as env
 from ._jit import bind
 from .flight_software import (HOR, HOR_OK, MAG, MAG_OK, SAMPLE_SIZE, STAR_OK, SUN, SUN_OK,
-                              FswParams, FswState, buffered_step, fsw_replay_step, fsw_step,
-                              load_state, new_output, new_ring, new_state, save_state)
+                              FswParams, FswState, context_buffered_step, context_step,
+                              fsw_context, fsw_replay_step, load_state, new_output, new_ring,
+                              new_state, save_state)
 from .frames import dcm_to_quat, quat_to_dcm, sensor_basis
 from .horizon_sensor import pixel_angles
-from .plant import NOISE_WIDTH, SensorParams, advance, initial_state, sense_with_truth
+from .plant import (NOISE_WIDTH, READ_DIPOLE, READ_H, READ_Q, READ_Q_ECI, READ_SAMPLE, READ_W,
+                    SensorParams, actuate, initial_state, observe, plant_context)
 from .scenario import Scenario
 from .spacecraft import SENSORS, STAR_TRACKER
 from .triad import triad
@@ -102,13 +104,14 @@ class Plant:
         self.state = initial_state(dcm_to_quat(row[env.A_IO].reshape(3, 3)), w_true,
                                    np.asarray(ini.wheel_momentum_nms, float))
         self.k = 0
-        self._pending_dipole = np.zeros(3)
+        self._context = plant_context(self.sensor_params, self.anomaly_params, self.plant_params,
+                                      self.frozen, self.max_dipole, self.step_s, self.substeps)
         self._noise = (-1, None)  # (chunk index, table) of the last step's noise
-        self._sense = bind(sense_with_truth, self.state, row, noise_row(self.seed, 0),
-                           self.sensor_params, self.anomaly_params, 0, self.step_s, self.frozen)
-        self._advance = bind(advance, self.state, np.zeros(3), np.zeros(3), row,
-                             self.plant_params, self.max_dipole, self.step_s, self.substeps,
-                             self.anomaly_params, 0, self._pending_dipole)
+        self._row = row  # the environment row of the step sensed last
+        self._pending_dipole = np.zeros(3)  # and the panel dipole its advance adds
+        self._observe = bind(observe, self._context, self.state, row, noise_row(self.seed, 0), 0)
+        self._actuate = bind(actuate, self._context, self.state, np.zeros(3), np.zeros(3), row,
+                             0, self._pending_dipole)
 
     def sense(self):
         """Step k's sample and truth: (sample, active anomaly slots, truth dict)."""
@@ -117,20 +120,17 @@ class Plant:
         index, offset = divmod(k, env.CHUNK_STEPS)
         if index != self._noise[0]:
             self._noise = (index, _noise_chunk(self.seed, index))
-        sample, active, self._pending_dipole, q = self._sense(
-            self.state, row, self._noise[1][offset], self.sensor_params, self.anomaly_params,
-            k, self.step_s, self.frozen)
-        state = self.state
-        truth = {"q": q, "q_eci": state[0:4].copy(), "w": state[4:7].copy(),
-                 "h": state[7:10].copy(), "eclipse": row[env.ECLIPSE] != 0.0}
-        return sample, active, truth
+        reading, active = self._observe(self._context, self.state, row, self._noise[1][offset], k)
+        self._row, self._pending_dipole = row, reading[READ_DIPOLE]
+        truth = {"q": reading[READ_Q], "q_eci": reading[READ_Q_ECI], "w": reading[READ_W],
+                 "h": reading[READ_H], "eclipse": row[env.ECLIPSE] != 0.0}
+        return reading[READ_SAMPLE], active, truth
 
     def advance(self, wheel_cmd, dipole_cmd) -> np.ndarray:
         """Apply the commands from step k to k+1 (after `sense`); returns the wheel torque."""
-        self.state, wheel = self._advance(
-            self.state, np.asarray(wheel_cmd, float), np.asarray(dipole_cmd, float),
-            self.env.row(self.k), self.plant_params, self.max_dipole, self.step_s,
-            self.substeps, self.anomaly_params, self.k, self._pending_dipole)
+        self.state, wheel = self._actuate(
+            self._context, self.state, np.asarray(wheel_cmd, float),
+            np.asarray(dipole_cmd, float), self._row, self.k, self._pending_dipole)
         self.k += 1
         return wheel
 
@@ -206,11 +206,12 @@ class FlightSoftware:
         self._steps = np.zeros(n, dtype=np.int64)  # its step
         self._buffered = 0
         self._next_slot = 0
+        self._context = fsw_context(self.state, self.params, self.out, self._ring,
+                                    self._samples, self._applied)
         row = self.env.row(0)
         zero = np.zeros(SAMPLE_SIZE)
-        self._step = bind(fsw_step, self.state, self.params, zero, row, self.out)
-        self._buffered_step = bind(buffered_step, self.state, self.params, zero, row, self.out,
-                                   self._ring, self._samples, self._applied, 0)
+        self._step = bind(context_step, self._context, zero, row)
+        self._buffered_step = bind(context_buffered_step, self._context, zero, row, 0)
         self._replay = bind(fsw_replay_step, self.state, self.params, zero, row, self.out,
                             np.zeros(3), np.zeros(3))
         self._save = bind(save_state, self.state, self._ring, 0)
@@ -220,11 +221,10 @@ class FlightSoftware:
         """Run the flight software on step k's sample; commands are in self.state after."""
         sample = np.asarray(sample, dtype=float)
         if self.recovery == "ignore":
-            self._step(self.state, self.params, sample, self.env.row(k), self.out)
+            self._step(self._context, sample, self.env.row(k))
         else:
             slot = self._next_slot
-            self._buffered_step(self.state, self.params, sample, self.env.row(k), self.out,
-                                self._ring, self._samples, self._applied, slot)
+            self._buffered_step(self._context, sample, self.env.row(k), slot)
             self._steps[slot] = k
             self._next_slot = (slot + 1) % self._steps.size
             self._buffered = min(self._buffered + 1, self._steps.size)
