@@ -38,11 +38,6 @@ def njit(function):
     return numba.njit(cache=True, nogil=True, error_model="numpy")(function)
 
 
-# numba.literally compiles the calling kernel for an argument's value: a literal integrator
-# sub-step count lets LLVM specialise the loops, which halves the step time.
-literally = (lambda value: value) if _DISABLED else numba.literally
-
-
 def bind(kernel, *args):
     """The compiled entry point of `kernel` for the types of `args`. Calling it skips
     numba's per-call type dispatch, which costs more than the arithmetic for kernels that

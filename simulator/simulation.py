@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import environment as env
-from ._jit import literally, njit
+from ._jit import njit
 from .flight_software import fsw_step
 from .plant import advance, orbit_attitude, sense
 from .records import Records
@@ -40,7 +40,6 @@ def closed_loop_block(plant_state, fsw, fsw_out, rows, refs, noise, pp, sp, fp, 
                       rec_x, rec_p_diag, rec_innovation, rec_cov, rec_valid, rec_applied,
                       rec_excluded, rec_mode, rec_truth_q, rec_truth_q_eci, rec_truth_w,
                       rec_truth_h):
-    literally(substeps)
     # Element loops: numba's whole-row array assignment checks for aliasing and is
     # several times slower than the copies themselves.
     for k in range(rows.shape[0]):
