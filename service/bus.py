@@ -50,6 +50,9 @@ class Bus(Protocol):
 
     def publish(self, key: str, message: dict) -> None: ...
 
+    def wants(self, key: str) -> bool:
+        """Might anyone receive a message on `key`? (False only when certainly nobody.)"""
+
     def subscribe(self, key_expr: str, handler: Handler) -> Handle: ...
 
     def serve(self, key_expr: str, server: Server) -> Handle: ...
@@ -107,13 +110,19 @@ class InMemoryBus:
     def _changed(self):
         self._routes.clear()
 
-    def publish(self, key: str, message: dict) -> None:
+    def _route(self, key: str) -> list:
         route = self._routes.get(key)
         if route is None:
             route = self._routes[key] = [e for e in self._subscribers
                                          if key_matches(e.expr, key)]
-        for entry in route:
+        return route
+
+    def publish(self, key: str, message: dict) -> None:
+        for entry in self._route(key):
             entry.target(key, message)
+
+    def wants(self, key: str) -> bool:
+        return bool(self._route(key))
 
     def subscribe(self, key_expr: str, handler: Handler) -> _Entry:
         return _Entry(self._subscribers, key_expr, handler, self._changed)

@@ -2,7 +2,8 @@
 more satellites behind a bus.
 
 Each satellite publishes its truth and sensors every step, under a session drawn at start
-(so a restarted satellite is a new pass to everyone else), and applies actuator commands.
+(so a restarted satellite is a new pass to everyone else) and numbered by step, and applies
+actuator commands.
 `speed` is a factor of real time (1: one 1 s step per second; the latest command for a step
 up to the current one is held between arrivals) or "max": lock-step, where each step waits
 for the actuator command of that very step (`source` = this session and step: no other
@@ -103,17 +104,18 @@ class Flight:
         k = self.k
         sample, active, truth = plant.sense()
         t_s = k * plant.step_s
-        labels = [{"kind": lab.kind, "affects": list(lab.affects)}
-                  for lab in plant.labels if active[lab.slot]]
         truth_key = telemetry.key(self.satellite, "truth")
         sensors_key = telemetry.key(self.satellite, "sensors")
+        # both keys are numbered by step, so a truth message and the sample it describes
+        # share their sequence (and truth nobody listens to need not be written)
         head = {"satellite": self.satellite, "time": utc(plant.epoch, t_s), "t_s": t_s,
-                "session": self.session}
-        truth_msg = truth_message({**head, "sequence": service.sender.stamp(truth_key)},
-                                  truth["q"], truth["w"], truth["h"], truth["eclipse"], labels)
-        sensors_msg = sensors_message({**head, "sequence": service.sender.stamp(sensors_key)},
-                                      sample)
-        service.bus.publish(truth_key, truth_msg)
+                "session": self.session, "sequence": k}
+        if service.bus.wants(truth_key):
+            labels = [{"kind": lab.kind, "affects": list(lab.affects)}
+                      for lab in plant.labels if active[lab.slot]]
+            service.bus.publish(truth_key, truth_message(head, truth["q"], truth["w"],
+                                                         truth["h"], truth["eclipse"], labels))
+        sensors_msg = sensors_message(head, sample)
         service.bus.publish(sensors_key, sensors_msg)
         if service.lockstep:
             wheel, dipole = self._wait_for_step(sensors_key, sensors_msg)

@@ -130,6 +130,9 @@ class ZenohBus:
                 key, congestion_control=zenoh.CongestionControl.BLOCK)
         publisher.put(telemetry.encode(message))
 
+    def wants(self, key: str) -> bool:
+        return True  # a subscriber anywhere on the network may want it (a recorder, say)
+
     def subscribe(self, key_expr: str, handler) -> _Closer:
         def deliver(key, payload):
             message = self._decoded(key, payload)
