@@ -123,11 +123,7 @@ class InnovationChiSquare:
             raise ValueError("need window >= 1")
         self.threshold = chi2_quantile(self.probability, 3)
         self.window_threshold = chi2_quantile(self.window_probability, 3 * self.window)
-        self._history = {s: deque(maxlen=self.n) for s in SENSORS}
-        self._recent = {s: deque(maxlen=self.window) for s in SENSORS}
-        self._violations = dict.fromkeys(SENSORS, 0)  # readings over the threshold in history
-        self._recent_sum = dict.fromkeys(SENSORS, 0.0)  # running sum of recent
-        self._had_reading = dict.fromkeys(SENSORS, False)
+        self._tracks = {s: _Track(self.n, self.window) for s in SENSORS}
         self.model_version = (f"{self.name}/{self.version}(p={self.probability},k={self.k},"
                               f"n={self.n},gross={self.gross_factor:g},window={self.window},"
                               f"p_window={self.window_probability})")
@@ -155,33 +151,51 @@ class InnovationChiSquare:
         statistic, failing, factor = {}, set(), {}
         threshold = self.threshold
         gross = self.gross_factor * threshold
-        for sensor in SENSORS:
+        for sensor, track in self._tracks.items():
             entry = innovations.get(sensor)
             if entry is None or not entry["valid"]:
-                if self._had_reading[sensor]:  # a gap: the tests start again after it
-                    self._history[sensor].clear()
-                    self._recent[sensor].clear()
-                    self._violations[sensor] = 0
-                    self._recent_sum[sensor] = 0.0
-                    self._had_reading[sensor] = False
+                if track.had_reading:  # a gap: the tests start again after it
+                    track.clear()
                 continue
             value = self.nis(entry["residual"], entry["covariance"])
             statistic[sensor] = value
-            history, recent = self._history[sensor], self._recent[sensor]
-            if len(history) == self.n:
-                self._violations[sensor] -= history[0]
-            history.append(value > threshold)
-            violations = self._violations[sensor] = self._violations[sensor] + history[-1]
-            total = self._recent_sum[sensor]
-            if len(recent) == self.window:
-                total -= recent[0]
-            recent.append(value)
-            total = self._recent_sum[sensor] = total + value
-            sustained = len(recent) == self.window and total > self.window_threshold
-            if (value > gross and self._had_reading[sensor]) or violations >= self.k or sustained:
+            violations, total = track.add(value, value > threshold)
+            sustained = len(track.recent) == self.window and total > self.window_threshold
+            if (value > gross and track.had_reading) or violations >= self.k or sustained:
                 failing.add(sensor)
                 factor[sensor] = max(value / threshold, total / self.window_threshold)
-            self._had_reading[sensor] = True
+            track.had_reading = True
         isolated = max(failing, key=factor.__getitem__) if failing else None
         return Decision(statistic=statistic, failing=failing, isolated=isolated,
                         threshold=threshold)
+
+
+class _Track:
+    """One sensor's readings since its last gap: whether each of the last n exceeded the
+    threshold, and the last `window` NIS with their running sum."""
+
+    __slots__ = ("history", "recent", "violations", "total", "had_reading")
+
+    def __init__(self, n: int, window: int):
+        self.history: deque = deque(maxlen=n)
+        self.recent: deque = deque(maxlen=window)
+        self.clear()
+
+    def clear(self):
+        self.history.clear()
+        self.recent.clear()
+        self.violations = 0
+        self.total = 0.0
+        self.had_reading = False
+
+    def add(self, value: float, over: bool) -> tuple[int, float]:
+        history, recent = self.history, self.recent
+        if len(history) == history.maxlen:
+            self.violations -= history[0]
+        history.append(over)
+        self.violations += over
+        if len(recent) == recent.maxlen:
+            self.total -= recent[0]
+        recent.append(value)
+        self.total += value
+        return self.violations, self.total

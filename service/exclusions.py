@@ -67,39 +67,42 @@ class Exclusions:
     def reconcile(self, estimate: dict, wanted: dict, model_version: str) -> list[dict]:
         """Commands to send after this estimate. `wanted` maps a sensor to its open alert
         (alert_id, reason)."""
-        if not wanted and not estimate["excluded"] and not self.pending:
+        excluded = estimate["excluded"]
+        if not wanted and not excluded and not self.pending:
             return []
-        now = posix(estimate["time"])
-        excluded = set(estimate["excluded"])
         leases = estimate["leases"]
-        innovations = estimate["innovations"]
-        vectors = {s: (2 if s == "star_tracker" else 1)
-                   for s in SENSORS if s in innovations and innovations[s]["valid"]}
-        usable = sum(v for s, v in vectors.items() if s not in excluded)
+        now = None  # message time, parsed once, when needed
         commands = []
         for sensor in SENSORS:
             want, have = sensor in wanted, sensor in excluded
-            if want and not have and usable - vectors.get(sensor, 0) < VECTORS_NEEDED:
-                self.pending.pop(sensor, None)
-                continue
-            if want and not have:
-                action, why = "exclude", wanted[sensor].reason
-            elif have and not want:
-                action, why = "restore", "no open alert wants it excluded"
-            elif want and have and (sensor not in leases or
-                                    posix(leases[sensor]) - now <= self.renew_before_s):
+            if want and have:
+                now = now or posix(estimate["time"])
+                if sensor in leases and posix(leases[sensor]) - now > self.renew_before_s:
+                    self.pending.pop(sensor, None)
+                    continue
                 action, why = "exclude", f"lease renewal: alert {wanted[sensor].alert_id} open"
+            elif want:
+                action, why = "exclude", wanted[sensor].reason
+            elif have:
+                action, why = "restore", "no open alert wants it excluded"
             else:
                 self.pending.pop(sensor, None)
                 continue
             pending = self.pending.get(sensor)
             if pending is not None and pending.command["action"] == action:
+                if pending.status is None:
+                    continue  # not answered yet
+                now = now or posix(estimate["time"])
                 if pending.status == "no_reply":
                     if now < pending.expires_at:
                         commands.append(pending.command)
                         continue
-                elif pending.status is None or now - pending.sent_at < self.retry_after_s:
+                elif now - pending.sent_at < self.retry_after_s:
                     continue
+            if want and not have and not self._observable_without(estimate, sensor):
+                self.pending.pop(sensor, None)
+                continue
+            now = now or posix(estimate["time"])
             alert = wanted.get(sensor)
             command = {
                 "command_id": self.new_id(), "satellite": self.satellite,
@@ -111,6 +114,13 @@ class Exclusions:
             self.pending[sensor] = _Pending(command, now, now + self.lease_s)
             commands.append(command)
         return commands
+
+    @staticmethod
+    def _observable_without(estimate: dict, sensor: str) -> bool:
+        innovations, excluded = estimate["innovations"], estimate["excluded"]
+        vectors = sum(2 if s == "star_tracker" else 1 for s, entry in innovations.items()
+                      if entry["valid"] and s != sensor and s not in excluded)
+        return vectors >= VECTORS_NEEDED
 
     def on_reply(self, command: dict, reply: dict | None):
         """The estimator's answer (None: no reply in time)."""
