@@ -1,12 +1,18 @@
 """Alert and command history in SQL: SQLite in WAL mode, one file, shared by the diagnosis
 process (writer) and the API (reader, plus acknowledgements). A file written by an earlier
-version gains the newer columns when opened (PRAGMA user_version numbers the schema)."""
+version gains the newer columns when opened (PRAGMA user_version numbers the schema).
+
+Besides alerts and commands the store holds each process's latest health snapshot (the
+`health` table, one row a component) and the diagnosis counters. Closing checkpoints the
+write-ahead log into the main file, so a closed `alerts.db` copied alone is complete."""
 
 from __future__ import annotations
 
 import json
+import logging
 import sqlite3
 import threading
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -26,6 +32,8 @@ CREATE TABLE IF NOT EXISTS commands (
     action TEXT NOT NULL, issued_at TEXT NOT NULL, payload TEXT NOT NULL,
     reply_status TEXT, reply_reason TEXT, latency_ms REAL);
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS health (
+    component TEXT PRIMARY KEY, payload TEXT NOT NULL, updated_at REAL NOT NULL);
 """
 # Columns added since the first release of the store, added in place to an older file.
 COLUMNS_ADDED = {
@@ -36,17 +44,29 @@ COLUMNS_ADDED = {
 }
 SCHEMA_VERSION = 2
 REPLY_STATUSES = ("ack", "refused", "no_reply")
+BUSY_TIMEOUT_S = 10.0
+
+log = logging.getLogger("fdir.store")
 
 
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat().replace("+00:00", "Z")
 
 
+class StoreMissing(FileNotFoundError):
+    """The store file does not exist and creating it was not asked for."""
+
+
 class AlertStore:
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, create: bool = True):
+        """Open the store at `path`; with create=False a missing file raises StoreMissing and
+        nothing is created (a mistyped path must not become a new, empty store)."""
         self.path = str(path)
+        if not create and not Path(self.path).is_file():
+            raise StoreMissing(f"no alert store at {self.path}: check the path, or pass"
+                               " --create-db to start with an empty one")
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=10.0)
+        self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=BUSY_TIMEOUT_S)
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")
@@ -65,7 +85,14 @@ class AlertStore:
         self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
 
     def close(self):
+        """Checkpoint the write-ahead log into the main file, then close. SQLite does this by
+        itself only when the last connection to the file closes, and the API or a second
+        process often still holds one."""
         with self._lock:
+            try:
+                self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            except sqlite3.Error as e:
+                log.warning("store %s: checkpoint on close failed: %s", self.path, e)
             self._db.close()
 
     def record_event(self, event: dict):
@@ -129,6 +156,57 @@ class AlertStore:
     def counters(self) -> dict:
         with self._lock:
             return {r["name"]: r["value"] for r in self._db.execute("SELECT * FROM counters")}
+
+    def write_health(self, component: str, payload: dict):
+        """Replace `component`'s health snapshot, stamped with the current Unix time."""
+        with self._lock, self._db:
+            self._upsert_health(component, payload)
+
+    def _upsert_health(self, component: str, payload: dict):
+        self._db.execute("INSERT INTO health VALUES (?, ?, ?) ON CONFLICT (component)"
+                         " DO UPDATE SET payload = excluded.payload,"
+                         " updated_at = excluded.updated_at",
+                         (component, json.dumps(payload), time.time()))
+
+    def read_health(self) -> dict[str, dict]:
+        """{component: {"payload": its last snapshot, "updated_at": Unix time in s}}."""
+        with self._lock:
+            rows = self._db.execute("SELECT * FROM health").fetchall()
+        return {r["component"]: {"payload": json.loads(r["payload"]),
+                                 "updated_at": r["updated_at"]} for r in rows}
+
+    def check_writable(self, component: str, payload: dict, timeout_s: float = 1.0):
+        """Write `component`'s heartbeat row, waiting at most timeout_s for another writer's
+        lock; raises sqlite3.Error when the store cannot be written. A committed row, since
+        BEGIN IMMEDIATE alone succeeds on a read-only file."""
+        with self._lock:
+            self._db.execute(f"PRAGMA busy_timeout = {int(timeout_s * 1e3)}")
+            try:
+                with self._db:
+                    self._upsert_health(component, payload)
+            finally:
+                self._db.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1e3)}")
+
+    def alert_counts(self) -> dict[tuple[str, str], int]:
+        """{(severity, status): number of alerts}."""
+        with self._lock:
+            rows = self._db.execute("SELECT severity, status, COUNT(*) AS n FROM alerts"
+                                    " GROUP BY severity, status").fetchall()
+        return {(r["severity"], r["status"]): r["n"] for r in rows}
+
+    def command_counts(self) -> dict[str | None, int]:
+        """{reply status (None: no reply recorded yet): number of commands}."""
+        with self._lock:
+            rows = self._db.execute("SELECT reply_status, COUNT(*) AS n FROM commands"
+                                    " GROUP BY reply_status").fetchall()
+        return {r["reply_status"]: r["n"] for r in rows}
+
+    def command_latencies_ms(self) -> list[tuple[str, float]]:
+        """(reply status, latency in ms) of every command whose latency was measured."""
+        with self._lock:
+            rows = self._db.execute("SELECT reply_status, latency_ms FROM commands"
+                                    " WHERE latency_ms IS NOT NULL").fetchall()
+        return [(r["reply_status"], r["latency_ms"]) for r in rows]
 
     def alerts(self, satellite=None, sensor=None, severity=None, status=None, since_t_s=None,
                until_t_s=None, limit=100, offset=0) -> tuple[list[dict], int]:

@@ -1,10 +1,20 @@
 """The alert state machine on synthetic detector decisions (transitions, the number of
 emissions, including "nothing changed, nothing emitted", and which sensors it wants out), the
-chi-square detector's persistence and gross rules, and the exclusion reconciler."""
+chi-square detector's persistence and gross rules, the exclusion reconciler, and the SQLite
+store on real files (refusing a missing file, a closed file complete without its log, health
+rows, an older file's migration)."""
+
+import shutil
+import sqlite3
+import time
+
+import pytest
+from store_helpers import event, fill
 
 from fdir.models.baseline import Decision, InnovationChiSquare, chi2_quantile
 from fdir.service.alerts import AlertMachine, AlertPolicy, severity_of
 from fdir.service.exclusions import Exclusions
+from fdir.service.store import SCHEMA_VERSION, AlertStore, StoreMissing
 
 T = 10.0
 
@@ -157,3 +167,95 @@ def test_reconciler_sends_what_differs_retries_renews_and_restores_only_what_is_
     assert x.reconcile(_estimate(50, sun_valid=False), mag, "v") == []
     [out] = x.reconcile(_estimate(51), mag, "v")
     assert (out["action"], out["sensor"]) == ("exclude", "magnetometer")
+
+
+def test_a_store_that_must_exist_refuses_a_missing_file_and_creates_nothing(tmp_path):
+    path = tmp_path / "typo.db"
+    with pytest.raises(StoreMissing) as refused:
+        AlertStore(path, create=False)
+    assert isinstance(refused.value, FileNotFoundError)
+    assert str(path) in str(refused.value) and "--create-db" in str(refused.value)
+    assert list(tmp_path.iterdir()) == []
+    AlertStore(path).close()
+    AlertStore(path, create=False).close()
+
+
+def test_a_closed_store_file_copied_alone_holds_every_table_and_row(tmp_path):
+    path = tmp_path / "alerts.db"
+    # A second connection stays open, as the API's does while diagnosis stops: SQLite's own
+    # checkpoint at the last close does not run then.
+    reader = AlertStore(path)
+    writer = AlertStore(path)
+    fill(writer)
+    writer.write_health("diagnose", {"status": "ok"})
+    expected = (writer.alerts(limit=1000), writer.commands(), writer.counters())
+    writer.close()
+    copy = tmp_path / "copy" / "alerts.db"
+    copy.parent.mkdir()
+    shutil.copyfile(path, copy)
+    reader.close()
+    copied = AlertStore(copy, create=False)
+    assert (copied.alerts(limit=1000), copied.commands(), copied.counters()) == expected
+    assert expected[0][1] == 4 and len(expected[1]) == 4
+    assert copied.read_health()["diagnose"]["payload"] == {"status": "ok"}
+    copied.close()
+
+
+def test_health_rows_are_replaced_and_stamped_with_unix_time(tmp_path):
+    store = AlertStore(tmp_path / "a.db")
+    assert store.read_health() == {}
+    store.write_health("diagnose", {"status": "degraded", "problems": ["x"]})
+    before = time.time()
+    store.write_health("diagnose", {"status": "ok", "problems": []})
+    store.write_health("estimator", {"status": "ok"})
+    after = time.time()
+    health = store.read_health()
+    assert set(health) == {"diagnose", "estimator"}
+    assert health["diagnose"]["payload"] == {"status": "ok", "problems": []}
+    assert before <= health["diagnose"]["updated_at"] <= after
+    store.close()
+
+
+def test_aggregates_for_metrics_count_what_was_stored(tmp_path):
+    store = AlertStore(tmp_path / "a.db")
+    fill(store)
+    store.record_event(event("sat-1-2", kind="updated", severity="DISTRESS", t_s=400.0,
+                             sensor="magnetometer"))
+    assert store.alert_counts() == {("WARNING", "closed"): 1, ("DISTRESS", "open"): 2,
+                                    ("WATCH", "closed"): 1}
+    assert store.command_counts() == {"ack": 2, "refused": 1, None: 1}
+    assert sorted(store.command_latencies_ms()) == [("ack", 3.5), ("ack", 42.0),
+                                                    ("refused", 7.0)]
+    store.close()
+
+
+def test_a_file_of_the_first_schema_gains_the_newer_columns_and_tables(tmp_path):
+    path = tmp_path / "old.db"
+    old = sqlite3.connect(path)
+    old.executescript("""
+        CREATE TABLE alerts (
+            id TEXT PRIMARY KEY, satellite TEXT NOT NULL, sensor TEXT NOT NULL,
+            severity TEXT NOT NULL, status TEXT NOT NULL, detector TEXT NOT NULL,
+            opened_t_s REAL NOT NULL, updated_t_s REAL NOT NULL, closed_t_s REAL,
+            opened_sequence INTEGER NOT NULL, peak_statistic REAL NOT NULL,
+            threshold REAL NOT NULL, reason TEXT NOT NULL, created_at TEXT NOT NULL,
+            acked INTEGER NOT NULL DEFAULT 0, acked_at TEXT, acked_by TEXT);
+        CREATE TABLE commands (
+            id TEXT PRIMARY KEY, alert_id TEXT, satellite TEXT NOT NULL, sensor TEXT NOT NULL,
+            action TEXT NOT NULL, issued_at TEXT NOT NULL, payload TEXT NOT NULL,
+            reply_status TEXT, reply_reason TEXT, latency_ms REAL);
+        INSERT INTO alerts VALUES ('old-1', 'sat-1', 'sun_sensor', 'WARNING', 'open', 'test',
+            1.0, 1.0, NULL, 1, 30.0, 25.9, 'old', '2026-01-01T00:00:00Z', 1,
+            '2026-01-01T00:01:00Z', 'someone');""")
+    old.commit()
+    old.close()
+    store = AlertStore(path, create=False)
+    fill(store)
+    kept = store.alert("old-1")
+    assert kept["acked"] and kept["acked_by"] == "someone" and kept["close_reason"] is None
+    assert store.alert("sat-1-1")["status"] == "closed" and len(store.commands()) == 4
+    store.write_health("diagnose", {"status": "ok"})
+    store.close()
+    version = sqlite3.connect(path)
+    assert version.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+    version.close()
