@@ -77,16 +77,32 @@ class _Closer:
             close()
 
 
+MAX_PAYLOAD_BYTES = 64 * 1024  # a message of ours is 0.5 to 4 KB
+MAX_QUEUED_BYTES = 64 * 1024 * 1024
+
+
 class ZenohBus:
     """service.bus.Bus over a Zenoh session. Messages are encoded on publish and decoded and
     validated on arrival (what cannot be used is counted in `dropped` by reason and dropped).
     Every subscriber and liveliness handler runs on one dispatcher thread, in arrival order,
     so a process sees its inputs one at a time; a query's server runs on Zenoh's thread and
-    must guard what it shares."""
+    must guard what it shares.
 
-    def __init__(self, session: zenoh.Session):
+    Limits: a payload over `max_payload_bytes` (per kind, `payload_limits` overriding) is
+    dropped as `oversize` before it is copied or decoded, and the dispatcher's queue holds at
+    most `max_queued_bytes` of payload: what arrives beyond is dropped as `queue_full`, so a
+    flood costs bounded memory and is counted."""
+
+    def __init__(self, session: zenoh.Session, max_payload_bytes: int = MAX_PAYLOAD_BYTES,
+                 max_queued_bytes: int = MAX_QUEUED_BYTES,
+                 payload_limits: dict[str, int] | None = None):
         self.session = session
         self.dropped: Counter = Counter()
+        self.max_payload_bytes = max_payload_bytes
+        self.max_queued_bytes = max_queued_bytes
+        self.payload_limits = dict(payload_limits or {})
+        self.queued_bytes = 0
+        self._queued_lock = threading.Lock()
         self._publishers: dict = {}
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -133,26 +149,62 @@ class ZenohBus:
     def wants(self, key: str) -> bool:
         return True  # a subscriber anywhere on the network may want it (a recorder, say)
 
+    def _limit(self, key: str) -> int:
+        parsed = telemetry.parse_key(key)
+        return self.payload_limits.get(parsed[1], self.max_payload_bytes) if parsed \
+            else self.max_payload_bytes
+
+    def _admit(self, key: str, size: int) -> bool:
+        """Whether a payload of `size` bytes on `key` may be queued (counted if not)."""
+        if size > self._limit(key):
+            self._refuse("oversize", key, size)
+            return False
+        with self._queued_lock:
+            if self.queued_bytes + size > self.max_queued_bytes:
+                full = True
+            else:
+                full = False
+                self.queued_bytes += size
+        if full:
+            self._refuse("queue_full", key, size)
+        return not full
+
+    def _refuse(self, reason: str, key: str, size: int):
+        self.dropped[reason] += 1
+        if self.dropped[reason] in (1, 10, 100) or self.dropped[reason] % 1000 == 0:
+            log.warning("dropped %s message(s) as %s (latest: %d bytes on %s)",
+                        self.dropped[reason], reason, size, key)
+
     def subscribe(self, key_expr: str, handler) -> _Closer:
         def deliver(key, payload):
+            with self._queued_lock:
+                self.queued_bytes -= len(payload)
             message = self._decoded(key, payload)
             if message is not None:
                 handler(key, message)
 
-        sub = self.session.declare_subscriber(
-            key_expr, lambda s: self._queue.put(
-                lambda k=str(s.key_expr), p=s.payload.to_bytes(): deliver(k, p)))
+        def on_sample(sample: zenoh.Sample):
+            key = str(sample.key_expr)
+            if self._admit(key, len(sample.payload)):
+                self._queue.put(lambda k=key, p=sample.payload.to_bytes(): deliver(k, p))
+
+        sub = self.session.declare_subscriber(key_expr, on_sample)
         return self._keep(sub.undeclare)
 
     def serve(self, key_expr: str, server) -> _Closer:
         def on_query(query: zenoh.Query):
             key = str(query.key_expr)
-            payload = query.payload.to_bytes() if query.payload is not None else b""
+            size = len(query.payload) if query.payload is not None else 0
             parsed = telemetry.parse_key(key)
-            try:
-                message, error = telemetry.decode(parsed[1] if parsed else "", payload), None
-            except (telemetry.DecodeError, KeyError) as exc:
-                message, error = None, getattr(exc, "reason", "unknown_key")
+            if size > self._limit(key):
+                self._refuse("oversize", key, size)
+                message, error = None, "oversize"
+            else:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                try:
+                    message, error = telemetry.decode(parsed[1] if parsed else "", payload), None
+                except (telemetry.DecodeError, KeyError) as exc:
+                    message, error = None, getattr(exc, "reason", "unknown_key")
             try:
                 reply = server(key, message, error)
             except Exception:

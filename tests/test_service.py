@@ -245,7 +245,7 @@ def test_hostile_input_is_refused_counted_by_reason_and_survived(tmp_path):
         raw.put(sensors, telemetry.encode(dict(good[0]["sensors"], session="restarted")))
         raw.put(sensors, telemetry.encode(good[2]["sensors"]))
         until(lambda: estimator.processed == 3 and estimator.dropped["stale_session"] == 1)
-        assert dict(est_bus.dropped) == {"not_json": 2, "nan": 1, "schema": 2}
+        assert dict(est_bus.dropped) == {"not_json": 1, "oversize": 1, "nan": 1, "schema": 2}
         estimator.dropped["duplicate"] -= len(probes) - 1  # the probe may have gone twice
         assert dict(estimator.dropped) == {"sequence_jump": 1, "time_jump": 1, "duplicate": 1,
                                            "unknown_satellite": 1, "stale_session": 1}
@@ -266,7 +266,7 @@ def test_hostile_input_is_refused_counted_by_reason_and_survived(tmp_path):
         until(lambda: diagnose.pipeline.samples == base + 1, 10, "good forged estimate taken")
         until(lambda: diag_bus.idle())
         # the diagnosis reads the sensors too (for latency): their bad ones, and the bad estimate
-        assert dict(diag_bus.dropped) == {"not_json": 2, "nan": 1, "schema": 3}
+        assert dict(diag_bus.dropped) == {"not_json": 1, "oversize": 1, "nan": 1, "schema": 3}
         assert {k: diagnose.pipeline.dropped[k] for k in ("out_of_order", "sequence_jump",
                                                           "key_mismatch")} == {
             "out_of_order": 1, "sequence_jump": 1, "key_mismatch": 1}
