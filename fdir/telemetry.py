@@ -29,6 +29,9 @@ GROUND_KINDS = ("alerts", "command/exclude", "command/reply", "diagnosed")
 SEVERITIES = ("WATCH", "WARNING", "DISTRESS", "CRITICAL")
 SENSORS = ("magnetometer", "horizon_sensor", "sun_sensor", "star_tracker")
 """Sensor names on the wire; the simulator's kernels index them in this same order."""
+ALERT_KINDS = ("sensor", "telemetry_gap", "process_lost")
+ALERT_SUBJECTS = ("telemetry", "satellite", "estimator")
+"""What an operational alert (kind telemetry_gap or process_lost) names in `sensor`."""
 SATELLITE_ID = re.compile(r"^[a-z0-9-]+$")
 MAX_SEQUENCE = 2**53 - 1  # the largest integer every JSON reader holds exactly
 
@@ -114,13 +117,13 @@ _HEADER = {
 }
 
 
-def _schema(kind: str, title: str, properties: dict) -> dict:
+def _schema(kind: str, title: str, properties: dict, optional: dict | None = None) -> dict:
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "$id": f"fdir.{kind.replace('/', '.')}/2",
         "title": title,
         "type": "object",
-        "properties": {**_HEADER, **properties},
+        "properties": {**_HEADER, **properties, **(optional or {})},
         "required": list(_HEADER) + list(properties),
         "additionalProperties": False,
     }
@@ -192,11 +195,16 @@ SCHEMAS = {
         "source": _SOURCE,
         "alert_id": {"type": "string", "minLength": 1},
         "event": {"enum": ["opened", "updated", "resumed", "closed"]},
-        "sensor": _SENSOR_NAME, "severity": {"enum": list(SEVERITIES)},
+        "sensor": {"enum": list(SENSORS + ALERT_SUBJECTS),
+                   "description": "the sensor at fault; for an operational alert what "
+                                  "stopped: telemetry, or the lost process's role"},
+        "severity": {"enum": list(SEVERITIES)},
         "status": {"enum": ["open", "closed"]}, "statistic": {"type": "number"},
         "threshold": {"type": "number"}, "detector": {"type": "string"},
         "reason": {"type": "string"},
-    }),
+    }, optional={"kind": {"enum": list(ALERT_KINDS),
+                          "description": "sensor (a sensor at fault, the default), "
+                                         "telemetry_gap or process_lost"}}),
     "diagnosed": _schema("diagnosed", "The diagnosis has handled this sample and its "
                                       "commands have been answered (lock-step pacing)", {
         "source": _SOURCE,

@@ -72,7 +72,7 @@ class AlertMachine:
         return {"alert_id": state.alert_id, "event": kind, "sensor": sensor,
                 "severity": state.severity, "status": "closed" if kind == "closed" else "open",
                 "statistic": float(statistic), "threshold": float(threshold),
-                "detector": self.detector_name, "reason": reason}
+                "detector": self.detector_name, "reason": reason, "kind": "sensor"}
 
     def _wants_out(self, state: _Open) -> bool:
         return SEVERITIES.index(state.severity) >= SEVERITIES.index(self.policy.exclude_from)

@@ -7,6 +7,11 @@ then the sample's `diagnosed` watermark is published. At start it takes over the
 previous diagnosis left open in the store (`resumed`), and closes, with the reason, those
 whose satellite sends nothing for `resume_timeout_s`. The latency of a command is measured
 from the arrival here of the sensor sample it answers to its reply.
+
+Beside the data, it watches the data's flow (health.TelemetryWatch: telemetry gaps and lost
+satellite or estimator processes become operational alerts), logs the processes that appear
+and go, logs its counters every `log_interval_s`, writes a health snapshot to the store for
+the API's `/health`, and, given `metrics`, feeds Prometheus.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from collections import Counter, OrderedDict
 
 from fdir import telemetry
 
+from .health import RateLog, TelemetryWatch, counts
 from .pipeline import DiagnosisPipeline
 
 log = logging.getLogger("fdir.diagnose")
@@ -27,32 +33,48 @@ ARRIVALS_KEPT = 100_000
 class DiagnoseService:
     def __init__(self, bus, store=None, pipeline: DiagnosisPipeline | None = None,
                  command_timeout_s: float = 1.0, measure_latency: bool = True,
-                 resume_timeout_s: float = 60.0):
+                 resume_timeout_s: float = 60.0, gap_s: float = 3.0,
+                 log_interval_s: float = 10.0, metrics=None, clock=time.monotonic):
         self.bus = bus
         self.store = store
         self.pipeline = pipeline or DiagnosisPipeline()
         self.command_timeout_s = command_timeout_s
         self.resume_timeout_s = resume_timeout_s
+        self.metrics = metrics
+        self.clock = clock
         self.lock = threading.Lock()
         self.arrivals: OrderedDict = OrderedDict()
         self.latencies_ms: list[float] = []
         self.events: list[dict] = []
         self.sent: list[tuple[dict, str]] = []  # (command, outcome), in the order sent
         self.replies: Counter = Counter()
-        self._started = time.monotonic()
+        self.samples_by_satellite: Counter = Counter()
+        self.watch = TelemetryWatch(self.pipeline.sender, gap_s)
+        self.processes: dict[str, set] = {}  # process name -> sessions alive
+        self._started = self.clock()
         self._counters_saved = 0.0
+        self._rate_log = RateLog(log, log_interval_s, clock)
         if store is not None:
-            resumed = store.open_alerts()
-            self.pipeline.resume(resumed)
-            if resumed:
-                log.info("taking over %d open alert(s) left by a previous diagnosis",
-                         len(resumed))
+            self._take_over(store.open_alerts())
         self._handles = [bus.subscribe(telemetry.all_satellites("estimate"), self.on_estimate)]
         if measure_latency:
             self._handles.append(bus.subscribe(telemetry.all_satellites("sensors"),
                                                self._on_sensors))
-        self._handles.append(bus.declare_alive(
-            telemetry.process_liveliness_key("diagnose", self.pipeline.sender.session)))
+        self._handles += [
+            bus.watch_alive(telemetry.liveliness_key("*", "*"), self._on_satellite_alive),
+            bus.watch_alive(telemetry.process_liveliness_key("*", "*"), self._on_process_alive),
+            bus.declare_alive(telemetry.process_liveliness_key("diagnose", self.session))]
+
+    def _take_over(self, open_alerts: list[dict]):
+        """Sensor alerts a previous diagnosis left open are resumed; its operational alerts
+        are closed (the watch starts afresh and opens them again if they still hold)."""
+        sensor = [a for a in open_alerts if a["sensor"] in telemetry.SENSORS]
+        self.pipeline.resume(sensor)
+        if sensor:
+            log.info("taking over %d open alert(s) left by a previous diagnosis", len(sensor))
+        self._emit([self.pipeline.closing_event(
+            alert, "the diagnosis restarted; its telemetry watch starts afresh")
+            for alert in open_alerts if alert["sensor"] not in telemetry.SENSORS])
 
     @property
     def session(self) -> str:
@@ -65,16 +87,36 @@ class DiagnoseService:
             self.arrivals.popitem(last=False)
 
     def on_estimate(self, key: str, message: dict):
+        arrived = time.perf_counter()
         with self.lock:
             out = self.pipeline.feed(key, message)
-        self._emit(out.events)
+            gap_events = self.watch.saw(message, self.clock())
+        self.samples_by_satellite[message["satellite"]] += 1
+        self._emit(gap_events + out.events)
         for command in out.commands:
             self._send(command)
         if out.diagnosed is not None:
             self.bus.publish(telemetry.key(out.diagnosed["satellite"], "diagnosed"),
                              out.diagnosed)
-        if self.store is not None and time.monotonic() - self._counters_saved > 1.0:
+        if self.metrics is not None:
+            self.metrics.decision_latency.observe(time.perf_counter() - arrived)
+        if self.store is not None and self.clock() - self._counters_saved > 1.0:
             self.save_counters()
+
+    def _on_satellite_alive(self, key: str, alive: bool):
+        parts = key.split("/")
+        satellite, role = parts[2], parts[4]
+        log.info("%s %s %s", satellite, role, "alive" if alive else "gone")
+        with self.lock:
+            events = self.watch.liveliness(satellite, role, alive, self.clock())
+        self._emit(events)
+
+    def _on_process_alive(self, key: str, alive: bool):
+        name, session = key.split("/")[3:5]
+        sessions = self.processes.setdefault(name, set())
+        (sessions.add if alive else sessions.discard)(session)
+        if session != self.session:
+            log.info("process %s (session %s) %s", name, session, "alive" if alive else "gone")
 
     def _emit(self, events: list[dict]):
         for event in events:
@@ -82,8 +124,13 @@ class DiagnoseService:
             if self.store is not None:
                 self.store.record_event(event)
             self.bus.publish(telemetry.key(event["satellite"], "alerts"), event)
-            log.info("alert %s %s %s %s: %s", event["alert_id"], event["event"],
-                     event["sensor"], event["severity"], event["reason"])
+            (log.warning if event["event"] == "opened" else log.info)(
+                "alert %s %s %s %s %s: %s", event["alert_id"], event["event"],
+                event.get("kind", "sensor"), event["sensor"], event["severity"],
+                event["reason"])
+            if self.metrics is not None:
+                self.metrics.alert_events.labels(event.get("kind", "sensor"), event["event"],
+                                                 event["severity"]).inc()
 
     def _send(self, command: dict):
         if self.store is not None:
@@ -102,6 +149,10 @@ class DiagnoseService:
         latency = (time.perf_counter() - arrived) * 1e3 if arrived is not None else None
         if latency is not None and status == "ack":
             self.latencies_ms.append(latency)
+        if self.metrics is not None:
+            self.metrics.commands.labels(command["action"], status).inc()
+            if latency is not None and status == "ack":
+                self.metrics.command_latency.observe(latency / 1e3)
         if self.store is not None:
             self.store.record_reply(command["command_id"], status, reason, latency)
         (log.info if status == "ack" else log.warning)(
@@ -109,17 +160,42 @@ class DiagnoseService:
             command["sensor"], status, reason)
 
     def tick(self):
-        """Housekeeping, from the process's main loop: close the resumed alerts of satellites
-        that did not come back, save the counters."""
-        if time.monotonic() - self._started > self.resume_timeout_s:
-            with self.lock:
-                events = [e for sat in list(self.pipeline.satellites)
-                          for e in self.pipeline.close_unresumed(
-                              sat, f"no estimate from {sat} within {self.resume_timeout_s:g} s"
-                                   " of the diagnosis restarting")]
-            self._emit(events)
+        """Housekeeping, from the process's main loop: the telemetry watch's alerts, closing
+        the resumed alerts of satellites that did not come back, the counters (saved, and
+        logged every `log_interval_s`) and the health snapshot."""
+        now = self.clock()
+        with self.lock:
+            events = self.watch.check(now)
+            if now - self._started > self.resume_timeout_s:
+                events += [e for sat in list(self.pipeline.satellites)
+                           for e in self.pipeline.close_unresumed(
+                               sat, f"no estimate from {sat} within {self.resume_timeout_s:g} "
+                                    "s of the diagnosis restarting")]
+        self._emit(events)
+        self.log_counters()
         if self.store is not None:
             self.save_counters()
+            self.store.write_health("diagnose", self.health(now))
+
+    def log_counters(self):
+        dropped = Counter(self.pipeline.dropped) + Counter(self.bus.dropped)
+        self._rate_log.maybe(self.pipeline.samples, "dropped {}, commands {}, alerts open {}".format(
+            counts(dropped), counts(self.replies),
+            sum(len(s.machine.open) for s in self.pipeline.satellites.values())
+            + sum(len(s.open) for s in self.watch.streams.values())))
+
+    def health(self, now: float | None = None) -> dict:
+        """What `/health` reports of this process: ok, or degraded with the problems."""
+        now = self.clock() if now is None else now
+        with self.lock:
+            problems = self.watch.problems(now)
+            satellites = self.watch.snapshot(now)
+        return {"status": "degraded" if problems else "ok", "problems": problems,
+                "session": self.session, "model_version": self.pipeline.model_version,
+                "satellites": satellites,
+                "processes": {name: {"alive": bool(sessions)}
+                              for name, sessions in sorted(self.processes.items())},
+                "counters": self.counters()}
 
     def counters(self) -> dict:
         out = {"samples": self.pipeline.samples}
@@ -129,7 +205,7 @@ class DiagnoseService:
         return out
 
     def save_counters(self):
-        self._counters_saved = time.monotonic()
+        self._counters_saved = self.clock()
         self.store.set_counters(self.counters())
 
     def close(self):

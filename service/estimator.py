@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import Counter, OrderedDict
 
 from fdir import telemetry
@@ -32,6 +33,7 @@ from fdir.simulator.satellite import FlightSoftware
 from fdir.streams import DUPLICATE, StreamGuard
 
 from .exclusions import posix
+from .health import RateLog, counts
 from .messages import actuators_message, estimate_message, sample_array
 
 log = logging.getLogger("fdir.estimator")
@@ -62,7 +64,7 @@ class _Onboard:
 class EstimatorService:
     def __init__(self, bus, scenarios: list, recovery: str = "ignore", buffer_steps: int = 30,
                  sender: telemetry.Sender | None = None, observer=None,
-                 environments: dict | None = None):
+                 environments: dict | None = None, log_interval_s: float = 10.0):
         """`observer(satellite, step, flight_software)` is called after each step's estimate is
         made, before it is published (in-process runs record with it). `environments` may
         give a satellite's on-board environment tables (an in-process run shares the plant's,
@@ -79,11 +81,18 @@ class EstimatorService:
         self.dropped: Counter = Counter()
         self.events: Counter = Counter()
         self.processed = 0
+        self._rate_log = RateLog(log, log_interval_s, time.monotonic)
         self._handles = [bus.declare_alive(telemetry.liveliness_key(sat, "estimator"))
                          for sat in self.boards]
         self._handles += [
             bus.subscribe(telemetry.all_satellites("sensors"), self.on_sensors),
             bus.serve(telemetry.all_satellites("command/exclude"), self.on_command)]
+
+    def log_counters(self):
+        """Every `log_interval_s` (called from the process's main loop): samples taken and
+        what was dropped, by reason."""
+        self._rate_log.maybe(self.processed, "dropped {}, bus dropped {}, {}".format(
+            counts(self.dropped), counts(self.bus.dropped), counts(self.events)))
 
     def fsw(self, satellite: str) -> FlightSoftware:
         return self.boards[satellite].fsw

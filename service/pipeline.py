@@ -149,19 +149,21 @@ class DiagnosisPipeline:
         sat = self.satellites.get(satellite)
         if sat is None or not sat.resumed:
             return []
-        events = []
-        for alert in sat.resumed:
-            source = alert["source"]
-            if source["session"] is None:  # a row from a store older than sessions
-                source = {"session": "unknown", "sequence": alert["opened_sequence"]}
-            events.append({"satellite": satellite,
-                           "time": alert["updated_time"] or alert["created_at"],
-                           "t_s": alert["updated_t_s"], "session": self.sender.session,
-                           "sequence": self.sender.stamp(telemetry.key(satellite, "alerts")),
-                           "source": source, "alert_id": alert["id"],
-                           "event": "closed", "sensor": alert["sensor"],
-                           "severity": alert["severity"], "status": "closed", "statistic": 0.0,
-                           "threshold": alert["threshold"], "detector": alert["detector"],
-                           "reason": reason})
+        events = [self.closing_event(alert, reason) for alert in sat.resumed]
         sat.resumed.clear()
         return events
+
+    def closing_event(self, alert: dict, reason: str) -> dict:
+        """The `closed` event of an alert known only from its store row."""
+        satellite = alert["satellite"]
+        source = alert["source"]
+        if source["session"] is None:  # a row from a store older than sessions
+            source = {"session": "unknown", "sequence": alert["opened_sequence"]}
+        return {"satellite": satellite, "time": alert["updated_time"] or alert["created_at"],
+                "t_s": alert["updated_t_s"], "session": self.sender.session,
+                "sequence": self.sender.stamp(telemetry.key(satellite, "alerts")),
+                "source": source, "alert_id": alert["id"], "event": "closed",
+                "kind": alert.get("kind") or "sensor", "sensor": alert["sensor"],
+                "severity": alert["severity"], "status": "closed", "statistic": 0.0,
+                "threshold": alert["threshold"], "detector": alert["detector"],
+                "reason": reason}

@@ -252,6 +252,10 @@ class SatelliteService:
         try:
             while flight.step():
                 pass
+            if not self.stop.is_set():
+                # Tells the ground that the silence that follows is the end of the pass.
+                self._handles.append(self.bus.declare_alive(
+                    telemetry.liveliness_key(flight.satellite, "ended")))
         except Exception:
             log.exception("%s: the flight failed", flight.satellite)
             self.events["failed"] += 1
