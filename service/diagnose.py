@@ -54,6 +54,8 @@ class DiagnoseService:
         self._started = self.clock()
         self._counters_saved = 0.0
         self._rate_log = RateLog(log, log_interval_s, clock)
+        if metrics is not None:
+            metrics.bind(self)
         if store is not None:
             self._take_over(store.open_alerts())
         self._handles = [bus.subscribe(telemetry.all_satellites("estimate"), self.on_estimate)]

@@ -132,3 +132,49 @@ def test_the_diagnosis_alerts_on_a_gap_and_a_lost_process_and_reports_it(tmp_pat
     assert [e["event"] for e in again.events] == ["closed", "closed"]
     again.close()
     store.close()
+
+
+def test_diagnosis_metrics_match_its_own_counts(tmp_path):
+    import urllib.request
+    from pathlib import Path
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from fdir.service.bus import InMemoryBus
+    from fdir.service.diagnose import DiagnoseService
+    from fdir.service.estimator import EstimatorService
+    from fdir.service.metrics import DiagnoseMetrics
+    from fdir.service.satellite import SatelliteService
+    from fdir.simulator.scenario import load
+
+    scenario = load(Path(__file__).parent.parent / "examples/scenarios/bias_early.toml")
+    bus = InMemoryBus()
+    metrics = DiagnoseMetrics()
+    diagnose = DiagnoseService(bus, measure_latency=False, metrics=metrics)
+    satellite = SatelliteService(bus, [scenario], wait_for=("diagnose",))
+    estimator = EstimatorService(bus, [scenario])
+    satellite.wait_until_ready()
+    flight = satellite.flights[0]
+    while flight.step():
+        pass
+    port = metrics.serve(0)
+    try:
+        text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read()
+    finally:
+        metrics.close()
+    samples = {}
+    for family in text_string_to_metric_families(text.decode()):
+        for s in family.samples:
+            samples[(s.name, tuple(sorted(s.labels.items())))] = s.value
+    assert samples[("fdir_samples_total", (("satellite", "cubesat-lat"),))] == 150
+    assert diagnose.replies["ack"] >= 2  # an exclusion and its restore, at least
+    for status, n in diagnose.replies.items():
+        total = sum(v for (name, labels), v in samples.items()
+                    if name == "fdir_commands_total" and ("status", status) in labels)
+        assert total == n
+    opened = sum(v for (name, labels), v in samples.items()
+                 if name == "fdir_alert_events_total" and ("event", "opened") in labels)
+    assert opened == sum(e["event"] == "opened" for e in diagnose.events) >= 1
+    assert samples[("fdir_decision_latency_seconds_count", ())] == 150
+    for service in (satellite, estimator, diagnose):
+        service.close()
