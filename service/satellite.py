@@ -59,6 +59,7 @@ class Flight:
         return self.service.sender.session
 
     def _on_estimator(self, key: str, alive: bool):
+        log.info("%s: estimator %s", self.satellite, "alive" if alive else "gone")
         with self.service.cond:
             self.estimator_alive = alive
             self.service.cond.notify_all()
@@ -221,6 +222,8 @@ class SatelliteService:
 
     def _watcher(self, name: str):
         def on_change(key: str, alive: bool):
+            log.info("process %s (session %s) %s", name, key.rsplit("/", 1)[-1],
+                     "alive" if alive else "gone")
             with self.cond:
                 (self._alive[name].add if alive else self._alive[name].discard)(key)
                 self.cond.notify_all()
