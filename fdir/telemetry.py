@@ -30,7 +30,7 @@ SEVERITIES = ("WATCH", "WARNING", "DISTRESS", "CRITICAL")
 SENSORS = ("magnetometer", "horizon_sensor", "sun_sensor", "star_tracker")
 """Sensor names on the wire; the simulator's kernels index them in this same order."""
 ALERT_KINDS = ("sensor", "telemetry_gap", "process_lost")
-ALERT_SUBJECTS = ("telemetry", "satellite", "estimator")
+ALERT_SUBJECTS = ("telemetry", "satellite", "estimator", "diagnose")
 """What an operational alert (kind telemetry_gap or process_lost) names in `sensor`."""
 SATELLITE_ID = re.compile(r"^[a-z0-9-]+$")
 MAX_SEQUENCE = 2**53 - 1  # the largest integer every JSON reader holds exactly

@@ -51,7 +51,7 @@ class DiagnoseService:
         self.samples_by_satellite: Counter = Counter()
         self.watch = TelemetryWatch(self.pipeline.sender, gap_s)
         self.processes: dict[str, set] = {}  # process name -> sessions alive
-        self._started = self.clock()
+        self._started = self._ticked = self.clock()
         self._counters_saved = 0.0
         self._rate_log = RateLog(log, log_interval_s, clock)
         if metrics is not None:
@@ -166,8 +166,10 @@ class DiagnoseService:
         the resumed alerts of satellites that did not come back, the counters (saved, and
         logged every `log_interval_s`) and the health snapshot."""
         now = self.clock()
+        stall_s, self._ticked = now - self._ticked, now
         with self.lock:
-            events = self.watch.check(now)
+            events = (self.watch.stalled(stall_s, now) if stall_s >= self.watch.gap_s else [])
+            events += self.watch.check(now)
             if now - self._started > self.resume_timeout_s:
                 events += [e for sat in list(self.pipeline.satellites)
                            for e in self.pipeline.close_unresumed(

@@ -5,7 +5,8 @@ processes are alive (their liveliness tokens), and the operational alerts that f
     telemetry_gap   no estimate for `gap_s` while the satellite's pass is on; closes when
                     estimates flow again
     process_lost    the satellite's or the estimator's liveliness token went away while the
-                    pass is on; closes when it comes back
+                    pass is on; closes when it comes back. The diagnosis itself stalled for
+                    `gap_s` (stopped, starved): opened and closed at once when it runs again
 
 A pass is on from a satellite's first estimate until its satellite process announces that
 its scenario ended (the `ended` liveliness role, declared just before a clean exit): a
@@ -110,6 +111,19 @@ class TelemetryWatch:
                     events.append(self._open(satellite, stream, "process_lost", role,
                                              f"the {role} process is gone (liveliness token "
                                              f"withdrawn {now_s - since:.1f} s ago)", now_s))
+        return events
+
+    def stalled(self, stall_s: float, now_s: float) -> list[dict]:
+        """The watcher itself was stalled for `stall_s` (the diagnosis process was stopped or
+        starved): an alert opened and closed at once on every satellite whose pass is on, so
+        the history shows when its samples were not diagnosed in time."""
+        events = []
+        reason = f"the diagnosis was stalled for {stall_s:.1f} s"
+        for satellite, stream in self.streams.items():
+            if stream.on and "diagnose" not in stream.open:
+                events.append(self._open(satellite, stream, "process_lost", "diagnose",
+                                         reason, now_s))
+                events.append(self._close(satellite, stream, "diagnose", reason))
         return events
 
     def snapshot(self, now_s: float) -> dict:

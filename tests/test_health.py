@@ -101,12 +101,17 @@ def test_the_diagnosis_alerts_on_a_gap_and_a_lost_process_and_reports_it(tmp_pat
     estimator = EstimatorService(bus, [scenario])
     satellite.wait_until_ready()
     flight = satellite.flights[0]
+
+    def wait(seconds):  # the diagnosis ticks every 0.5 s, as its process does
+        for _ in range(round(seconds / 0.5)):
+            now[0] += 0.5
+            diagnose.tick()
+
     for _ in range(5):
         flight.step()
     diagnose.tick()
     assert store.read_health()["diagnose"]["payload"]["status"] == "ok"
-    now[0] += 3.5  # the satellite stalls
-    diagnose.tick()
+    wait(3.5)  # the satellite stalls
     health = store.read_health()["diagnose"]["payload"]
     assert health["status"] == "degraded"
     assert health["problems"] == ["sat-h: no estimate for 3.5 s"]
@@ -115,13 +120,22 @@ def test_the_diagnosis_alerts_on_a_gap_and_a_lost_process_and_reports_it(tmp_pat
     assert (gap["sensor"], gap["severity"]) == ("telemetry", "WARNING")
     flight.step()
     assert store.alerts(status="open")[1] == 0
-    estimator.close()  # the estimator process goes, mid-pass
-    now[0] += 3.0
+    now[0] += 4.0  # the diagnosis itself stalls (no tick)
+    flight.step()
     diagnose.tick()
+    stall = [e for e in diagnose.events if e["sensor"] == "diagnose"]
+    assert [(e["kind"], e["event"]) for e in stall] == [("process_lost", "opened"),
+                                                         ("process_lost", "closed")]
+    assert stall[1]["reason"] == "the diagnosis was stalled for 4.0 s"
+    estimator.close()  # the estimator process goes, mid-pass
+    wait(3.0)
     assert {a["sensor"] for a in store.alerts(status="open")[0]} == {"telemetry", "estimator"}
-    kinds = [(e["kind"], e["event"]) for e in diagnose.events]
-    assert kinds == [("telemetry_gap", "opened"), ("telemetry_gap", "closed"),
-                     ("telemetry_gap", "opened"), ("process_lost", "opened")]
+    kinds = [(e["kind"], e["sensor"], e["event"]) for e in diagnose.events]
+    assert kinds == [("telemetry_gap", "telemetry", "opened"),
+                     ("telemetry_gap", "telemetry", "closed"),
+                     ("process_lost", "diagnose", "opened"), ("process_lost", "diagnose", "closed"),
+                     ("telemetry_gap", "telemetry", "opened"),
+                     ("process_lost", "estimator", "opened")]
     satellite.close()
     diagnose.close()
     store.close()
