@@ -194,6 +194,9 @@ class DiagnoseService:
         with self.lock:
             problems = self.watch.problems(now)
             satellites = self.watch.snapshot(now)
+        wall_s = time.time()
+        for satellite in satellites.values():
+            satellite["last_sample_unix_s"] = round(wall_s - satellite["last_sample_age_s"], 3)
         return {"status": "degraded" if problems else "ok", "problems": problems,
                 "session": self.session, "model_version": self.pipeline.model_version,
                 "satellites": satellites,
