@@ -34,6 +34,12 @@ SUMMARY = {"samples", "alerts_opened", "alerts_closed", "commands_sent", "comman
 DEMO_SCENARIO = "examples/scenarios/sun_reflection.toml"
 
 
+def _sensor_events(store) -> list[dict]:
+    """The sensor alerts' events (the operational ones, telemetry gaps and lost processes,
+    follow the wall clock: a loaded machine may have one, the in-process loop never)."""
+    return [e for e in store.events() if e.get("kind", "sensor") == "sensor"]
+
+
 def _cli(*args, timeout=600):
     return subprocess.run([sys.executable, "-m", "fdir.service.cli", *args], capture_output=True,
                           text=True, timeout=timeout)
@@ -95,7 +101,7 @@ def test_lock_step_over_zenoh_equals_the_in_process_loop_exactly(demo):
     result = fly(scenario, "innovation-chi2", "reset", duration_s=scenario.duration_s(orbits=2))
     store = AlertStore(work / "alerts.db")
     live_events = [(e["source"]["sequence"], e["sensor"], e["event"], e["severity"],
-                    e["statistic"]) for e in store.events()]
+                    e["statistic"]) for e in _sensor_events(store)]
     live_commands = [(c["source_sequence"], c["sensor"], c["action"], c["reply_status"])
                      for c in store.commands()]
     store.close()
@@ -125,7 +131,7 @@ def test_offline_diagnosis_of_the_recorded_pass_gives_the_live_alerts(demo, tmp_
     assert done.returncode == 0, done.stderr
     offline = json.loads((tmp_path / "offline.json").read_text())
     store = AlertStore(work / "alerts.db")
-    live = store.events()
+    live = _sensor_events(store)
     store.close()
     key = lambda e: (e["source"]["sequence"], e["sensor"], e["event"], e["severity"])  # noqa: E731
     assert [key(e) for e in offline["events"]] == [key(e) for e in live]
