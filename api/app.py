@@ -1,59 +1,129 @@
 """FastAPI app: health, alert history (filtered, paginated), one alert with its events and
-commands, acknowledgement. It holds no diagnosis logic: it reads and annotates the store the
-diagnosis process writes. OpenAPI at /docs and /openapi.json."""
+commands, acknowledgement, Prometheus metrics. It holds no diagnosis logic: it reads and
+annotates the store the diagnosis process writes.
+
+`create_app(db_path, token=None, token_file=None, create=False, stale_after_s=5.0)`:
+
+- the store at `db_path` must exist unless `create` (a mistyped path is refused with
+  `fdir.service.store.StoreMissing`, a FileNotFoundError);
+- mutating endpoints (`POST /alerts/{id}/ack`) need `Authorization: Bearer <token>`, the token
+  being `token`, else $FDIR_API_TOKEN, else the content of `token_file` (default
+  `<db_path>.token`), created with a random token and mode 0600 on the first start, its path
+  logged (see `fdir.api.auth`). There is no cookie authentication, hence no CSRF, and bodies
+  that are not JSON (form posts) are refused with 415;
+- `/health` answers 200 when the store is readable and writable and the diagnosis process's
+  snapshot in the store is younger than `stale_after_s` and reports no problem, else 503 with
+  the problems (see `fdir.api.health`);
+- `/metrics` is the Prometheus exposition of the store's contents and of the requests served,
+  from a registry of this app's own (see `fdir.api.metrics`);
+- `/docs` is Swagger UI served from files installed with the package (no CDN), the document at
+  `/openapi.json` declares every status the app answers.
+"""
 
 from __future__ import annotations
 
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Literal
 
-from fastapi import FastAPI, HTTPException, Query
+from fastapi import Depends, HTTPException, Path as PathParam, Query
+from fastapi.responses import JSONResponse, Response
+from fastapi_offline import FastAPIOffline
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field
 
 from fdir.service.store import AlertStore
 from fdir.telemetry import SEVERITIES
 
+from . import health as health_check
+from .auth import bearer_check, json_body_only, resolve_token
+from .metrics import RequestCounting, registry_for
+
 Severity = Literal["WATCH", "WARNING", "DISTRESS", "CRITICAL"]
 assert tuple(Severity.__args__) == SEVERITIES
+SQLITE_INTEGER_MAX = 2**63 - 1  # OFFSET is a signed 64-bit integer in SQLite
+TEXT_MAX = 200
+
+log = logging.getLogger("fdir.api")
 
 
 class Ack(BaseModel):
-    by: str = Field(default="operator", min_length=1, max_length=100)
+    by: str = Field(default="operator", min_length=1, max_length=100,
+                    description="Who acknowledges (recorded with the alert)")
 
 
-def create_app(db_path: str) -> FastAPI:
-    store = AlertStore(db_path)
-    app = FastAPI(title="fdir", version="1",
-                  description="Alert history of the streaming FDIR service")
+class Problem(BaseModel):
+    """The body of every error answer but 422."""
+    detail: str
 
-    @app.get("/health")
+
+def _errors(*codes: int) -> dict:
+    described = {400: "The body could not be parsed", 401: "Missing or wrong API token",
+                 404: "No such alert", 415: "The body is not JSON"}
+    return {c: {"model": Problem, "description": described[c]} for c in codes}
+
+
+def create_app(db_path: str | Path, token: str | None = None,
+               token_file: str | Path | None = None, create: bool = False,
+               stale_after_s: float = 5.0) -> FastAPIOffline:
+    store = AlertStore(db_path, create=create)
+    token = resolve_token(db_path, token, token_file)
+    registry, requests_counter = registry_for(store)
+
+    @asynccontextmanager
+    async def lifespan(_app):
+        yield
+        store.close()
+
+    app = FastAPIOffline(title="fdir", version="1", redoc_url=None, lifespan=lifespan,
+                         description="Alert history of the streaming FDIR service",
+                         # the validator badge would fetch an image from the internet
+                         swagger_ui_parameters={"validatorUrl": None})
+    app.add_middleware(RequestCounting, counter=requests_counter)
+    require_token = bearer_check(token)
+    log.info("api over the store %s", store.path)
+
+    @app.get("/health", response_model=health_check.Health,
+             responses={503: {"model": health_check.Health,
+                              "description": "Degraded: the problems are listed"}})
     def health():
-        counters = store.counters()
-        _, open_alerts = store.alerts(status="open", limit=1)
-        return {"status": "ok", "store": db_path, "open_alerts": open_alerts,
-                "counters": counters}
+        report = health_check.check(store, stale_after_s)
+        return JSONResponse(report.model_dump(mode="json"),
+                            status_code=200 if report.status == "ok" else 503)
 
     @app.get("/alerts")
-    def alerts(satellite: str | None = None, sensor: str | None = None,
+    def alerts(satellite: str | None = Query(None, max_length=TEXT_MAX),
+               sensor: str | None = Query(None, max_length=TEXT_MAX),
                severity: Severity | None = None,
                status: Literal["open", "closed"] | None = None,
-               since_t_s: float | None = None, until_t_s: float | None = None,
-               limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0)):
+               since_t_s: float | None = Query(None, allow_inf_nan=False),
+               until_t_s: float | None = Query(None, allow_inf_nan=False),
+               limit: int = Query(100, ge=1, le=1000),
+               offset: int = Query(0, ge=0, le=SQLITE_INTEGER_MAX)):
         items, total = store.alerts(satellite, sensor, severity, status, since_t_s, until_t_s,
                                     limit, offset)
         return {"total": total, "limit": limit, "offset": offset, "items": items}
 
-    @app.get("/alerts/{alert_id}")
-    def alert(alert_id: str):
+    @app.get("/alerts/{alert_id}", responses=_errors(404))
+    def alert(alert_id: str = PathParam(max_length=TEXT_MAX)):
         found = store.alert(alert_id)
         if found is None:
             raise HTTPException(status_code=404, detail=f"no alert {alert_id}")
         return found
 
-    @app.post("/alerts/{alert_id}/ack")
-    def ack(alert_id: str, body: Ack | None = None):
+    @app.post("/alerts/{alert_id}/ack", responses=_errors(400, 401, 404, 415),
+              dependencies=[Depends(require_token), Depends(json_body_only)])
+    def ack(alert_id: str = PathParam(max_length=TEXT_MAX), body: Ack | None = None):
         found = store.ack(alert_id, (body or Ack()).by)
         if found is None:
             raise HTTPException(status_code=404, detail=f"no alert {alert_id}")
         return found
+
+    @app.get("/metrics", response_class=Response,
+             responses={200: {"content": {CONTENT_TYPE_LATEST: {}},
+                              "description": "Prometheus text exposition"}})
+    def metrics():
+        return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
 
     return app

@@ -1,0 +1,401 @@
+"""The HTTP API served by a real uvicorn server on a free loopback port, over real SQLite
+files: bearer-token auth of the acknowledgement (token from the caller, the environment or a
+0600 token file), bounded query parameters, every answered status declared in the OpenAPI
+document, Swagger UI with no external URL, /health from the store and the diagnosis snapshot,
+Prometheus metrics matching the store, and schemathesis over the whole document."""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import socket
+import sqlite3
+import stat
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+
+import httpx
+import pytest
+import uvicorn
+from prometheus_client.parser import text_string_to_metric_families
+from store_helpers import fill
+from zenoh_helpers import until
+
+from fdir.api.app import create_app
+from fdir.api.auth import TOKEN_ENV, TokenError
+from fdir.service.store import AlertStore, StoreMissing
+
+TOKEN = "test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@contextmanager
+def serving(app):
+    """`app` served by uvicorn in a thread on a free loopback port; yields the base URL."""
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        until(lambda: server.started or not thread.is_alive(), 20, "the API server to start")
+        assert server.started, "the API server did not start"
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+        sock.close()
+    assert not thread.is_alive(), "the API server did not stop"
+
+
+@pytest.fixture
+def db(tmp_path):
+    """A store file with four alerts and four commands (closed again: the app opens it)."""
+    path = tmp_path / "alerts.db"
+    store = AlertStore(path)
+    fill(store)
+    store.close()
+    return path
+
+
+def snapshot(status="ok", problems=(), age_s=0.5, alive=True) -> dict:
+    now = time.time()
+    return {"status": status, "problems": list(problems),
+            "satellites": {"sat-1": {"last_sample_age_s": age_s,
+                                     "last_sample_unix_s": now - age_s}},
+            "processes": {"satellite": {"alive": alive}, "estimator": {"alive": True}},
+            "counters": {"samples": 10}}
+
+
+def test_acknowledging_needs_the_bearer_token_and_refuses_form_posts(db):
+    with serving(create_app(db, token=TOKEN)) as base:
+        ack = f"{base}/alerts/sat-1-1/ack"
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": TOKEN},
+                        {"Authorization": f"Basic {TOKEN}"},
+                        {"Authorization": "Bearer t\u00e9st".encode()},
+                        {"Cookie": f"token={TOKEN}"}):
+            refused = httpx.post(ack, json={"by": "mallory"}, headers=headers)
+            assert refused.status_code == 401, headers
+            assert refused.headers["www-authenticate"] == "Bearer"
+            assert "Authorization: Bearer" in refused.json()["detail"]
+        assert httpx.post(ack, data={"by": "mallory"}).status_code == 401
+        for body in ({"data": {"by": "mallory"}}, {"content": b"", "headers": {
+                "Content-Type": "application/x-www-form-urlencoded"}},
+                {"content": b'{"by": "mallory"}', "headers": {"Content-Type": "text/plain"}}):
+            headers = {**AUTH, **body.pop("headers", {})}
+            assert httpx.post(ack, headers=headers, **body).status_code == 415, body
+        assert httpx.get(f"{base}/alerts/sat-1-1").json()["acked"] is False
+
+        done = httpx.post(ack, json={"by": "alice"}, headers=AUTH)
+        assert done.status_code == 200
+        assert done.json()["acked"] is True and done.json()["acked_by"] == "alice"
+        assert httpx.post(ack, json={"by": "bob"}, headers=AUTH).json()["acked_by"] == "alice"
+        plain = httpx.post(f"{base}/alerts/sat-2-2/ack", headers=AUTH)
+        assert plain.status_code == 200 and plain.json()["acked_by"] == "operator"
+        missing = httpx.post(f"{base}/alerts/nope/ack", json={"by": "alice"}, headers=AUTH)
+        assert missing.status_code == 404 and missing.json() == {"detail": "no alert nope"}
+        spec = httpx.get(f"{base}/openapi.json").json()
+        assert spec["paths"]["/alerts/{alert_id}/ack"]["post"]["security"] == [{"HTTPBearer": []}]
+    store = AlertStore(db, create=False)
+    assert store.alert("sat-1-1")["acked_by"] == "alice"
+    store.close()
+
+
+def test_the_token_file_is_created_once_with_mode_0600_and_the_environment_wins(
+        tmp_path, db, monkeypatch, caplog):
+    monkeypatch.delenv(TOKEN_ENV, raising=False)
+    token_file = tmp_path / "alerts.db.token"
+    with caplog.at_level(logging.INFO, logger="fdir.api"):
+        first = create_app(db)
+    assert stat.S_IMODE(token_file.stat().st_mode) == 0o600
+    token = token_file.read_text().strip()
+    assert len(token) >= 32 and str(token_file) in caplog.text
+    create_app(db)  # a second start reads the same file
+    assert token_file.read_text().strip() == token
+    with serving(first) as base:
+        ack = f"{base}/alerts/sat-1-2/ack"
+        assert httpx.post(ack, headers={"Authorization": f"Bearer {token}"}).status_code == 200
+
+    other = tmp_path / "elsewhere.token"
+    monkeypatch.setenv(TOKEN_ENV, "from-the-environment")
+    with serving(create_app(db, token_file=other)) as base:
+        ack = f"{base}/alerts/sat-1-2/ack"
+        assert httpx.post(ack, headers={"Authorization": f"Bearer {token}"}).status_code == 401
+        granted = httpx.post(ack, headers={"Authorization": "Bearer from-the-environment"})
+        assert granted.status_code == 200
+    assert not other.exists()
+
+    monkeypatch.setenv(TOKEN_ENV, " ")
+    with pytest.raises(TokenError, match=TOKEN_ENV):
+        create_app(db)
+
+
+def test_a_missing_store_is_refused_unless_created(tmp_path):
+    with pytest.raises(StoreMissing, match="--create-db"):
+        create_app(tmp_path / "typo.db", token=TOKEN)
+    assert list(tmp_path.iterdir()) == []
+    create_app(tmp_path / "new.db", token=TOKEN, create=True)
+    assert (tmp_path / "new.db").is_file()
+
+
+def test_query_bounds_answer_422_never_500(db):
+    with serving(create_app(db, token=TOKEN)) as base:
+        def status(**params):
+            return httpx.get(f"{base}/alerts", params=params).status_code
+
+        for bad in ({"offset": 2**63}, {"offset": 10**30}, {"offset": -1}, {"limit": 0},
+                    {"limit": 1001}, {"since_t_s": "nan"}, {"until_t_s": "inf"},
+                    {"severity": "BAD"}, {"sensor": "x" * 201}):
+            assert status(**bad) == 422, bad
+        last = httpx.get(f"{base}/alerts", params={"offset": 2**63 - 1}).json()
+        assert last["items"] == [] and last["total"] == 4
+        page = httpx.get(f"{base}/alerts", params={"limit": 2, "offset": 1}).json()
+        assert [a["id"] for a in page["items"]] == ["sat-1-2", "sat-2-1"]
+        assert httpx.get(f"{base}/alerts/{'x' * 201}").status_code == 422
+
+
+def test_every_error_status_is_declared_with_its_model(db):
+    with serving(create_app(db, token=TOKEN)) as base:
+        spec = httpx.get(f"{base}/openapi.json").json()
+    declared = {(path, method): set(op["responses"])
+                for path, ops in spec["paths"].items() for method, op in ops.items()}
+    assert declared == {("/health", "get"): {"200", "503"},
+                        ("/alerts", "get"): {"200", "422"},
+                        ("/alerts/{alert_id}", "get"): {"200", "404", "422"},
+                        ("/alerts/{alert_id}/ack", "post"): {"200", "400", "401", "404",
+                                                             "415", "422"},
+                        ("/metrics", "get"): {"200"}}
+    ack = spec["paths"]["/alerts/{alert_id}/ack"]["post"]["responses"]
+    for code in ("400", "401", "404", "415"):
+        schema = ack[code]["content"]["application/json"]["schema"]
+        assert schema == {"$ref": "#/components/schemas/Problem"}
+    assert spec["components"]["schemas"]["Problem"]["required"] == ["detail"]
+    assert spec["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
+
+
+def test_swagger_ui_loads_from_local_files_only(db):
+    with serving(create_app(db, token=TOKEN)) as base:
+        page = httpx.get(f"{base}/docs")
+        assert page.status_code == 200
+        urls = set(re.findall(r"""(?:src|href)=["']([^"']+)["']""", page.text))
+        urls |= set(re.findall(r"""url: ?["']([^"']+)["']""", page.text))
+        assert "//" not in page.text.replace("://", "") and "http" not in page.text.lower()
+        assert any(u.endswith(".js") for u in urls) and any(u.endswith(".css") for u in urls)
+        assert "/openapi.json" in urls
+        for url in urls:
+            assert url.startswith("/"), url
+            served = httpx.get(f"{base}{url}")
+            assert served.status_code == 200 and len(served.content) > 100, url
+        assert "validatorUrl" in page.text and '"validatorUrl": null' in page.text
+
+
+def test_health_without_a_diagnosis_report_is_degraded(db):
+    with serving(create_app(db, token=TOKEN)) as base:
+        answer = httpx.get(f"{base}/health")
+    body = answer.json()
+    assert answer.status_code == 503 and body["status"] == "degraded"
+    assert body["store"] == {"path": str(db), "reachable": True, "writable": True,
+                             "open_alerts": 2}
+    assert body["diagnose"]["present"] is False
+    assert body["problems"] == ["no health report from the diagnosis process in the store"
+                                " (is `fdir diagnose` running on this --db?)"]
+    assert body["counters"]["samples"] == 1234
+
+
+def test_health_follows_the_diagnosis_snapshot(db):
+    writer = AlertStore(db, create=False)
+    with serving(create_app(db, token=TOKEN, stale_after_s=5.0)) as base:
+        writer.write_health("diagnose", snapshot(age_s=0.5))
+        ok = httpx.get(f"{base}/health")
+        body = ok.json()
+        assert ok.status_code == 200 and body["status"] == "ok" and body["problems"] == []
+        assert body["diagnose"]["present"] and body["diagnose"]["fresh"]
+        assert 0.0 <= body["diagnose"]["age_s"] < 5.0
+        assert 0.5 <= body["satellites"]["sat-1"]["last_sample_age_s"] < 5.5
+        assert body["processes"] == {"satellite": {"alive": True}, "estimator": {"alive": True}}
+
+        aged = sqlite3.connect(db)
+        with aged:
+            aged.execute("UPDATE health SET updated_at = updated_at - 60"
+                         " WHERE component = 'diagnose'")
+        aged.close()
+        stale = httpx.get(f"{base}/health")
+        assert stale.status_code == 503 and not stale.json()["diagnose"]["fresh"]
+        assert [p for p in stale.json()["problems"] if "last reported" in p
+                and "stale after 5 s" in p]
+
+        writer.write_health("diagnose", snapshot("degraded", ["telemetry gap: sat-1 sent"
+                                                             " nothing for 7.0 s"], age_s=7.0))
+        gap = httpx.get(f"{base}/health")
+        assert gap.status_code == 503
+        assert gap.json()["problems"] == ["diagnose: telemetry gap: sat-1 sent nothing for 7.0 s"]
+
+        writer.write_health("diagnose", snapshot("degraded", alive=False))
+        lost = httpx.get(f"{base}/health")
+        assert lost.status_code == 503 and lost.json()["problems"] == [
+            "process satellite is not alive"]
+
+        writer.write_health("diagnose", {"status": "fine", "satellites": []})
+        unreadable = httpx.get(f"{base}/health")
+        assert unreadable.status_code == 503
+        assert unreadable.json()["problems"][0].startswith(
+            "the diagnosis health report cannot be read")
+    writer.close()
+
+
+def test_health_is_degraded_while_another_writer_holds_the_store(db):
+    writer = AlertStore(db, create=False)
+    with serving(create_app(db, token=TOKEN)) as base:
+        writer.write_health("diagnose", snapshot())
+        assert httpx.get(f"{base}/health").status_code == 200
+        blocker = sqlite3.connect(db, isolation_level=None)
+        blocker.execute("BEGIN EXCLUSIVE")
+        try:
+            started = time.monotonic()
+            blocked = httpx.get(f"{base}/health", timeout=10.0)
+            waited_s = time.monotonic() - started
+        finally:
+            blocker.execute("ROLLBACK")
+            blocker.close()
+        assert blocked.status_code == 503 and blocked.json()["store"]["writable"] is False
+        assert "cannot be written: database is locked" in " ".join(blocked.json()["problems"])
+        assert waited_s < 5.0
+        assert httpx.get(f"{base}/health").status_code == 200
+    writer.close()
+
+
+SERVE = """
+import sys, uvicorn
+from fdir.api.app import create_app
+uvicorn.run(create_app(sys.argv[1], token="t"), host="127.0.0.1", port=int(sys.argv[2]),
+            log_level="warning")
+"""
+
+
+def test_health_of_a_read_only_store_file_is_degraded(tmp_path, db):
+    store = AlertStore(db, create=False)
+    store.write_health("diagnose", snapshot())
+    store.close()
+    os.chmod(db, 0o444)
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    # root writes whatever the mode says unless it gives up overriding file permissions
+    unprivileged = ([] if os.geteuid() != 0 else
+                    ["setpriv", "--inh-caps=-dac_override,-dac_read_search",
+                     "--bounding-set=-dac_override,-dac_read_search"])
+    server = subprocess.Popen([*unprivileged, sys.executable, "-c", SERVE, str(db), str(port)])
+    try:
+        def answered():
+            try:
+                return httpx.get(f"http://127.0.0.1:{port}/health", timeout=2.0)
+            except httpx.TransportError:
+                assert server.poll() is None, "the API process exited"
+                return None
+        until(lambda: answered() is not None, 30, "the API process to answer")
+        answer = answered()
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+    body = answer.json()
+    assert answer.status_code == 503 and body["store"]["reachable"] is True
+    assert body["store"]["writable"] is False
+    assert any("readonly database" in p for p in body["problems"]), body["problems"]
+
+
+def _metrics(base: str) -> dict:
+    """{(sample name, sorted labels): value} of one scrape."""
+    text = httpx.get(f"{base}/metrics").text
+    return {(s.name, tuple(sorted(s.labels.items()))): s.value
+            for family in text_string_to_metric_families(text) for s in family.samples}
+
+
+def test_metrics_match_the_store_and_count_requests(db, tmp_path):
+    store = AlertStore(db, create=False)
+    empty = tmp_path / "empty.db"
+    AlertStore(empty).close()
+    with serving(create_app(db, token=TOKEN)) as base, \
+            serving(create_app(empty, token=TOKEN)) as other:
+        for _ in range(3):
+            httpx.get(f"{base}/alerts/nope")
+        httpx.get(f"{base}/alerts/sat-1-1")
+        m = _metrics(base)
+        counts = store.alert_counts()
+        for severity in ("WATCH", "WARNING", "DISTRESS", "CRITICAL"):
+            for status in ("open", "closed"):
+                key = ("fdir_alerts", (("severity", severity), ("status", status)))
+                assert m[key] == counts.get((severity, status), 0)
+        assert sum(v for (name, _), v in m.items() if name == "fdir_alerts") == 4
+        commands = {s or "pending": n for s, n in store.command_counts().items()}
+        for status in ("ack", "refused", "no_reply", "pending"):
+            assert m[("fdir_commands", (("reply_status", status),))] == commands.get(status, 0)
+        counters = store.counters()
+        assert m[("fdir_samples_total", ())] == counters["samples"]
+        for reason in ("schema", "stale"):
+            assert m[("fdir_dropped_total", (("reason", reason),))] == \
+                counters[f"dropped_{reason}"]
+        assert m[("fdir_diagnose_counter", (("name", "commands_ack"),))] == 2
+        latencies = store.command_latencies_ms()
+        acked_s = [ms / 1e3 for s, ms in latencies if s == "ack"]
+        ack = (("reply_status", "ack"),)
+        assert m[("fdir_command_latency_seconds_count", ack)] == len(acked_s) == 2
+        assert m[("fdir_command_latency_seconds_sum", ack)] == pytest.approx(sum(acked_s))
+        assert m[("fdir_command_latency_seconds_bucket", (("le", "0.005"),) + ack)] == 1
+        assert m[("fdir_command_latency_seconds_bucket", (("le", "0.05"),) + ack)] == 2
+        assert m[("fdir_store_up", ())] == 1
+
+        requests = {labels: v for (name, labels), v in m.items()
+                    if name == "fdir_api_requests_total"}
+        route = ("route", "/alerts/{alert_id}")
+        assert requests[(("method", "GET"), route, ("status", "404"))] == 3
+        assert requests[(("method", "GET"), route, ("status", "200"))] == 1
+
+        # a second app in the same process has its own registry and store
+        m2 = _metrics(other)
+        assert sum(v for (name, _), v in m2.items() if name == "fdir_alerts") == 0
+        assert not [k for k in m2 if k[0] == "fdir_api_requests_total"
+                    and ("route", "/alerts/{alert_id}") in k[1]]
+    store.close()
+
+
+def test_schemathesis_finds_no_server_error_and_no_undeclared_status(db):
+    import schemathesis
+    from hypothesis import HealthCheck, given, settings
+    from schemathesis.checks import not_a_server_error
+    from schemathesis.specs.openapi.checks import status_code_conformance
+
+    # a healthy system, so that /health answers 200 (a 503 would count as a server error)
+    store = AlertStore(db, create=False)
+    store.write_health("diagnose", snapshot())
+    store.close()
+    with serving(create_app(db, token=TOKEN, stale_after_s=600.0)) as base:
+        schema = schemathesis.openapi.from_url(f"{base}/openapi.json")
+        operations = [result.ok() for result in schema.get_all_operations()]
+        assert {op.label for op in operations} == {
+            "GET /health", "GET /alerts", "GET /alerts/{alert_id}",
+            "POST /alerts/{alert_id}/ack", "GET /metrics"}
+        statuses = set()
+        for op in operations:
+            takes_input = any(len(params) for params in (op.path_parameters, op.query,
+                                                         op.headers, op.body))
+            # negative cases need an input to break
+            for mode in (schemathesis.GenerationMode.POSITIVE,
+                         *[schemathesis.GenerationMode.NEGATIVE] * takes_input):
+                @settings(max_examples=40, deadline=None, database=None,
+                          suppress_health_check=list(HealthCheck))
+                @given(case=op.as_strategy(generation_mode=mode))
+                def exercise(case):
+                    response = case.call_and_validate(
+                        base_url=base, headers=AUTH, timeout=10,
+                        checks=[not_a_server_error, status_code_conformance])
+                    statuses.add((case.operation.label, response.status_code))
+
+                exercise()
+        assert ("POST /alerts/{alert_id}/ack", 404) in statuses
+        assert ("GET /alerts", 200) in statuses and ("GET /alerts", 422) in statuses
