@@ -89,6 +89,9 @@ def test_acknowledging_needs_the_bearer_token_and_refuses_form_posts(db):
                 {"content": b'{"by": "mallory"}', "headers": {"Content-Type": "text/plain"}}):
             headers = {**AUTH, **body.pop("headers", {})}
             assert httpx.post(ack, headers=headers, **body).status_code == 415, body
+        not_utf8 = httpx.post(ack, content=b'{"by": "\xff"}',
+                              headers={**AUTH, "Content-Type": "application/json"})
+        assert not_utf8.status_code == 400 and "parsing the body" in not_utf8.json()["detail"]
         assert httpx.get(f"{base}/alerts/sat-1-1").json()["acked"] is False
 
         done = httpx.post(ack, json={"by": "alice"}, headers=AUTH)
@@ -381,15 +384,19 @@ def test_schemathesis_finds_no_server_error_and_no_undeclared_status(db):
             "GET /health", "GET /alerts", "GET /alerts/{alert_id}",
             "POST /alerts/{alert_id}/ack", "GET /metrics"}
         statuses = set()
+        positive, negative = (schemathesis.GenerationMode.POSITIVE,
+                              schemathesis.GenerationMode.NEGATIVE)
         for op in operations:
-            takes_input = any(len(params) for params in (op.path_parameters, op.query,
-                                                         op.headers, op.body))
-            # negative cases need an input to break
-            for mode in (schemathesis.GenerationMode.POSITIVE,
-                         *[schemathesis.GenerationMode.NEGATIVE] * takes_input):
-                @settings(max_examples=40, deadline=None, database=None,
+            runs = [(positive, {})]
+            if any(len(params) for params in (op.path_parameters, op.query, op.body)):
+                runs.append((negative, {}))  # negative cases need an input to break
+            if len(op.path_parameters):
+                # random ids are all unknown: also the ids of stored alerts
+                runs.append((positive, {"path_parameters": {"alert_id": "sat-2-2"}}))
+            for mode, fixed in runs:
+                @settings(max_examples=40, deadline=None, database=None, derandomize=True,
                           suppress_health_check=list(HealthCheck))
-                @given(case=op.as_strategy(generation_mode=mode))
+                @given(case=op.as_strategy(generation_mode=mode, **fixed))
                 def exercise(case):
                     response = case.call_and_validate(
                         base_url=base, headers=AUTH, timeout=10,
@@ -397,5 +404,6 @@ def test_schemathesis_finds_no_server_error_and_no_undeclared_status(db):
                     statuses.add((case.operation.label, response.status_code))
 
                 exercise()
-        assert ("POST /alerts/{alert_id}/ack", 404) in statuses
+        assert {("POST /alerts/{alert_id}/ack", 200), ("POST /alerts/{alert_id}/ack", 404),
+                ("GET /alerts/{alert_id}", 200), ("GET /alerts/{alert_id}", 404)} <= statuses
         assert ("GET /alerts", 200) in statuses and ("GET /alerts", 422) in statuses
