@@ -9,8 +9,9 @@ annotates the store the diagnosis process writes.
 - mutating endpoints (`POST /alerts/{id}/ack`) need `Authorization: Bearer <token>`, the token
   being `token`, else $FDIR_API_TOKEN, else the content of `token_file` (default
   `<db_path>.token`), created with a random token and mode 0600 on the first start, its path
-  logged (see `fdir.api.auth`). There is no cookie authentication, hence no CSRF, and bodies
-  that are not JSON (form posts) are refused with 415;
+  logged (see `fdir.api.auth`; an empty token raises `fdir.api.auth.TokenError`, a
+  ValueError). There is no cookie authentication, hence no CSRF, and bodies that are not JSON
+  (form posts) are refused with 415;
 - `/health` answers 200 when the store is readable and writable and the diagnosis process's
   snapshot in the store is younger than `stale_after_s` and reports no problem, else 503 with
   the problems (see `fdir.api.health`);
@@ -27,8 +28,8 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Literal
 
-from fastapi import Depends, HTTPException, Path as PathParam, Query
-from fastapi.responses import JSONResponse, Response
+from fastapi import Depends, FastAPI, HTTPException, Path as PathParam, Query
+from fastapi.responses import Response
 from fastapi_offline import FastAPIOffline
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field
@@ -54,7 +55,7 @@ class Ack(BaseModel):
 
 
 class Problem(BaseModel):
-    """The body of every error answer but 422."""
+    """The body of the 400, 401, 404 and 415 answers."""
     detail: str
 
 
@@ -66,9 +67,13 @@ def _errors(*codes: int) -> dict:
 
 def create_app(db_path: str | Path, token: str | None = None,
                token_file: str | Path | None = None, create: bool = False,
-               stale_after_s: float = 5.0) -> FastAPIOffline:
+               stale_after_s: float = 5.0) -> FastAPI:
     store = AlertStore(db_path, create=create)
-    token = resolve_token(db_path, token, token_file)
+    try:
+        token = resolve_token(db_path, token, token_file)
+    except (OSError, ValueError):
+        store.close()
+        raise
     registry, requests_counter = registry_for(store)
 
     @asynccontextmanager
@@ -89,8 +94,8 @@ def create_app(db_path: str | Path, token: str | None = None,
                               "description": "Degraded: the problems are listed"}})
     def health():
         report = health_check.check(store, stale_after_s)
-        return JSONResponse(report.model_dump(mode="json"),
-                            status_code=200 if report.status == "ok" else 503)
+        return Response(report.model_dump_json(), media_type="application/json",
+                        status_code=200 if report.status == "ok" else 503)
 
     @app.get("/alerts")
     def alerts(satellite: str | None = Query(None, max_length=TEXT_MAX),

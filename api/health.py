@@ -8,7 +8,7 @@ from __future__ import annotations
 import os
 import sqlite3
 import time
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -18,21 +18,26 @@ API_COMPONENT = "api"
 DIAGNOSE_COMPONENT = "diagnose"
 
 
+# Read from another process's snapshot: fields beyond these are kept, and a NaN or an infinity
+# makes the snapshot unreadable (it is no age).
+SNAPSHOT_CONFIG = ConfigDict(extra="allow", allow_inf_nan=False)
+
+
 class SatelliteHealth(BaseModel):
-    model_config = ConfigDict(extra="allow")
+    model_config = SNAPSHOT_CONFIG
     last_sample_age_s: float | None = Field(
         None, description="Seconds since the satellite's last sample, at the time of this answer")
     last_sample_unix_s: float | None = None
 
 
 class ProcessHealth(BaseModel):
-    model_config = ConfigDict(extra="allow")
+    model_config = SNAPSHOT_CONFIG
     alive: bool
 
 
 class DiagnoseSnapshot(BaseModel):
     """The snapshot the diagnosis process writes to the store about once a second."""
-    model_config = ConfigDict(extra="allow")
+    model_config = SNAPSHOT_CONFIG
     status: Literal["ok", "degraded"]
     problems: list[str] = []
     satellites: dict[str, SatelliteHealth] = {}
@@ -54,7 +59,7 @@ class DiagnoseHealth(BaseModel):
     updated_at_unix_s: float | None = None
     age_s: float | None = None
     status: str | None = None
-    counters: dict[str, int | float] = {}
+    counters: dict[str, Any] = {}
 
 
 class Health(BaseModel):

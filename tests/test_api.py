@@ -243,11 +243,14 @@ def test_health_follows_the_diagnosis_snapshot(db):
         assert lost.status_code == 503 and lost.json()["problems"] == [
             "process satellite is not alive"]
 
-        writer.write_health("diagnose", {"status": "fine", "satellites": []})
-        unreadable = httpx.get(f"{base}/health")
-        assert unreadable.status_code == 503
-        assert unreadable.json()["problems"][0].startswith(
-            "the diagnosis health report cannot be read")
+        not_a_number = snapshot()
+        not_a_number["satellites"]["sat-1"]["last_sample_age_s"] = float("nan")
+        for unreadable in ({"status": "fine", "satellites": []}, not_a_number):
+            writer.write_health("diagnose", unreadable)
+            answer = httpx.get(f"{base}/health")
+            assert answer.status_code == 503
+            assert answer.json()["problems"][0].startswith(
+                "the diagnosis health report cannot be read")
     writer.close()
 
 
