@@ -35,7 +35,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field
 
 from fdir.service.store import AlertStore
-from fdir.telemetry import SEVERITIES
+from fdir.telemetry import ALERT_KINDS, SEVERITIES
 
 from . import health as health_check
 from .auth import bearer_check, json_body_only, resolve_token
@@ -43,6 +43,8 @@ from .metrics import RequestCounting, registry_for
 
 Severity = Literal["WATCH", "WARNING", "DISTRESS", "CRITICAL"]
 assert tuple(Severity.__args__) == SEVERITIES
+AlertKind = Literal["sensor", "telemetry_gap", "process_lost"]
+assert tuple(AlertKind.__args__) == ALERT_KINDS
 SQLITE_INTEGER_MAX = 2**63 - 1  # OFFSET is a signed 64-bit integer in SQLite
 TEXT_MAX = 200
 
@@ -102,12 +104,15 @@ def create_app(db_path: str | Path, token: str | None = None,
                sensor: str | None = Query(None, max_length=TEXT_MAX),
                severity: Severity | None = None,
                status: Literal["open", "closed"] | None = None,
+               kind: AlertKind | None = Query(
+                   None, description="sensor (a sensor at fault), telemetry_gap or "
+                                     "process_lost (operational alerts)"),
                since_t_s: float | None = Query(None, allow_inf_nan=False),
                until_t_s: float | None = Query(None, allow_inf_nan=False),
                limit: int = Query(100, ge=1, le=1000),
                offset: int = Query(0, ge=0, le=SQLITE_INTEGER_MAX)):
         items, total = store.alerts(satellite, sensor, severity, status, since_t_s, until_t_s,
-                                    limit, offset)
+                                    limit, offset, kind)
         return {"total": total, "limit": limit, "offset": offset, "items": items}
 
     @app.get("/alerts/{alert_id}", responses=_errors(404))

@@ -38,11 +38,12 @@ CREATE TABLE IF NOT EXISTS health (
 # Columns added since the first release of the store, added in place to an older file.
 COLUMNS_ADDED = {
     "alerts": [("opened_time", "TEXT"), ("updated_time", "TEXT"), ("source_session", "TEXT"),
-               ("source_sequence", "INTEGER"), ("close_reason", "TEXT")],
+               ("source_sequence", "INTEGER"), ("close_reason", "TEXT"),
+               ("kind", "TEXT NOT NULL DEFAULT 'sensor'")],
     "commands": [("expires_at", "TEXT"), ("source_sequence", "INTEGER"),
                  ("attempts", "INTEGER NOT NULL DEFAULT 0"), ("replied_at", "TEXT")],
 }
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 REPLY_STATUSES = ("ack", "refused", "no_reply")
 BUSY_TIMEOUT_S = 10.0
 
@@ -107,13 +108,13 @@ class AlertStore:
                     "INSERT INTO alerts (id, satellite, sensor, severity, status, detector,"
                     " opened_t_s, updated_t_s, opened_time, updated_time, opened_sequence,"
                     " source_session, source_sequence, peak_statistic, threshold, reason,"
-                    " created_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
+                    " created_at, kind) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
                     " ON CONFLICT (id) DO NOTHING",
                     (event["alert_id"], event["satellite"], event["sensor"], event["severity"],
                      "open", event["detector"], event["t_s"], event["t_s"], event["time"],
                      event["time"], event["source"]["sequence"], event["source"]["session"],
                      event["source"]["sequence"], event["statistic"], event["threshold"],
-                     event["reason"], _now()))
+                     event["reason"], _now(), event.get("kind", "sensor")))
             else:
                 closed = event["event"] == "closed"
                 self._db.execute(
@@ -209,10 +210,10 @@ class AlertStore:
         return [(r["reply_status"], r["latency_ms"]) for r in rows]
 
     def alerts(self, satellite=None, sensor=None, severity=None, status=None, since_t_s=None,
-               until_t_s=None, limit=100, offset=0) -> tuple[list[dict], int]:
+               until_t_s=None, limit=100, offset=0, kind=None) -> tuple[list[dict], int]:
         where, args = [], []
         for column, value in (("satellite", satellite), ("sensor", sensor),
-                              ("severity", severity), ("status", status)):
+                              ("severity", severity), ("status", status), ("kind", kind)):
             if value is not None:
                 where.append(f"{column} = ?")
                 args.append(value)

@@ -130,6 +130,9 @@ def test_the_diagnosis_alerts_on_a_gap_and_a_lost_process_and_reports_it(tmp_pat
     estimator.close()  # the estimator process goes, mid-pass
     wait(3.0)
     assert {a["sensor"] for a in store.alerts(status="open")[0]} == {"telemetry", "estimator"}
+    assert {a["sensor"] for a in store.alerts(kind="process_lost")[0]} == {"diagnose",
+                                                                          "estimator"}
+    assert store.alerts(kind="sensor")[1] == 0
     kinds = [(e["kind"], e["sensor"], e["event"]) for e in diagnose.events]
     assert kinds == [("telemetry_gap", "telemetry", "opened"),
                      ("telemetry_gap", "telemetry", "closed"),
