@@ -22,6 +22,7 @@ alerts as it did live.
 
 from __future__ import annotations
 
+import sys
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
@@ -69,9 +70,11 @@ class AlertMachine:
         self.open: dict[str, _Open] = {}
 
     def _event(self, kind, sensor, state, statistic, threshold, reason):
+        # JSON has no infinity: a statistic beyond every double is reported as the largest
+        statistic = min(float(statistic), sys.float_info.max)
         return {"alert_id": state.alert_id, "event": kind, "sensor": sensor,
                 "severity": state.severity, "status": "closed" if kind == "closed" else "open",
-                "statistic": float(statistic), "threshold": float(threshold),
+                "statistic": statistic, "threshold": float(threshold),
                 "detector": self.detector_name, "reason": reason, "kind": "sensor"}
 
     def _wants_out(self, state: _Open) -> bool:

@@ -11,6 +11,7 @@ import time
 import pytest
 from store_helpers import event, fill
 
+from fdir import telemetry
 from fdir.models.baseline import Decision, InnovationChiSquare, chi2_quantile
 from fdir.service.alerts import AlertMachine, AlertPolicy, severity_of
 from fdir.service.exclusions import Exclusions
@@ -259,3 +260,16 @@ def test_a_file_of_the_first_schema_gains_the_newer_columns_and_tables(tmp_path)
     version = sqlite3.connect(path)
     assert version.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     version.close()
+
+
+def test_an_infinite_statistic_is_reported_as_the_largest_double_on_the_wire(tmp_path):
+    import sys
+
+    m = machine()
+    (opened,) = m.step(decision(sun=float("inf"), failing=["sun_sensor"]))
+    assert opened["statistic"] == sys.float_info.max and opened["severity"] == "CRITICAL"
+    message = {"satellite": "sat-1", "time": "2026-03-20T00:00:00Z", "t_s": 0.0,
+               "session": "d", "sequence": 0, "source": {"session": "s", "sequence": 0},
+               **opened}
+    assert telemetry.decode("alerts", telemetry.encode(message))["statistic"] == \
+        sys.float_info.max
