@@ -1,0 +1,210 @@
+"""Dataset passes read back into per-step arrays: the one reader training, evaluation and
+reports use.
+
+A dataset (`fdir dataset`, service/dataset.py) is an `index.json` and one MCAP file per pass.
+Each step of a pass is four messages: the satellite's `sensors` and `truth` (its session and
+sequence k) and the estimator's `actuators` and `estimate`, which name that sample in
+`source`. `read_pass` joins them on (session, sequence) of the sensor sample, so row k of
+every array below belongs to the same sample; a step without all four is refused, since a
+dataset pass is written whole.
+
+Sensor columns follow fdir.telemetry.SENSORS (magnetometer, horizon_sensor, sun_sensor,
+star_tracker). A sensor without a reading has valid False; one the estimate message leaves
+out (the live estimator names only the sensors the satellite carries) also has NaN residual
+and covariance, where a batch run writes zeros.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import orjson
+from mcap.exceptions import McapError
+
+from fdir.telemetry import SENSORS, parse_key
+
+from .mcap_io import read_messages
+
+N_SENSORS = len(SENSORS)
+
+
+class PassError(ValueError):
+    """A dataset or pass that cannot be read; the message says which file and why."""
+
+
+@dataclass
+class Pass:
+    """One pass, one row per sensor sample (T steps)."""
+
+    file: str
+    scenario: str
+    satellite: str
+    seed: int
+    epoch: str
+    t_s: np.ndarray  # (T,) seconds since the scenario epoch
+    sequence: np.ndarray  # (T,) the sensor sample's sequence number
+    session: str  # the satellite's session id (the samples' `source.session`)
+    magnetometer_T: np.ndarray  # (T, 3) body axes
+    sun_sensor: np.ndarray  # (T, 3) unit vector, zeros when not valid
+    horizon_sensor: np.ndarray  # (T, 3) unit nadir vector, zeros when not valid
+    star_tracker: np.ndarray  # (T, 2, 3) reference-star unit vectors, zeros when not valid
+    wheel_speed_rad_s: np.ndarray  # (T, 3)
+    sensor_valid: np.ndarray  # (T, 4) bool: the sensors message had a reading
+    wheel_torque_nm: np.ndarray  # (T, 3) command answering the sample, acting until the next
+    magnetorquer_dipole_am2: np.ndarray  # (T, 3)
+    residual: np.ndarray  # (T, 4, 3) EKF innovation e = v_B - A(q-) v_O
+    covariance: np.ndarray  # (T, 4, 3, 3) S = H P H^T + R
+    innovation_valid: np.ndarray  # (T, 4) bool: the estimator had a reading
+    applied: np.ndarray  # (T, 4) bool: the EKF update used it
+    excluded: np.ndarray  # (T, 4) bool: excluded from the EKF at this step
+    estimate_quaternion: np.ndarray  # (T, 4) ORC -> body, scalar last
+    truth_quaternion: np.ndarray  # (T, 4) ORC -> body, scalar last
+    eclipse: np.ndarray  # (T,) bool
+    labels: list = field(default_factory=list)  # [(kind, affects tuple)], the index's order
+    label_active: np.ndarray = None  # (T, len(labels)) bool, from the truth channel
+
+    def __len__(self) -> int:
+        return self.t_s.shape[0]
+
+    @property
+    def anomalous(self) -> np.ndarray:
+        """(T,) bool: some anomaly is active."""
+        return self.label_active.any(axis=1)
+
+    @property
+    def sensor_anomalous(self) -> np.ndarray:
+        """(T, 4) bool: an active anomaly affects that sensor (SENSORS order)."""
+        out = np.zeros((len(self), N_SENSORS), dtype=bool)
+        for j, (_, affects) in enumerate(self.labels):
+            for name in affects:
+                if name in SENSORS:
+                    out[:, SENSORS.index(name)] |= self.label_active[:, j]
+        return out
+
+    def active(self, kind: str) -> np.ndarray:
+        """(T,) bool: an anomaly of this kind is active."""
+        columns = [j for j, (k, _) in enumerate(self.labels) if k == kind]
+        return self.label_active[:, columns].any(axis=1)
+
+
+def _load_index(dataset_dir: Path) -> dict:
+    path = dataset_dir / "index.json"
+    try:
+        index = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise PassError(f"{path}: no index.json; is {dataset_dir} a dataset written by "
+                        f"`fdir dataset`?") from None
+    except json.JSONDecodeError as exc:
+        raise PassError(f"{path}: not JSON ({exc})") from None
+    if index.get("format") != "fdir-dataset/1":
+        raise PassError(f"{path}: format {index.get('format')!r}, expected 'fdir-dataset/1'")
+    return index
+
+
+def _step_key(kind: str, message: dict) -> tuple[str, int]:
+    if kind in ("sensors", "truth"):
+        return message["session"], message["sequence"]
+    return message["source"]["session"], message["source"]["sequence"]
+
+
+def read_pass(path: str | Path, entry: dict | None = None) -> Pass:
+    """One pass file; `entry` is its index.json entry (scenario, seed, epoch, anomalies)."""
+    path = Path(path)
+    entry = entry or {}
+    by_kind: dict[str, dict] = {"sensors": {}, "actuators": {}, "estimate": {}, "truth": {}}
+    satellite = None
+    try:
+        for topic, _, payload, _ in read_messages(path):
+            parsed = parse_key(topic)
+            if parsed is None or parsed[1] not in by_kind:
+                continue
+            satellite = satellite or parsed[0]
+            message = orjson.loads(payload)
+            by_kind[parsed[1]][_step_key(parsed[1], message)] = message
+    except (OSError, ValueError, McapError) as exc:
+        raise PassError(f"{path}: cannot read the MCAP file ({exc})") from None
+    steps = sorted(by_kind["sensors"], key=lambda key: key[1])
+    if not steps:
+        raise PassError(f"{path}: no sensors messages")
+    for kind, messages in by_kind.items():
+        missing = [k for k in steps if k not in messages]
+        if missing:
+            raise PassError(f"{path}: {len(missing)} of {len(steps)} steps have no {kind} "
+                            f"message (first: sequence {missing[0][1]})")
+    sensors = [by_kind["sensors"][k] for k in steps]
+    actuators = [by_kind["actuators"][k] for k in steps]
+    estimates = [by_kind["estimate"][k] for k in steps]
+    truths = [by_kind["truth"][k] for k in steps]
+    n = len(steps)
+
+    star = np.zeros((n, 2, 3))
+    valid = np.zeros((n, N_SENSORS), dtype=bool)
+    for i, m in enumerate(sensors):
+        valid[i] = (m["magnetometer_valid"], m["horizon_sensor_valid"], m["sun_sensor_valid"],
+                    len(m["star_tracker"]) == 2)
+        if valid[i, 3]:
+            star[i] = m["star_tracker"]
+
+    residual = np.full((n, N_SENSORS, 3), np.nan)
+    covariance = np.full((n, N_SENSORS, 3, 3), np.nan)
+    flags = np.zeros((n, 3, N_SENSORS), dtype=bool)  # innovation valid, applied, excluded
+    for i, m in enumerate(estimates):
+        for j, name in enumerate(SENSORS):
+            entry_j = m["innovations"].get(name)
+            if entry_j is not None:
+                residual[i, j] = entry_j["residual"]
+                covariance[i, j] = entry_j["covariance"]
+                flags[i, 0, j] = entry_j["valid"]
+                flags[i, 1, j] = entry_j["applied"]
+            flags[i, 2, j] = name in m["excluded"]
+
+    labels = [(a["kind"], tuple(a["affects"])) for a in entry.get("anomalies", [])]
+    for m in truths:
+        for a in m["anomalies"]:
+            label = (a["kind"], tuple(a["affects"]))
+            if label not in labels:
+                labels.append(label)
+    column = {label: j for j, label in enumerate(labels)}
+    active = np.zeros((n, len(labels)), dtype=bool)
+    for i, m in enumerate(truths):
+        for a in m["anomalies"]:
+            active[i, column[(a["kind"], tuple(a["affects"]))]] = True
+
+    def stack(messages, name):
+        return np.array([m[name] for m in messages], dtype=float)
+
+    return Pass(
+        file=path.name, scenario=entry.get("scenario", ""),
+        satellite=entry.get("satellite", satellite or ""), seed=int(entry.get("seed", 0)),
+        epoch=entry.get("epoch", ""), t_s=stack(sensors, "t_s"),
+        sequence=np.array([k[1] for k in steps], dtype=np.int64), session=steps[0][0],
+        magnetometer_T=stack(sensors, "magnetometer_T"), sun_sensor=stack(sensors, "sun_sensor"),
+        horizon_sensor=stack(sensors, "horizon_sensor"), star_tracker=star,
+        wheel_speed_rad_s=stack(sensors, "wheel_speed_rad_s"), sensor_valid=valid,
+        wheel_torque_nm=stack(actuators, "wheel_torque_nm"),
+        magnetorquer_dipole_am2=stack(actuators, "magnetorquer_dipole_am2"),
+        residual=residual, covariance=covariance, innovation_valid=flags[:, 0],
+        applied=flags[:, 1], excluded=flags[:, 2],
+        estimate_quaternion=stack(estimates, "quaternion"),
+        truth_quaternion=stack(truths, "quaternion"),
+        eclipse=np.array([m["eclipse"] for m in truths], dtype=bool),
+        labels=labels, label_active=active)
+
+
+def _matches(entry: dict, scenarios) -> bool:
+    scenario = entry["scenario"]
+    return any(s in (scenario, Path(scenario).name, Path(scenario).stem) for s in scenarios)
+
+
+def read_dataset(dataset_dir: str | Path, scenarios=None, seeds=None) -> list[Pass]:
+    """Every pass of a dataset in index order, or those of the given scenarios (a path as
+    given to `fdir dataset`, a file name or its stem: `sun_reflection`) and seeds."""
+    dataset_dir = Path(dataset_dir)
+    index = _load_index(dataset_dir)
+    chosen = [e for e in index["passes"]
+              if (scenarios is None or _matches(e, scenarios))
+              and (seeds is None or e["seed"] in set(seeds))]
+    return [read_pass(dataset_dir / e["file"], e) for e in chosen]
