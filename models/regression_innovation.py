@@ -80,9 +80,12 @@ class RegressionInnovation:
             pair_valid.append(valid[:-1] & valid[1:])
         R, T, M = np.concatenate(regressors), np.concatenate(targets), np.concatenate(pair_valid)
         coefficients = np.zeros((R.shape[1], n))
-        for j in range(n):
-            if M[:, j].sum() > R.shape[1]:
-                coefficients[:, j] = np.linalg.lstsq(R[M[:, j]], T[M[:, j], j], rcond=None)[0]
+        # one solve per distinct validity pattern (a sensor's channels share one)
+        patterns, group = np.unique(M.T, axis=0, return_inverse=True)
+        for pattern, columns in ((p, np.flatnonzero(group == g)) for g, p in enumerate(patterns)):
+            if pattern.sum() > R.shape[1]:
+                coefficients[:, columns] = np.linalg.lstsq(R[pattern], T[pattern][:, columns],
+                                                           rcond=None)[0]
         self.A_ = coefficients[:n].T
         self.B_ = coefficients[n:-1].T
         self.c_ = coefficients[-1].copy()
