@@ -16,12 +16,16 @@ The reference is a set of nominal samples learned at `fit`: their k-distances an
 (among themselves, each point excluding itself) are computed there once, so scoring a new
 sample costs one k-nearest-neighbour search over the reference. This is scikit-learn's
 `LocalOutlierFactor(novelty=True)`, whose `-score_samples` it equals. Nominal samples score
-about 1; the thesis calls a sample an outlier above 2.
+about 1; the thesis calls a sample an outlier above 2. The draft's N_min is k here. Raw
+measurement vectors depend on where the satellite is and on the season, so the reference
+must cover the geometry it will meet: a reference from one stretch of orbit scores nominal
+samples of another epoch far above 2.
 
 With `window=N` the sample is also scored against the satellite's own previous N samples
-(a ring buffer; the window's own k-distances and LRDs are recomputed from it at each sample),
-which follows the current neighbourhood rather than the training one; NaN until the window
-holds more than k samples.
+(a ring buffer with its pairwise distances, one row of which changes per sample; the
+window's k-distances and LRDs are recomputed from them at each sample), which follows the
+current neighbourhood rather than the training one; NaN until the window holds more than k
+samples.
 """
 
 from __future__ import annotations
@@ -33,11 +37,10 @@ _BLOCK_ROWS = 512  # rows of a blocked distance computation: 512 x 4000 doubles 
 
 
 def _knn(queries: np.ndarray, points: np.ndarray, k: int, exclude_self: bool = False):
-    """(distances, indices), each (len(queries), k), of the k nearest points to each query,
-    nearest first. Candidates come from the expanded squared distance (one matrix product);
-    the chosen ones' distances are then recomputed from the differences, which the expansion
-    loses to cancellation."""
-    skip = 1 if exclude_self else 0
+    """(distances, indices), each (len(queries), k), of the k nearest points to each query, in
+    no particular order (LOF needs the set and its largest distance only). Candidates come
+    from the expanded squared distance (one matrix product); the chosen ones' distances are
+    then recomputed from the differences, which the expansion loses to cancellation."""
     points_sq = np.einsum("ij,ij->i", points, points)
     distances = np.empty((len(queries), k))
     indices = np.empty((len(queries), k), dtype=np.int64)
@@ -47,41 +50,40 @@ def _knn(queries: np.ndarray, points: np.ndarray, k: int, exclude_self: bool = F
         sq = points_sq[None, :] - 2.0 * block @ points.T
         if exclude_self:
             rows = np.arange(len(block))
-            sq[rows, start + rows] = -np.inf
-        nearest = np.argpartition(sq, k + skip - 1, axis=1)[:, :k + skip]
-        exact = np.sqrt(np.einsum("ijk,ijk->ij", points[nearest] - block[:, None, :],
-                                  points[nearest] - block[:, None, :]))
-        if exclude_self:
-            exact[nearest == (start + np.arange(len(block)))[:, None]] = -np.inf
-        order = np.argsort(exact, axis=1, kind="stable")[:, skip:]
-        distances[start:start + len(block)] = np.take_along_axis(exact, order, axis=1)
-        indices[start:start + len(block)] = np.take_along_axis(nearest, order, axis=1)
+            sq[rows, start + rows] = np.inf
+        nearest = np.argpartition(sq, k - 1, axis=1)[:, :k]
+        diff = points[nearest] - block[:, None, :]
+        distances[start:start + len(block)] = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+        indices[start:start + len(block)] = nearest
     return distances, indices
 
 
-def _knn_one(z: np.ndarray, points: np.ndarray, points_sq: np.ndarray, k: int):
-    """`_knn` of a single query, with the points' squared norms given: the streaming path,
-    where numpy's per-call overhead is most of the cost."""
-    nearest = np.argpartition(points_sq - 2.0 * (points @ z), k - 1)[:k]
-    diff = points[nearest] - z
-    exact = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-    order = np.argsort(exact, kind="stable")
-    return exact[order][None, :], nearest[order][None, :]
-
-
-def _reference_density(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """k-distance and LRD of every point among the others."""
-    distances, indices = _knn(points, points, k, exclude_self=True)
-    k_distance = distances[:, -1]
+def _density(distances: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """k-distance and LRD (eq 6.2) of every point of a set, from each one's k nearest others."""
+    k_distance = distances.max(axis=1)
     reach = np.maximum(distances, k_distance[indices])
     return k_distance, 1.0 / (reach.mean(axis=1) + _LRD_EPSILON)
 
 
 def _lof(distances, indices, k_distance, lrd) -> np.ndarray:
-    """eq 6.1-6.3 for queries with their k nearest reference points."""
+    """eq 6.1-6.3 for queries with their k nearest points of a set of known density."""
     reach = np.maximum(distances, k_distance[indices])
     lrd_query = 1.0 / (reach.mean(axis=1) + _LRD_EPSILON)
     return lrd[indices].mean(axis=1) / lrd_query
+
+
+def _window_lof(pairwise: np.ndarray, to_query: np.ndarray, k: int) -> float:
+    """LOF of a query against a set given by its pairwise distances (+inf on the diagonal)
+    and the query's distances to it."""
+    indices = np.argpartition(pairwise, k - 1, axis=1)[:, :k]
+    k_distance, lrd = _density(np.take_along_axis(pairwise, indices, axis=1), indices)
+    nearest = np.argpartition(to_query, k - 1)[:k]
+    return float(_lof(to_query[nearest][None, :], nearest[None, :], k_distance, lrd)[0])
+
+
+def _distances(points: np.ndarray, z: np.ndarray) -> np.ndarray:
+    diff = points - z
+    return np.sqrt(np.einsum("ij,ij->i", diff, diff))
 
 
 class RollingLOF:
@@ -118,7 +120,8 @@ class RollingLOF:
         std = X.std(axis=0)
         self.scale_ = np.where(std > 0.0, std, 1.0)
         self.reference_ = (X - self.mean_) / self.scale_
-        self.k_distance_, self.lrd_ = _reference_density(self.reference_, self.k)
+        self.k_distance_, self.lrd_ = _density(*_knn(self.reference_, self.reference_, self.k,
+                                                     exclude_self=True))
         self.reset()
         return self
 
@@ -127,30 +130,36 @@ class RollingLOF:
         self._reference_sq = np.einsum("ij,ij->i", self.reference_, self.reference_)
         if self.window is not None:
             self._ring = np.empty((self.window, self.reference_.shape[1]))
+            self._pairwise = np.full((self.window, self.window), np.inf)  # between ring slots
             self._count = 0
             self._next = 0
 
     def _standardise(self, X) -> np.ndarray:
         return (np.asarray(X, dtype=float) - self.mean_) / self.scale_
 
-    def _window_lof(self, window_points: np.ndarray, z: np.ndarray) -> float:
-        k_distance, lrd = _reference_density(window_points, self.k)
-        distances, indices = _knn_one(z, window_points,
-                                      np.einsum("ij,ij->i", window_points, window_points), self.k)
-        return float(_lof(distances, indices, k_distance, lrd)[0])
-
     def score_one(self, x):
         """LOF of one measurement vector against the reference; with a window, the pair
         (reference LOF, window LOF), after which x joins the window."""
         z = self._standardise(x)
-        distances, indices = _knn_one(z, self.reference_, self._reference_sq, self.k)
-        reference = float(_lof(distances, indices, self.k_distance_, self.lrd_)[0])
+        nearest = np.argpartition(self._reference_sq - 2.0 * (self.reference_ @ z), self.k - 1)
+        nearest = nearest[:self.k]
+        distances = _distances(self.reference_[nearest], z)
+        reference = float(_lof(distances[None, :], nearest[None, :], self.k_distance_,
+                               self.lrd_)[0])
         if self.window is None:
             return reference
-        own = self._window_lof(self._ring[:self._count], z) if self._count > self.k else np.nan
-        self._ring[self._next] = z  # the oldest sample's slot once the window is full
-        self._next = (self._next + 1) % self.window
-        self._count = min(self._count + 1, self.window)
+        count, slot = self._count, self._next  # slot: the oldest sample's once the ring is full
+        to_ring = _distances(self._ring[:count], z)
+        own = _window_lof(self._pairwise[:count, :count], to_ring, self.k) \
+            if count > self.k else np.nan
+        row = np.full(self.window, np.inf)
+        row[:count] = to_ring
+        row[slot] = np.inf
+        self._ring[slot] = z
+        self._pairwise[slot, :] = row
+        self._pairwise[:, slot] = row
+        self._next = (slot + 1) % self.window
+        self._count = min(count + 1, self.window)
         return reference, own
 
     def score(self, X):
@@ -163,7 +172,11 @@ class RollingLOF:
             return reference
         own = np.full(len(Z), np.nan)
         for t in range(self.k + 1, len(Z)):
-            own[t] = self._window_lof(Z[max(0, t - self.window):t], Z[t])
+            points = Z[max(0, t - self.window):t]
+            diff = points[:, None, :] - points[None, :, :]
+            pairwise = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+            np.fill_diagonal(pairwise, np.inf)
+            own[t] = _window_lof(pairwise, _distances(points, Z[t]), self.k)
         return reference, own
 
     def to_arrays(self) -> tuple[dict, dict]:
