@@ -326,7 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
     node.set_defaults(handler=_replay)
 
     node = commands.add_parser("demo", help="the whole loop over Zenoh, one command")
-    node.add_argument("--scenario", help="default: examples/scenarios/sun_reflection.toml")
+    node.add_argument("--scenario", help="scenario TOML file, or the name of a shipped one "
+                      "(examples/scenarios/, e.g. nominal); default: sun_reflection")
     node.add_argument("--orbits", type=float, default=2.0)
     node.add_argument("--speed", default="max")
     node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),

@@ -24,7 +24,7 @@ from fdir.simulator.simulation import Simulation
 from . import zenoh_io
 from .store import AlertStore
 
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "sun_reflection.toml"
+DEFAULT_SCENARIO = "sun_reflection"  # shipped with the package, resolved by scenario.load
 
 
 class _Monitor:

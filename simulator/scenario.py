@@ -1,6 +1,10 @@
 """Scenario files (TOML). Every key is optional; an empty file is the thesis satellite on the
 thesis orbit. docs/scenarios.md documents every key. Unknown tables or keys are refused with
 a message naming them, so a typo never silently falls back to a default.
+
+A scenario is named by a path or, for the scenarios shipped with the package
+(examples/scenarios/, installed as the package data of `fdir.scenarios`), by its name:
+`sun_reflection` or `sun_reflection.toml`. A file that exists wins over a shipped name.
 """
 
 from __future__ import annotations
@@ -8,6 +12,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass, field, fields
 from datetime import datetime
+from importlib import resources
 from pathlib import Path
 
 from . import anomalies
@@ -163,13 +168,33 @@ def from_dict(data: dict, source: str = "<dict>") -> Scenario:
     return scenario
 
 
+def shipped() -> list[str]:
+    """Names of the scenarios shipped with the package, sorted."""
+    return sorted(entry.name.removesuffix(".toml")
+                  for entry in resources.files("fdir.scenarios").iterdir()
+                  if entry.name.endswith(".toml"))
+
+
+def resolve(name_or_path: str | Path):
+    """The file a scenario argument names: an existing path as given, else the shipped
+    scenario of that name (a Traversable); ScenarioError when it is neither."""
+    path = Path(name_or_path)
+    if path.exists() or len(path.parts) != 1:
+        return path
+    shipped_file = resources.files("fdir.scenarios") / f"{path.name.removesuffix('.toml')}.toml"
+    if shipped_file.is_file():
+        return shipped_file
+    raise ScenarioError(f"cannot read scenario {name_or_path}: no such file, and no shipped "
+                        f"scenario of that name (shipped: {', '.join(shipped())})")
+
+
 def load(path: str | Path | None) -> Scenario:
-    """Read a scenario file; None gives the defaults."""
+    """Read a scenario file, or a shipped scenario by name; None gives the defaults."""
     if path is None:
         return Scenario()
-    path = Path(path)
+    source = resolve(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(source.read_text())
     except OSError as exc:
         raise ScenarioError(f"cannot read scenario {path}: {exc}") from exc
     except tomllib.TOMLDecodeError as exc:

@@ -1,0 +1,113 @@
+"""The wheel, as a user installs it: built from a copy of the checkout, installed into a fresh
+virtual environment, and its `fdir` run from an empty folder, where no checkout file is in
+reach. The environment shares one build and one numba cache across the module: a fresh
+install compiles the kernels once (they are cached per source path), and the demo's processes
+then load them."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import site
+import subprocess
+import sys
+import time
+import venv
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGE_DIRS = {"fdir": "fdir", "simulator": "fdir/simulator", "models": "fdir/models",
+                "service": "fdir/service", "api": "fdir/api",
+                "examples/scenarios": "fdir/scenarios"}
+IGNORED = shutil.ignore_patterns(".git", "build", "dist", "*.egg-info", "__pycache__",
+                                 ".pytest_cache", "*.mcap")
+
+
+class Installed:
+    def __init__(self, wheel: Path, venv_dir: Path, home: Path):
+        self.wheel, self.home = wheel, home
+        self.bin = venv_dir / "bin"
+        self.env = {**os.environ, "NUMBA_CACHE_DIR": str(home / "numba-cache"),
+                    "TMPDIR": str(home / "tmp"), "PYTHONNOUSERSITE": "1"}
+        self.env.pop("PYTHONPATH", None)
+        (home / "tmp").mkdir()
+        self.cwd = home / "empty"
+        self.cwd.mkdir()
+
+    def run(self, *args, timeout):
+        return subprocess.run([*args], cwd=self.cwd, env=self.env, capture_output=True,
+                              text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    home = tmp_path_factory.mktemp("wheel")
+    source = home / "source"
+    shutil.copytree(ROOT, source, ignore=IGNORED)
+    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
+                            "--no-build-isolation", "-q", "-w", str(home / "dist"), str(source)],
+                           capture_output=True, text=True, timeout=300)
+    assert built.returncode == 0, built.stderr
+    (wheel,) = (home / "dist").glob("fdir-*.whl")
+    venv_dir = home / "venv"
+    venv.create(venv_dir, system_site_packages=True, with_pip=True)
+    # the dependencies are those of the interpreter running the tests, which may itself be a
+    # virtual environment; its folders go after the new one's own site-packages, and as plain
+    # paths, so that the editable install of the checkout it may hold is never activated
+    purelib = Path(subprocess.run([str(venv_dir / "bin" / "python"), "-c",
+                                   "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                                  capture_output=True, text=True, check=True).stdout.strip())
+    (purelib / "outer_environment.pth").write_text("\n".join(site.getsitepackages()) + "\n")
+    pip = subprocess.run([str(venv_dir / "bin" / "python"), "-m", "pip", "install", "-q",
+                          "--no-deps", "--no-index", str(wheel)],
+                         capture_output=True, text=True, timeout=300)
+    assert pip.returncode == 0, pip.stderr
+    return Installed(wheel, venv_dir, home)
+
+
+def test_the_wheel_holds_every_file_of_the_packages_and_the_licence(installed):
+    names = set(zipfile.ZipFile(installed.wheel).namelist())
+    for folder, package in PACKAGE_DIRS.items():
+        for path in (ROOT / folder).iterdir():
+            if path.is_file() and path.suffix not in (".pyc",):
+                assert f"{package}/{path.name}" in names, f"{folder}/{path.name} not in the wheel"
+    assert any(n.endswith(".dist-info/LICENSE") or "/licenses/LICENSE" in n for n in names)
+    metadata = zipfile.ZipFile(installed.wheel).read(
+        next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+    assert "Apache-2.0" in metadata
+
+
+def test_the_wheel_is_what_the_new_environment_imports(installed):
+    done = installed.run(str(installed.bin / "python"), "-c",
+                         "import fdir, fdir.scenarios; print(fdir.__file__); "
+                         "print(list(fdir.scenarios.__path__)[0])", timeout=60)
+    assert done.returncode == 0, done.stderr
+    package, scenarios = (Path(line) for line in done.stdout.split())
+    venv_dir = installed.bin.parent
+    assert package.is_relative_to(venv_dir) and scenarios.is_relative_to(venv_dir)
+
+
+def test_simulate_runs_from_an_empty_folder(installed):
+    started = time.monotonic()
+    done = installed.run(str(installed.bin / "fdir"), "simulate", "--scenario", "nominal",
+                         "--duration-s", "20", "--quiet", timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["steps"] == 20
+    print(f"simulate in the fresh install: {time.monotonic() - started:.0f} s")
+
+
+def test_demo_runs_from_an_empty_folder_with_its_default_scenario(installed):
+    started = time.monotonic()
+    summary = installed.home / "demo.json"
+    done = installed.run(str(installed.bin / "fdir"), "demo", "--orbits", "0.01",
+                         "--summary-json", str(summary), "--quiet", timeout=900)
+    assert done.returncode == 0, done.stderr
+    figures = json.loads(summary.read_text())
+    assert figures["samples"] > 0
+    assert figures["attitude_error_deg"]["without_fdir"]["mean"] is not None
+    assert list(installed.cwd.iterdir()) == []
+    print(f"demo in the fresh install: {time.monotonic() - started:.0f} s")
