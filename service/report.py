@@ -1,11 +1,18 @@
 """`fdir report anomalies`: thesis chapter 5 rerun. Each anomaly kind flies the same pass
 twice, with and without it (same seed, same epoch): the measured vector and the estimation
 error are plotted, and a table gives the error and how much of the time the anomaly was
-active. The markdown and PNGs are written to the output directory."""
+active. The markdown and PNGs are written to the output directory.
+
+The results carry a fingerprint of what determines them (`fingerprint`), so that a test can
+tell a committed report from a stale one."""
 
 from __future__ import annotations
 
+import ast
+import hashlib
+import io
 import json
+import tokenize
 from pathlib import Path
 
 import matplotlib
@@ -15,6 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+import fdir.simulator  # noqa: E402
 from fdir.simulator import flight_software as fsw  # noqa: E402
 from fdir.simulator.scenario import from_dict  # noqa: E402
 from fdir.simulator.simulation import Simulation  # noqa: E402
@@ -27,6 +35,60 @@ SHOWN = {"sun_sensor": (fsw.SUN, fsw.SUN_OK, "sun sensor unit vector"),
          "horizon_sensor": (fsw.HOR, fsw.HOR_OK, "horizon sensor nadir vector"),
          "magnetometer": (fsw.MAG, fsw.MAG_OK, "magnetometer field [T]"),
          "wheel_speed": (fsw.WHEEL, None, "wheel speed [rad/s]")}
+
+
+REGENERATE = "fdir report anomalies --out docs/reports/anomalies"
+
+
+def _code(source: str) -> str:
+    """The code of a Python source without its docstrings and comments, one non-blank line
+    each, right-stripped: what can change a number, read from the text itself (not from an
+    AST dump, which differs between Python versions)."""
+    lines = source.splitlines(keepends=True)
+    starts = [0]
+    for line in lines:
+        starts.append(starts[-1] + len(line))
+
+    def offset(row, col_bytes):
+        return starts[row - 1] + len(lines[row - 1].encode()[:col_bytes].decode())
+
+    spans = []
+    for node in ast.walk(ast.parse(source)):
+        body = getattr(node, "body", None)
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) \
+                and body and isinstance(body[0], ast.Expr) \
+                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
+            doc = body[0]
+            spans.append((offset(doc.lineno, doc.col_offset),
+                          offset(doc.end_lineno, doc.end_col_offset)))
+    for token in tokenize.generate_tokens(io.StringIO(source).readline):
+        if token.type == tokenize.COMMENT:
+            spans.append((starts[token.start[0] - 1] + token.start[1],
+                          starts[token.end[0] - 1] + token.end[1]))
+    kept, at = [], 0
+    for start, end in sorted(spans):
+        kept.append(source[at:start])
+        at = max(at, end)
+    kept.append(source[at:])
+    return "\n".join(line.rstrip() for line in "".join(kept).splitlines() if line.strip())
+
+
+def fingerprint() -> str:
+    """sha256 over what the report's numbers and text follow from: the code of every
+    simulator module (docstrings and comments left out, so editing them does not make the
+    committed report stale), this module and the notes it appends. The report flies no
+    scenario file, only tables built here. Each file is hashed under its name, in name
+    order."""
+    here = Path(__file__).resolve().parent
+    files = sorted(Path(fdir.simulator.__file__).resolve().parent.glob("*.py"))
+    parts = [(f"simulator/{f.name}", _code(f.read_text())) for f in files]
+    parts += [("service/report.py", _code((here / "report.py").read_text())),
+              ("service/report_notes.md", (here / "report_notes.md").read_text())]
+    digest = hashlib.sha256()
+    for name, text in parts:
+        digest.update(f"{name}\n{len(text.encode())}\n".encode())
+        digest.update(text.encode())
+    return digest.hexdigest()
 
 
 def cases(period_s: float) -> list[tuple[str, dict, str]]:
@@ -152,7 +214,8 @@ def anomaly_report(out_dir: str | Path, orbits: float = 30.0, seed: int = 1,
                      "without": _stats(without_at(epoch).attitude_error_deg()),
                      "png": f"{name}.png"})
     (out_dir / "results.json").write_text(json.dumps(
-        {"orbits": orbits, "seed": seed, "epoch": EPOCH, "steps": len(without),
+        {"fingerprint": fingerprint(), "regenerate": REGENERATE,
+         "orbits": orbits, "seed": seed, "epoch": EPOCH, "steps": len(without),
          "eclipse_fraction": float(without.eclipse.mean()), "rows": rows}, indent=2) + "\n")
     path = out_dir / "README.md"
     path.write_text(_markdown(rows, orbits, seed, len(without), float(without.eclipse.mean())))

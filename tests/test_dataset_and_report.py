@@ -7,8 +7,10 @@ from pathlib import Path
 
 from fdir.service.dataset import plan
 from fdir.service.mcap_io import read_messages
+from fdir.service.report import REGENERATE, _code, fingerprint
 
-EXAMPLES = Path(__file__).parent.parent / "examples" / "scenarios"
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLES = ROOT / "examples" / "scenarios"
 
 
 def test_plan_spreads_epochs_over_the_year_and_varies_seeds():
@@ -70,3 +72,29 @@ def test_anomaly_report_small(tmp_path):
     reflection = results["rows"][0]
     assert reflection["kind"] == "sun_reflection"
     assert reflection["with"]["max"] > 10 * reflection["without"]["max"]
+    assert results["fingerprint"] == fingerprint()
+
+
+def test_the_fingerprint_follows_code_and_not_docstrings_or_comments():
+    source = '''"""Module."""
+SIGMA_DEG = 0.055  # Table 3.2
+
+
+def noise(x):
+    """The noise."""
+    return x * SIGMA_DEG
+'''
+    reworded = source.replace("Module.", "Another module text.").replace(
+        "# Table 3.2", "# read as degrees").replace("The noise.", "The noise,\n    on two lines.")
+    assert _code(reworded) == _code(source)
+    assert "SIGMA_DEG = 0.055" in _code(source) and "Table 3.2" not in _code(source)
+    assert _code(source.replace("0.055", "0.056")) != _code(source)
+    assert _code(source.replace("return x * SIGMA_DEG", "return x / SIGMA_DEG")) != _code(source)
+
+
+def test_the_committed_report_is_up_to_date():
+    committed = json.loads((ROOT / "docs" / "reports" / "anomalies" / "results.json").read_text())
+    assert committed.get("fingerprint") == fingerprint(), (
+        "docs/reports/anomalies is stale: the simulator's code, service/report.py or "
+        "service/report_notes.md changed since it was generated. Regenerate it from the "
+        f"repository's root with `{REGENERATE}` (several minutes) and commit it.")
