@@ -186,6 +186,8 @@ def anomaly_report(out_dir: str | Path, orbits: float = 30.0, seed: int = 1,
                    quiet: bool = False) -> Path:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # taken before the runs: an edit made while they fly must not be vouched for
+    inputs = fingerprint()
     nominal = {}
 
     def base(epoch):
@@ -214,7 +216,7 @@ def anomaly_report(out_dir: str | Path, orbits: float = 30.0, seed: int = 1,
                      "without": _stats(without_at(epoch).attitude_error_deg()),
                      "png": f"{name}.png"})
     (out_dir / "results.json").write_text(json.dumps(
-        {"fingerprint": fingerprint(), "regenerate": REGENERATE,
+        {"fingerprint": inputs, "regenerate": REGENERATE,
          "orbits": orbits, "seed": seed, "epoch": EPOCH, "steps": len(without),
          "eclipse_fraction": float(without.eclipse.mean()), "rows": rows}, indent=2) + "\n")
     path = out_dir / "README.md"

@@ -5,7 +5,7 @@ Quaternion feedback after Wie, Weiss & Arapostathis (1989), "Quaternion feedback
 spacecraft eigenaxis rotations": the body torque is
     u = -K_p J q_err,v - K_d J w_err + w x (J w + h_w),   K_p = 2 w_n^2, K_d = 2 zeta w_n,
 and the wheels are asked for N_w = -u (thesis N_c = N_m - N_w, so eq 4.37 with its sign
-kept consistent). q_err = q_c^-1 (x) q (ERRATA eq 4.39), taken with q4 >= 0 for the short way.
+kept consistent). q_err = q_c^-1 (x) q (docs/model.md, C9), taken with q4 >= 0 for the short way.
 The rate error is the rate relative to the orbit frame when pointing at nadir and the
 inertial rate when pointing at the sun (the reference rate of 4.3.3 is zero).
 

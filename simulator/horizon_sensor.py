@@ -3,7 +3,7 @@
 The Earth's limb, seen from the satellite, is the small circle of directions at the Earth's
 angular radius rho = asin(R_E/|r|) from nadir; the sensor sees it as N discrete points (its
 pixels), of which only those inside its field of view count. The thesis fits a circle to them
-with the algebraic (Kasa) fit of eq 5.10-5.12, with the ERRATA fix c = r^2 - x_c^2 - y_c^2.
+with the algebraic (Kasa) fit of eq 5.10-5.12, with c = r^2 - x_c^2 - y_c^2 (docs/model.md, C13).
 
 To make that fit exact in the nominal case the points are mapped into the sensor's image
 plane by the stereographic projection from the point opposite the boresight, which maps

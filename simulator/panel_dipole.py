@@ -1,4 +1,4 @@
-"""Solar-panel current dipole (thesis 5.3, with the ERRATA current law).
+"""Solar-panel current dipole (thesis 5.3; docs/model.md, C14-C15).
 
 Each panel's cells are one current loop of the panel's area A (the thesis's assumption) carrying
     I = I_max (A_illuminated / A_total) cos(theta),

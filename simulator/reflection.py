@@ -1,4 +1,4 @@
-"""Solar-panel reflection onto the sun sensor (thesis 5.1, with ERRATA eq 5.2).
+"""Solar-panel reflection onto the sun sensor (thesis 5.1; eq 5.2 as docs/model.md, C12).
 
 Each panel is a perfect mirror plane (the thesis's assumption, giving the worst case). Sunlight
 falling on a panel's cell side leaves it along d = -s' with s' = s - 2 (s . n) n, the mirror

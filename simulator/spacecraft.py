@@ -1,4 +1,4 @@
-"""The thesis CubeSat (Tables 3.1-3.2, section 3.3 and ERRATA): geometry, mass properties,
+"""The thesis CubeSat (Tables 3.1-3.2, section 3.3; docs/model.md): geometry, mass properties,
 sensor and actuator parameters, in SI units, converted once here.
 
 Figure 3.3 (the satellite drawing) did not survive in thesis.txt, so the layout below is this
@@ -36,7 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-GRAM_CM_TO_KG_M = 1e-5  # ERRATA 3.3: 1 g cm = 1e-3 kg * 1e-2 m
+GRAM_CM_TO_KG_M = 1e-5  # docs/model.md, C16: 1 g cm = 1e-3 kg * 1e-2 m
 GRAM_CM2_TO_KG_M2 = 1e-7  # 1 g cm^2 = 1e-3 kg * 1e-4 m^2
 
 SENSORS = ("magnetometer", "horizon_sensor", "sun_sensor", "star_tracker")
@@ -85,7 +85,7 @@ class Spacecraft:
     horizon_sensor_fov_deg: float = 180.0
     horizon_limb_points: int = 180
     horizon_min_points: int = 10
-    # Table 3.2, read as 1-sigma angular error in degrees of each unit vector (ERRATA).
+    # Table 3.2, read as 1-sigma angular error in degrees of each unit vector (docs/model.md, C17).
     magnetometer_sigma_deg: float = 0.75
     horizon_sensor_sigma_deg: float = 0.14
     sun_sensor_sigma_deg: float = 0.055

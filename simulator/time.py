@@ -56,7 +56,7 @@ def julian_dates(epoch: datetime, elapsed_s: np.ndarray) -> tuple[np.ndarray, np
 
 
 def julian_centuries(jd: np.ndarray, fr: np.ndarray | float = 0.0) -> np.ndarray:
-    """Julian centuries since J2000 (JD 2 451 545.0, ERRATA for thesis eq 4.11)."""
+    """Julian centuries since J2000 (JD 2 451 545.0; docs/model.md, C1)."""
     return ((np.asarray(jd) - J2000_JD) + np.asarray(fr)) / 36525.0
 
 
