@@ -7,6 +7,7 @@ then load them."""
 from __future__ import annotations
 
 import json
+import re
 import os
 import shutil
 import site
@@ -111,3 +112,39 @@ def test_demo_runs_from_an_empty_folder_with_its_default_scenario(installed):
     assert figures["attitude_error_deg"]["without_fdir"]["mean"] is not None
     assert list(installed.cwd.iterdir()) == []
     print(f"demo in the fresh install: {time.monotonic() - started:.0f} s")
+
+
+DOCUMENTS = sorted([ROOT / "README.md", *(ROOT / "docs").rglob("*.md")])
+WRITES = re.compile(r"--(?:out|plot|record|summary-json|workdir|db)[ =](\S+)")
+
+
+def test_code_and_docs_cite_nothing_outside_the_repository():
+    cited = []
+    for path in [*DOCUMENTS, *ROOT.glob("*/*.py")]:
+        if path.parent.name == "tests":
+            continue
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            if re.search(r"ERRATA|ARCHITECTURE\.md|\.\./shared|/work/", line):
+                cited.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()}")
+    assert cited == []
+
+
+def test_every_relative_link_of_the_docs_names_a_file_of_the_repository():
+    broken = []
+    for path in DOCUMENTS:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", path.read_text()):
+            if "://" not in target and not (path.parent / target).exists():
+                broken.append(f"{path.relative_to(ROOT)} -> {target}")
+    assert broken == []
+
+
+def test_the_readme_opens_with_the_two_commands_and_its_examples_write_outside_the_repository():
+    text = (ROOT / "README.md").read_text()
+    quickstart = text.split("## Quickstart", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    assert quickstart.splitlines() == ['pip install -e . && fdir demo',
+                                       'pip install -e ".[test]" && python -m pytest -q']
+    assert re.findall(r"^## (.+)$", text, re.M)[0] == "Quickstart"
+    commands = [line for block in re.findall(r"```sh\n(.*?)```", text, re.S)
+                for line in block.splitlines() if line.startswith("fdir ")]
+    targets = [t for line in commands for t in WRITES.findall(line)]
+    assert targets and all(t.startswith("/tmp/fdir-scratch/") for t in targets), targets
