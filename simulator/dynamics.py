@@ -4,10 +4,11 @@ Euler's equation with wheel momentum (thesis eq 4.8 and 4.16, Wertz eq 16-49):
     J w_dot = N_m - N_w + N_d - w x (J w + h_w),   h_w_dot = N_w,
 where N_w is the torque the motors apply to the wheels and N_m = m x B the magnetic torque.
 Kinematics of the ECI->body quaternion: q_dot = 0.5 Omega(w) q (eq 4.10 with w relative to
-inertial space). The full state y = (q, w, h_w) is integrated by classical RK4 (Alg
-4.1 corrected: docs/model.md, C4): every stage re-evaluates the attitude-dependent torques, and the quaternion is
-renormalised after each sub-step. Orbit-dependent inputs (position, air velocity, field) are
-held over the 1 s step: the satellite moves 0.064 deg along its orbit in that time.
+inertial space). The full state y = (q, w, h_w) is integrated by classical RK4 (Alg 4.1
+corrected: docs/model.md, C4): every stage re-evaluates the attitude-dependent torques, and
+the quaternion is renormalised after each sub-step. Orbit-dependent inputs (position, air
+velocity, field) are held over the 1 s step: the satellite moves 0.064 deg along its orbit in
+that time.
 """
 
 from __future__ import annotations

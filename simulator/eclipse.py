@@ -1,8 +1,9 @@
-"""Eclipse by the Earth's shadow, thesis 4.2.1 as an angle test (docs/model.md, C3): the satellite is in
-eclipse when the centre of the sun is hidden behind the Earth's disc, i.e. when the angle
-between nadir and the sun (both seen from the satellite) is smaller than the Earth's angular
-radius asin(R_E / |r_sat|). The Earth is a sphere of equatorial radius (WGS-84, 6 378.137 km); the penumbra is not modelled (the thesis's
-assumption: the sun's 0.27 deg radius is crossed in about 8 s).
+"""Eclipse by the Earth's shadow, thesis 4.2.1 as an angle test (docs/model.md, C3): the
+satellite is in eclipse when the centre of the sun is hidden behind the Earth's disc, i.e.
+when the angle between nadir and the sun (both seen from the satellite) is smaller than the
+Earth's angular radius asin(R_E / |r_sat|). The Earth is a sphere of equatorial radius
+(WGS-84, 6 378.137 km); the penumbra is not modelled (the thesis's assumption: the sun's
+0.27 deg radius is crossed in about 8 s).
 """
 
 from __future__ import annotations

@@ -1,20 +1,22 @@
-"""The thesis's 7-state extended Kalman filter (4.3.2, Appendices B-E, as docs/model.md corrects them).
+"""The thesis's 7-state extended Kalman filter (4.3.2, Appendices B-E, as docs/model.md
+corrects them).
 
 State x = [w_B^I (3), q (4)]: the body rate relative to inertial space and the ORC->body
-quaternion (scalar last). The model update integrates the full state by RK4 (Alg
-4.2 corrected: docs/model.md, C4) under the commanded torque N_c = N_m - N_w and the only disturbance modelled on board,
-gravity gradient (Appendix B: N_d ~ N_gg), with
+quaternion (scalar last). The model update integrates the full state by RK4 (Alg 4.2
+corrected: docs/model.md, C4) under the commanded torque N_c = N_m - N_w and the only
+disturbance modelled on board, gravity gradient (Appendix B: N_d ~ N_gg), with
     w_dot = J^-1 (N_c + N_gg(q) - w x (J w + h_w)),
     q_dot = 0.5 Omega(w - A(q) [0, -w_o, 0]) q                      (eq 4.9-4.10).
-P- = Phi P+ Phi^T + Q (eq 4.31; docs/model.md, C6) with Phi = I + F T + F^2 T^2 / 2 (eq 4.36) and
+P- = Phi P+ Phi^T + Q (eq 4.31; docs/model.md, C6) with Phi = I + F T + F^2 T^2 / 2 (eq 4.36)
+and
 Q = T Q_t + T^2/2 (Q_t F^T + F Q_t) + T^3/3 F Q_t F^T (Appendix D, before its F11 << F21 cut).
 F is derived here from the equations above rather than copied from Appendix B, whose printed
 blocks are garbled in places.
 
 Each vector sensor is one sequential update (eq 4.32-4.35): e = v_B - A(q-) v_O,
 H = [0_3x3, d(A(q) v_O)/dq] (Appendix C), R = sigma^2 I (Appendix E with the reference-model
-noise folded in), the Joseph form with the transpose (eq 4.35; docs/model.md, C7), and the quaternion
-renormalised afterwards. The innovation and its covariance S = H P H^T + R are returned
+noise folded in), the Joseph form with the transpose (eq 4.35; docs/model.md, C7), and the
+quaternion renormalised afterwards. The innovation and its covariance S = H P H^T + R are returned
 for every sensor, whether or not the update was applied, so that ground diagnosis sees them.
 """
 

@@ -4,8 +4,9 @@ Quaternions are scalar-last, q = [q1, q2, q3, q4] = [e sin(phi/2), cos(phi/2)] (
 `quat_to_dcm` is the passive attitude matrix of thesis eq 4.7: it maps components of a vector
 in the reference frame to components in the rotated frame. `quat_mul(p, q)` is the Hamilton
 product, for which A(p (x) q) = A(q) A(p): the rotation p is applied first, then q. With it the
-error quaternion (eq 4.39; docs/model.md, C9), q_err = q_c^-1 (x) q, has A(q_err) = A(q) A(q_c)^T, the
-rotation from the commanded to the actual body frame, in body axes.
+error quaternion (eq 4.39; docs/model.md, C9), q_err = q_c^-1 (x) q, has
+A(q_err) = A(q) A(q_c)^T, the rotation from the commanded to the actual body frame, in body
+axes.
 """
 
 from __future__ import annotations

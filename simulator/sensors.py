@@ -1,7 +1,7 @@
 """Vector sensors (thesis 4.3.1, eq 4.25): magnetometer, fine sun sensor and an optional star
 tracker. Noise is Gaussian angular noise (Table 3.2 read as 1-sigma per axis, in degrees,
-docs/model.md, C17): the true unit vector u becomes normalise(u + sigma n), n ~ N(0, I3), a small random
-rotation whose two components across u have standard deviation sigma. Drift and other
+docs/model.md, C17): the true unit vector u becomes normalise(u + sigma n), n ~ N(0, I3), a
+small random rotation whose two components across u have standard deviation sigma. Drift and other
 low-frequency errors are not modelled, as in the thesis.
 """
 

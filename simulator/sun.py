@@ -1,7 +1,8 @@
 """Sun position, Vallado's low-precision series (Fundamentals of Astrodynamics, Alg 29),
-which is thesis eq 4.12 corrected (docs/model.md, C1-C2): centuries from J2000 = JD 2 451 545.0 and the
-distance series in AU multiplied by 1 AU. The cos 2M coefficient is Vallado's 0.000139589
-(the thesis prints 0.00139589; it changes the distance by 0.1 % and the direction not at all).
+which is thesis eq 4.12 corrected (docs/model.md, C1-C2): centuries from J2000 =
+JD 2 451 545.0 and the distance series in AU multiplied by 1 AU. The cos 2M coefficient is
+Vallado's 0.000139589 (the thesis prints 0.00139589; it changes the distance by 0.1 % and the
+direction not at all).
 
 Accuracy about 0.01 deg. The vector is in the mean equator and equinox of date, used as TEME
 (see orbit.py for why that is close enough).
