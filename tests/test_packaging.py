@@ -14,6 +14,7 @@ import site
 import subprocess
 import sys
 import time
+import tomllib
 import venv
 import zipfile
 from pathlib import Path
@@ -21,9 +22,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGE_DIRS = {"fdir": "fdir", "simulator": "fdir/simulator", "models": "fdir/models",
-                "service": "fdir/service", "api": "fdir/api",
-                "examples/scenarios": "fdir/scenarios"}
+# folder -> the package's folder in the wheel, as pyproject.toml maps them
+PACKAGE_DIRS = {folder: package.replace(".", "/") for package, folder in tomllib.loads(
+    (ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].items()}
 IGNORED = shutil.ignore_patterns(".git", "build", "dist", "*.egg-info", "__pycache__",
                                  ".pytest_cache", "*.mcap")
 
@@ -73,9 +74,10 @@ def installed(tmp_path_factory):
 def test_the_wheel_holds_every_file_of_the_packages_and_the_licence(installed):
     names = set(zipfile.ZipFile(installed.wheel).namelist())
     for folder, package in PACKAGE_DIRS.items():
-        for path in (ROOT / folder).iterdir():
-            if path.is_file() and path.suffix not in (".pyc",):
-                assert f"{package}/{path.name}" in names, f"{folder}/{path.name} not in the wheel"
+        for path in (ROOT / folder).rglob("*"):
+            inside = path.relative_to(ROOT / folder)
+            if path.is_file() and "__pycache__" not in inside.parts:
+                assert f"{package}/{inside.as_posix()}" in names, f"{folder}/{inside} not in the wheel"
     assert any(n.endswith(".dist-info/LICENSE") or "/licenses/LICENSE" in n for n in names)
     metadata = zipfile.ZipFile(installed.wheel).read(
         next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
