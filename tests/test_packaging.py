@@ -150,3 +150,30 @@ def test_the_readme_opens_with_the_two_commands_and_its_examples_write_outside_t
                 for line in block.splitlines() if line.startswith("fdir ")]
     targets = [t for line in commands for t in WRITES.findall(line)]
     assert targets and all(t.startswith("/tmp/fdir-scratch/") for t in targets), targets
+
+
+def test_a_scenario_is_found_by_name_and_a_file_of_that_name_wins(tmp_path, monkeypatch):
+    from fdir.simulator import scenario
+
+    examples = sorted(p.stem for p in (ROOT / "examples" / "scenarios").glob("*.toml"))
+    assert scenario.shipped() == examples
+    monkeypatch.chdir(tmp_path)
+    by_name = scenario.load("sun_reflection")
+    assert [a.kind for a in by_name.anomalies] == ["sun_reflection"]
+    assert scenario.load("sun_reflection.toml").anomalies == by_name.anomalies
+    (tmp_path / "sun_reflection.toml").write_text('[satellite]\nid = "local-file"\n')
+    assert scenario.load("sun_reflection.toml").satellite_id == "local-file"
+    with pytest.raises(scenario.ScenarioError, match="no shipped scenario of that name "
+                                                     r"\(shipped: bias, .*sun_reflection\)"):
+        scenario.load("sun_reflexion")
+
+
+def test_an_unknown_scenario_name_is_one_line_and_exit_2(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "fdir.service.cli", "simulate", "--scenario",
+                           "sun_reflexion", "--quiet"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120)
+    shipped = ", ".join(sorted(p.stem for p in (ROOT / "examples" / "scenarios").glob("*.toml")))
+    assert done.returncode == 2
+    assert done.stderr.splitlines() == [
+        "fdir simulate: cannot read scenario sun_reflexion: no such file, and no shipped "
+        f"scenario of that name (shipped: {shipped})"]
