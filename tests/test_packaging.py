@@ -25,8 +25,9 @@ ROOT = Path(__file__).resolve().parent.parent
 # folder -> the package's folder in the wheel, as pyproject.toml maps them
 PACKAGE_DIRS = {folder: package.replace(".", "/") for package, folder in tomllib.loads(
     (ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].items()}
-IGNORED = shutil.ignore_patterns(".git", "build", "dist", "*.egg-info", "__pycache__",
-                                 ".pytest_cache", "*.mcap")
+# hidden entries include .git and a .venv the README suggests creating in the checkout
+IGNORED = shutil.ignore_patterns(".*", "venv", "build", "dist", "*.egg-info", "__pycache__",
+                                 "*.mcap")
 
 
 class Installed:
