@@ -27,24 +27,40 @@ def free_port() -> int:
 
 
 def config(listen: list[str] | None = None, connect: list[str] | None = None,
-           mode: str = "peer") -> zenoh.Config:
+           mode: str = "peer", config_file: str | None = None) -> zenoh.Config:
+    """A session's configuration: Zenoh's own config file if given (authentication, TLS,
+    access control: docker/zenoh-client.json5), with the mode and endpoints set on top;
+    multicast scouting stays off unless the file turns it on."""
     if mode not in ("peer", "router", "client"):
         raise ValueError("mode must be peer, router or client")
-    c = zenoh.Config()
+    if config_file is None:
+        c = zenoh.Config()
+        c.insert_json5("scouting/multicast/enabled", "false")
+    else:
+        try:
+            c = zenoh.Config.from_file(str(config_file))
+        except (zenoh.ZError, OSError) as exc:
+            raise ValueError(f"cannot load Zenoh config {config_file}: {exc}") from None
     c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
-    c.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    if listen or config_file is None:
+        c.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    if connect or config_file is None:
+        c.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
     return c
 
 
-def open_session(listen=None, connect=None, mode="peer") -> zenoh.Session:
+def open_session(listen=None, connect=None, mode="peer", config_file=None) -> zenoh.Session:
     """A session; a peer given nothing to listen on listens on an ephemeral loopback port,
     so the peers that learn of it through gossip can connect to it directly (peers do not
     relay for one another)."""
-    if mode == "peer" and not listen:
+    if mode == "peer" and not listen and config_file is None:
         listen = ["tcp/127.0.0.1:0"]
-    return zenoh.open(config(listen, connect, mode))
+    return zenoh.open(config(listen, connect, mode, config_file))
+
+
+def session_from_args(args) -> zenoh.Session:
+    """The session a process's command line asks for (add_arguments's options)."""
+    return open_session(args.listen, args.connect, args.mode, args.zenoh_config)
 
 
 def add_arguments(parser):
@@ -53,6 +69,10 @@ def add_arguments(parser):
     parser.add_argument("--connect", action="append", default=[],
                         help="Zenoh endpoint to connect to (repeatable)")
     parser.add_argument("--mode", default="peer", choices=("peer", "router", "client"))
+    parser.add_argument("--zenoh-config", metavar="FILE",
+                        help="Zenoh config file (JSON5) for authentication, TLS and access "
+                             "control, e.g. docker/zenoh-client.json5; the options above "
+                             "override its mode and endpoints")
 
 
 def stop_event() -> threading.Event:

@@ -100,3 +100,25 @@ def test_the_router_routes_the_fdir_key_space_and_nothing_else_between_users(tmp
         finally:
             space.close()
             ground.close()
+
+
+def test_a_process_logs_in_with_its_zenoh_config_file_and_the_options_on_top(tmp_path):
+    """What `--zenoh-config FILE` does: the file's credentials, the command line's mode and
+    endpoints."""
+    good, bad = tmp_path / "good.json5", tmp_path / "bad.json5"
+    for path, password in ((good, USERS["diagnose"]), (bad, "not-the-password")):
+        path.write_text(json.dumps({"mode": "peer", "transport": {"auth": {"usrpwd": {
+            "user": "diagnose", "password": password}}}}))
+    with router(tmp_path) as endpoint:
+        c = zenoh_io.config(connect=[endpoint], mode="client", config_file=good)
+        assert json.loads(c.get_json("mode")) == "client"
+        assert json.loads(c.get_json("connect/endpoints")) == [endpoint]
+        session = zenoh_io.open_session(connect=[endpoint], mode="client", config_file=good)
+        try:
+            assert len(list(session.info.routers_zid())) == 1  # logged in to the router
+        finally:
+            session.close()
+        with pytest.raises(zenoh.ZError):
+            zenoh_io.open_session(connect=[endpoint], mode="client", config_file=bad)
+    with pytest.raises(ValueError, match="cannot load Zenoh config"):
+        zenoh_io.config(config_file=tmp_path / "missing.json5")
