@@ -1,29 +1,169 @@
-"""The `fdir` command line."""
+"""The `fdir` command line.
+
+Exit status: 0 done; 1 the run failed; 2 bad input (one line on stderr saying what is wrong);
+130 or 143 stopped by SIGINT or SIGTERM, after a clean stop (sessions closed, files finished,
+the alert store written). A second signal during that stop exits at once.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
+import math
+import os
+import signal
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from tqdm import tqdm
 
+from . import logs
 
-def _simulate(args) -> int:
-    from fdir.simulator.scenario import ScenarioError, load
-    from fdir.simulator.simulation import Simulation
+EXIT_STATUS = ("exit status: 0 done, 1 the run failed, 2 bad input, 130/143 stopped by "
+               "SIGINT/SIGTERM after a clean stop")
+COMPILING = "compiling kernels (first run, about a minute)…"
+
+
+class UsageError(Exception):
+    """Bad input the command found itself (argparse finds the rest): one line, exit 2."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM, raised in the main thread so that every `finally` cleans up."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _force_exit(signum, frame):
+    os._exit(128 + signum)
+
+
+def _interrupt(signum, frame):
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, _force_exit)
+    raise Interrupted(signum)
+
+
+class _Stop:
+    """Set by the first SIGINT or SIGTERM, for a service whose main loop must finish its
+    current step before it stops; `code()` is then 128 + the signal."""
+
+    def __init__(self, *then):
+        self._event = threading.Event()
+        self._then = then
+        self.signum: int | None = None
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, self._handler)
+
+    def _handler(self, signum, frame):
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, _force_exit)
+        self.signum = signum
+        self._event.set()
+        for callback in self._then:
+            callback()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._event.wait(timeout)
+
+    def code(self, otherwise: int = 0) -> int:
+        return otherwise if self.signum is None else 128 + self.signum
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
 
     try:
-        scenario = load(args.scenario)
-        if args.seed is not None:
-            scenario.run.seed = args.seed
-        duration = scenario.duration_s(orbits=args.orbits, duration_s=args.duration_s)
+        return version("fdir")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def _log(args) -> logging.Logger:
+    return logging.getLogger(f"fdir.{args.command}")
+
+
+def _started(args, what: str, **fields) -> None:
+    """The start line of a process: its version and its Zenoh endpoints."""
+    endpoints = {"zenoh_mode": args.mode, "listen": args.listen, "connect": args.connect}
+    where = (f"zenoh {args.mode}, listen {', '.join(args.listen) or '(ephemeral port)'}, "
+             f"connect {', '.join(args.connect) or '(none)'}")
+    _log(args).info("fdir %s %s started: %s; %s", _version(), args.command, what, where,
+                    extra={"version": _version(), **endpoints, **fields})
+
+
+def _require_db(args) -> None:
+    if not args.create_db and not Path(args.db).exists():
+        raise UsageError(f"alert store {args.db} does not exist: give the path of an existing "
+                         "store, or add --create-db to start a new one there")
+
+
+def _run_length(scenario, orbits=None, duration_s=None) -> float:
+    duration = scenario.duration_s(orbits=orbits, duration_s=duration_s)
+    if not duration > 0:
+        raise UsageError(f"{scenario.source}: the run length is {duration:g} s; give a run "
+                         "length > 0 (--orbits, --duration-s, or [run] orbits/duration_s)")
+    return duration
+
+
+def _kernel_cached(kernel) -> bool:
+    """Whether numba's on-disk cache holds an index for `kernel` (always, without the JIT)."""
+    stats = getattr(kernel, "stats", None)
+    if stats is None:
+        return True
+    module = kernel.py_func.__module__.rsplit(".", 1)[-1]
+    return any(Path(stats.cache_path).glob(f"{module}.{kernel.py_func.__name__}-*.nbi"))
+
+
+@contextmanager
+def _compiling(log: logging.Logger, *kernels):
+    """Around the code that compiles `kernels` (or loads them from the cache): says so first
+    when the cache is cold, and afterwards how long it took. Yields a dict whose "seconds" is
+    that time once the block is done."""
+    cold = not all(_kernel_cached(k) for k in kernels)
+    if cold:
+        log.info(COMPILING)
+    timing = {}
+    started = time.perf_counter()
+    yield timing
+    timing["seconds"] = time.perf_counter() - started
+    if cold:
+        log.info("kernels compiled in %.1f s (cached for the next runs)", timing["seconds"],
+                 extra={"compile_seconds": timing["seconds"]})
+
+
+def _plant_kernels():
+    from fdir.simulator.plant import actuate, observe
+
+    return observe, actuate
+
+
+def _flight_kernels():
+    from fdir.simulator.flight_software import context_buffered_step, context_step
+
+    return context_step, context_buffered_step
+
+
+def _simulate(args) -> int:
+    from fdir.simulator.scenario import load
+    from fdir.simulator.simulation import Simulation, closed_loop_block
+
+    scenario = load(args.scenario)
+    if args.seed is not None:
+        scenario.run.seed = args.seed
+    duration = _run_length(scenario, args.orbits, args.duration_s)
+    kernels = (closed_loop_block, *_plant_kernels(), *_flight_kernels())
+    with _compiling(_log(args), *kernels) as compiled:
         sim = Simulation(scenario, duration_s=duration)
-    except ScenarioError as exc:
-        print(f"fdir simulate: {exc}", file=sys.stderr)
-        return 2
+        if args.fdir is None:
+            # one throwaway step, so that the timed run does not include compilation
+            Simulation(scenario, duration_s=scenario.run.step_s).run(1)
     desc = "simulate" if args.fdir is None else f"simulate, FDIR {args.fdir}/{args.recovery}"
     with tqdm(total=sim.n_steps, unit="step", desc=desc, disable=args.quiet) as bar:
         def progress(done, total):
@@ -38,6 +178,7 @@ def _simulate(args) -> int:
             result = fly(scenario, args.fdir, args.recovery, duration_s=duration,
                          progress=progress)
             records, summary = result.records, result.summary
+    summary["compile_seconds"] = compiled["seconds"]
     if args.out:
         from .mcap_io import write_run
 
@@ -57,18 +198,12 @@ def _simulate(args) -> int:
 
 
 def _dataset(args) -> int:
-    from fdir.simulator.scenario import ScenarioError
-
     from .dataset import build_dataset, plan
 
     total = len(plan(args.scenarios, args.seeds))
-    try:
-        with tqdm(total=total, unit="pass", desc="dataset", disable=args.quiet) as bar:
-            index = build_dataset(args.scenarios, args.seeds, args.out, jobs=args.jobs,
-                                  orbits=args.orbits, progress=lambda entry: bar.update(1))
-    except ScenarioError as exc:
-        print(f"fdir dataset: {exc}", file=sys.stderr)
-        return 2
+    with tqdm(total=total, unit="pass", desc="dataset", disable=args.quiet) as bar:
+        index = build_dataset(args.scenarios, args.seeds, args.out, jobs=args.jobs,
+                              orbits=args.orbits, progress=lambda entry: bar.update(1))
     print(f"{len(index['passes'])} passes in {args.out} (index: {Path(args.out) / 'index.json'})")
     return 0
 
@@ -87,57 +222,58 @@ def _scenarios(paths):
     return [load(p) for p in (paths or [None])]
 
 
-def _logging():
-    import logging
-
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-
-
 def _satellite(args) -> int:
     from . import zenoh_io
     from .satellite import SatelliteService
 
-    _logging()
-    stop = zenoh_io.stop_event()
+    scenarios = _scenarios(args.scenario)
+    duration = None
+    if args.duration_s is not None or args.orbits is not None:
+        duration = _run_length(scenarios[0], args.orbits, args.duration_s)
+    _started(args, f"{len(scenarios)} satellite(s) "
+                   f"({', '.join(s.satellite_id for s in scenarios)}), speed {args.speed}")
     session = zenoh_io.open_session(args.listen, args.connect, args.mode)
     bus = zenoh_io.ZenohBus(session)
     try:
-        scenarios = _scenarios(args.scenario)
-        duration = None
-        if args.duration_s is not None or args.orbits is not None:
-            duration = scenarios[0].duration_s(orbits=args.orbits, duration_s=args.duration_s)
-        speed = "max" if args.speed == "max" else float(args.speed)
-        node = SatelliteService(bus, scenarios, speed=speed, duration_s=duration,
-                                wait_for=tuple(args.wait_for))
-        node.start()
-        while not node.finished and not stop.wait(0.2):
-            pass
-        node.close()
+        with _compiling(_log(args), *_plant_kernels()):
+            node = SatelliteService(bus, scenarios, speed=args.speed, duration_s=duration,
+                                    wait_for=tuple(args.wait_for))
+        try:
+            stop = _Stop(node.stop.set)
+            node.start()
+            while not node.finished and not stop.wait(0.2):
+                pass
+        finally:
+            node.close()
         failed = node.events["failed"]
     finally:
         bus.close()
         session.close()
-    return 1 if failed else 0
+    return stop.code(1 if failed else 0)
 
 
 def _estimator(args) -> int:
     from . import zenoh_io
     from .estimator import EstimatorService
 
-    _logging()
-    stop = zenoh_io.stop_event()
+    scenarios = _scenarios(args.scenario)
+    _started(args, f"flight software of {', '.join(s.satellite_id for s in scenarios)}, "
+                   f"recovery {args.recovery}")
     session = zenoh_io.open_session(args.listen, args.connect, args.mode)
     bus = zenoh_io.ZenohBus(session)
     try:
-        node = EstimatorService(bus, _scenarios(args.scenario), recovery=args.recovery,
-                                buffer_steps=args.buffer_steps)
-        stop.wait()
-        node.close()
+        with _compiling(_log(args), *_flight_kernels()):
+            node = EstimatorService(bus, scenarios, recovery=args.recovery,
+                                    buffer_steps=args.buffer_steps)
+        try:
+            stop = _Stop()
+            stop.wait()
+        finally:
+            node.close()
     finally:
         bus.close()
         session.close()
-    return 0
+    return stop.code()
 
 
 def _diagnose(args) -> int:
@@ -156,33 +292,38 @@ def _diagnose(args) -> int:
             commands += out.commands
         summary = _diagnose_summary(pipeline, events, commands)
         summary["wall_seconds"] = time.perf_counter() - started
+        code = 0
     else:
         from . import zenoh_io
         from .diagnose import DiagnoseService
         from .store import AlertStore
 
-        _logging()
-        stop = zenoh_io.stop_event()
+        _require_db(args)
+        _started(args, f"alert store {args.db}", store=args.db)
         store = AlertStore(args.db)
         session = zenoh_io.open_session(args.listen, args.connect, args.mode)
         bus = zenoh_io.ZenohBus(session)
         try:
             node = DiagnoseService(bus, store, DiagnosisPipeline(**options),
                                    command_timeout_s=args.command_timeout_s)
-            while not stop.wait(0.5):
-                node.tick()
-            node.close()
+            try:
+                stop = _Stop()
+                while not stop.wait(0.5):
+                    node.tick()
+            finally:
+                node.close()
             summary = _diagnose_summary(node.pipeline, store.events(), store.commands())
         finally:
             bus.close()
             session.close()
             store.close()
+        code = stop.code()
     text = json.dumps(summary, indent=2)
     if args.summary_json:
         Path(args.summary_json).write_text(text + "\n")
     if args.from_mcap:
         print(text)
-    return 0
+    return code
 
 
 def _diagnose_summary(pipeline, events, commands) -> dict:
@@ -193,11 +334,32 @@ def _diagnose_summary(pipeline, events, commands) -> dict:
 
 
 def _api(args) -> int:
+    import socket
+
     import uvicorn
 
     from fdir.api.app import create_app
 
-    uvicorn.run(create_app(args.db), host="127.0.0.1", port=args.port, log_level="warning")
+    _require_db(args)
+    # bound here, so that a port in use is one line, and --port 0 gets its real port logged
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind(("127.0.0.1", args.port))
+    except OSError as exc:
+        sock.close()
+        raise UsageError(f"cannot listen on 127.0.0.1:{args.port}: {exc.strerror}; "
+                         "give another --port (0 picks a free one)") from exc
+    port = sock.getsockname()[1]
+    url = f"http://127.0.0.1:{port}"
+    _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", _version(), url,
+                    url, args.db, extra={"version": _version(), "url": url, "store": args.db})
+    try:
+        server = uvicorn.Server(uvicorn.Config(create_app(args.db), log_level="warning",
+                                               log_config=None))
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
     return 0
 
 
@@ -205,28 +367,49 @@ def _record(args) -> int:
     from . import zenoh_io
     from .recorder import Recorder
 
-    stop = zenoh_io.stop_event()
+    _started(args, f"recording fdir/** to {args.out}", out=args.out)
     session = zenoh_io.open_session(args.listen, args.connect, args.mode)
     try:
         recorder = Recorder(session, args.out)
-        stop.wait(args.duration_s)
-        recorder.close()
+        try:
+            stop = _Stop()
+            stop.wait(args.duration_s)
+        finally:
+            recorder.close()
     finally:
         session.close()
     print(f"{recorder.count} messages in {args.out}")
-    return 0
+    return stop.code()
 
 
 def _replay(args) -> int:
     from . import zenoh_io
-    from .recorder import replay
+    from .mcap_io import scan
+    from .recorder import Replayer
 
-    stop = zenoh_io.stop_event()
+    log = _log(args)
+    topics = scan(args.file)  # a file that cannot be read is refused before any session
+    _started(args, f"replaying {sum(topics.values())} messages on {len(topics)} topics of "
+                   f"{args.file}", file=args.file, topics=sorted(topics))
     session = zenoh_io.open_session(args.listen, args.connect, args.mode)
     try:
-        time.sleep(args.delay_s)
-        count = replay(session, args.file, None if args.speed == "max" else float(args.speed),
-                       stop)
+        replayer = Replayer(session, topics)
+        try:
+            time.sleep(args.delay_s)
+            matched = replayer.matched()
+            if matched:
+                log.info("%d of %d topics have subscribers: %s", len(matched), len(topics),
+                         ", ".join(matched), extra={"matched": matched})
+            else:
+                hint = (f"is a process subscribed behind --connect {' '.join(args.connect)}?"
+                        if args.connect else
+                        "start diagnose with --listen tcp/127.0.0.1:7447 and give replay "
+                        "--connect tcp/127.0.0.1:7447 (or connect both to one router)")
+                log.warning("no subscriber for any of the %d topics after %g s, the replay "
+                            "goes nowhere: %s", len(topics), args.delay_s, hint)
+            count = replayer.run(args.file, args.speed)
+        finally:
+            replayer.close()
     finally:
         session.close()
     print(f"{count} messages replayed")
@@ -239,19 +422,91 @@ def _demo(args) -> int:
     run_demo(args.scenario, orbits=args.orbits, speed=args.speed, recovery=args.recovery,
              serve=args.serve, record=args.record,
              summary_json=args.summary_json, workdir=args.workdir, api_port=args.port,
-             quiet=args.quiet)
+             quiet=args.quiet, log_format=args.log_format)
     return 0
 
 
+def _number(kind, zero: bool = False):
+    """An argparse type: a `kind` number > 0 (>= 0 with `zero`)."""
+    bound = ">= 0" if zero else "> 0"
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a {kind.__name__}") from None
+        if not math.isfinite(value) or not (value >= 0 if zero else value > 0):
+            raise argparse.ArgumentTypeError(f"{text} is not {bound}")
+        return value
+    return parse
+
+
+_POSITIVE_FLOAT = _number(float)
+_POSITIVE_INT = _number(int)
+_NON_NEGATIVE_FLOAT = _number(float, zero=True)
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{value} is not a port (0..65535)")
+    return value
+
+
+def _speed(text: str):
+    return "max" if text == "max" else _POSITIVE_FLOAT(text)
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Each option's default after its help, unless it has none (the help says what
+    leaving it out does)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments in one line (what is wrong, and where the help is), exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _zenoh_arguments(parser) -> None:
+    from .zenoh_io import add_arguments
+
+    add_arguments(parser)
+    logs.add_argument(parser)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fdir", description="Streaming FDIR for CubeSat ADCS")
-    commands = parser.add_subparsers(dest="command", required=True)
-    sim = commands.add_parser("simulate", help="run the closed-loop simulator")
+    parser = _Parser(prog="fdir", description="Streaming FDIR for CubeSat ADCS",
+                     epilog=EXIT_STATUS, formatter_class=_Formatter)
+    parser.add_argument("--version", action="version", version=f"fdir {_version()}",
+                        help="print the version and exit")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def command(name, help):
+        return commands.add_parser(name, help=help, description=help, epilog=EXIT_STATUS,
+                                   formatter_class=_Formatter)
+
+    def run_length(p, orbits_default=None, what="run length"):
+        group = p.add_mutually_exclusive_group()
+        group.add_argument("--orbits", type=_POSITIVE_FLOAT, default=orbits_default,
+                           help=f"{what} in orbits (> 0)"
+                                + ("" if orbits_default else "; default: the scenario's"))
+        group.add_argument("--duration-s", type=_POSITIVE_FLOAT,
+                           help=f"{what} in seconds (> 0)")
+
+    sim = command("simulate", "run the closed-loop simulator")
     sim.add_argument("--scenario", help="scenario TOML file (default: the thesis satellite)")
-    length = sim.add_mutually_exclusive_group()
-    length.add_argument("--orbits", type=float, help="run length in orbits")
-    length.add_argument("--duration-s", type=float, help="run length in seconds")
-    sim.add_argument("--seed", type=int, help="overrides [run] seed")
+    run_length(sim)
+    sim.add_argument("--seed", type=int, help="overrides the scenario's [run] seed")
     sim.add_argument("--out", help="write every step to this MCAP file")
     sim.add_argument("--summary-json", help="write the summary figures to this file")
     sim.add_argument("--plot", help="write a PNG of estimation and pointing error")
@@ -260,99 +515,155 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--fdir", choices=DETECTOR_CHOICES,
                      help="fly with the diagnosis in the loop (in process, the processes' own "
                           "code over an in-memory bus); oracle = perfect detection from the "
-                          "truth labels, in-process only")
+                          "truth labels, in-process only; default: no diagnosis")
     sim.add_argument("--recovery", default="ignore", choices=("ignore", "reset", "combination"),
                      help="the estimator's recovery with --fdir (thesis chapter 7)")
     sim.add_argument("--quiet", action="store_true", help="no progress bars")
     sim.set_defaults(handler=_simulate)
 
-    data = commands.add_parser("dataset", help="simulate many labelled passes to MCAP files")
+    data = command("dataset", "simulate many labelled passes to MCAP files")
     data.add_argument("--scenarios", nargs="+", required=True, help="scenario TOML files")
-    data.add_argument("--seeds", type=int, default=1, help="seeds 1..N per scenario")
+    data.add_argument("--seeds", type=_POSITIVE_INT, default=1,
+                      help="seeds 1..N per scenario (>= 1)")
     data.add_argument("--out", required=True, help="output directory")
-    data.add_argument("--jobs", type=int, default=1, help="passes run in parallel")
-    data.add_argument("--orbits", type=float, help="override each scenario's run length")
-    data.add_argument("--quiet", action="store_true")
+    data.add_argument("--jobs", type=_POSITIVE_INT, default=1,
+                      help="passes run in parallel (>= 1)")
+    data.add_argument("--orbits", type=_POSITIVE_FLOAT,
+                      help="run length of every pass in orbits (> 0); default: each scenario's")
+    data.add_argument("--quiet", action="store_true", help="no progress bar")
     data.set_defaults(handler=_dataset)
 
-    from .zenoh_io import add_arguments
-
-    node = commands.add_parser("satellite", help="plant, sensors and anomalies over Zenoh")
-    node.add_argument("--scenario", action="append", help="scenario file (repeat per satellite)")
-    length = node.add_mutually_exclusive_group()
-    length.add_argument("--orbits", type=float)
-    length.add_argument("--duration-s", type=float)
-    node.add_argument("--speed", default="max", help="factor of real time, or max (lock-step)")
+    node = command("satellite", "plant, sensors and anomalies over Zenoh")
+    node.add_argument("--scenario", action="append",
+                      help="scenario file (repeat per satellite; default: the thesis satellite)")
+    run_length(node)
+    node.add_argument("--speed", default="max", type=_speed,
+                      help="factor of real time (> 0), or max (lock-step with the estimator)")
     node.add_argument("--wait-for", action="append", default=[], metavar="PROCESS",
                       help="lock-step: also wait until a PROCESS (diagnose, record, ...) is "
                            "alive before the first step (repeatable)")
-    add_arguments(node)
+    _zenoh_arguments(node)
     node.set_defaults(handler=_satellite)
 
-    node = commands.add_parser("estimator", help="flight software (EKF, control) over Zenoh")
-    node.add_argument("--scenario", action="append", help="scenario file (repeat per satellite)")
-    node.add_argument("--recovery", default="ignore", choices=("ignore", "reset", "combination"))
-    node.add_argument("--buffer-steps", type=int, default=30, help="EKF-reset buffer length")
-    add_arguments(node)
+    node = command("estimator", "flight software (EKF, control) over Zenoh")
+    node.add_argument("--scenario", action="append",
+                      help="scenario file (repeat per satellite; default: the thesis satellite)")
+    node.add_argument("--recovery", default="ignore", choices=("ignore", "reset", "combination"),
+                      help="what the EKF does when a sensor is excluded (thesis chapter 7)")
+    node.add_argument("--buffer-steps", type=_POSITIVE_INT, default=30,
+                      help="EKF-reset buffer length in steps")
+    _zenoh_arguments(node)
     node.set_defaults(handler=_estimator)
 
-    node = commands.add_parser("diagnose", help="diagnosis pipeline, alerts and commands")
-    node.add_argument("--db", default="alerts.db", help="SQLite alert store")
-    node.add_argument("--from", dest="from_mcap", help="diagnose a recorded pass offline")
+    node = command("diagnose", "diagnosis pipeline, alerts and commands")
+    node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")
+    node.add_argument("--create-db", action="store_true",
+                      help="create the alert store if --db does not exist")
+    node.add_argument("--from", dest="from_mcap",
+                      help="diagnose a recorded MCAP pass offline (no Zenoh, no store)")
     node.add_argument("--summary-json", help="write the run's alerts and counters here")
-    node.add_argument("--lease-s", type=float, default=60.0,
+    node.add_argument("--lease-s", type=_POSITIVE_FLOAT, default=60.0,
                       help="exclusion lease in message time, renewed while the alert is open")
-    node.add_argument("--command-timeout-s", type=float, default=1.0,
+    node.add_argument("--command-timeout-s", type=_POSITIVE_FLOAT, default=1.0,
                       help="wait this long for the estimator's reply (then no_reply, retried)")
-    add_arguments(node)
+    _zenoh_arguments(node)
     node.set_defaults(handler=_diagnose)
 
-    node = commands.add_parser("api", help="HTTP API over the alert store (127.0.0.1)")
-    node.add_argument("--db", default="alerts.db")
-    node.add_argument("--port", type=int, default=8000)
+    node = command("api", "HTTP API over the alert store (127.0.0.1)")
+    node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")
+    node.add_argument("--create-db", action="store_true",
+                      help="create the alert store if --db does not exist")
+    node.add_argument("--port", type=_port, default=8000,
+                      help="TCP port on 127.0.0.1 (0..65535; 0 picks a free one)")
+    logs.add_argument(node)
     node.set_defaults(handler=_api)
 
-    node = commands.add_parser("record", help="record every fdir/@v1/** message to MCAP")
-    node.add_argument("--out", required=True)
-    node.add_argument("--duration-s", type=float, help="stop after this long (default: signal)")
-    add_arguments(node)
+    node = command("record", "record every fdir/@v1/** message to MCAP")
+    node.add_argument("--out", required=True, help="MCAP file to write")
+    node.add_argument("--duration-s", type=_POSITIVE_FLOAT,
+                      help="stop after this long (default: at SIGINT or SIGTERM)")
+    _zenoh_arguments(node)
     node.set_defaults(handler=_record)
 
-    node = commands.add_parser("replay", help="republish a recorded MCAP file")
-    node.add_argument("file")
-    node.add_argument("--speed", default="1", help="factor of the recorded timing, or max")
-    node.add_argument("--delay-s", type=float, default=1.0, help="wait for subscribers first")
-    add_arguments(node)
+    node = command("replay", "republish a recorded MCAP file")
+    node.add_argument("file", help="MCAP file (from fdir record, simulate --out or dataset)")
+    node.add_argument("--speed", default="1", type=_speed,
+                      help="factor of the recorded timing (> 0), or max")
+    node.add_argument("--delay-s", type=_NON_NEGATIVE_FLOAT, default=1.0,
+                      help="wait this long for subscribers before the first message")
+    _zenoh_arguments(node)
     node.set_defaults(handler=_replay)
 
-    node = commands.add_parser("demo", help="the whole loop over Zenoh, one command")
-    node.add_argument("--scenario", help="default: examples/scenarios/sun_reflection.toml")
-    node.add_argument("--orbits", type=float, default=2.0)
-    node.add_argument("--speed", default="max")
+    node = command("demo", "the whole loop over Zenoh, one command")
+    node.add_argument("--scenario",
+                      help="scenario TOML file (default: examples/scenarios/sun_reflection.toml)")
+    node.add_argument("--orbits", type=_POSITIVE_FLOAT, default=2.0,
+                      help="run length in orbits (> 0)")
+    node.add_argument("--speed", default="max", type=_speed,
+                      help="factor of real time (> 0), or max (lock-step)")
     node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
                       help="the estimator's recovery mode (thesis chapter 7)")
-    node.add_argument("--serve", action="store_true", help="keep the API up afterwards")
+    node.add_argument("--serve", action="store_true",
+                      help="keep the API up afterwards, until SIGINT or SIGTERM")
     node.add_argument("--record", help="also record every message to this MCAP file")
-    node.add_argument("--summary-json")
-    node.add_argument("--workdir", help="where the alert store and logs go (default: a temp dir)")
-    node.add_argument("--port", type=int, default=0, help="API port (default: a free one)")
-    node.add_argument("--quiet", action="store_true")
+    node.add_argument("--summary-json", help="write the run's figures to this file")
+    node.add_argument("--workdir",
+                      help="keep the alert store, plot and logs in this folder (default: a "
+                           "temporary folder, removed at the end)")
+    node.add_argument("--port", type=_port, default=0,
+                      help="API port on 127.0.0.1 (0..65535; 0 picks a free one)")
+    node.add_argument("--quiet", action="store_true", help="no progress bar")
+    logs.add_argument(node)
     node.set_defaults(handler=_demo)
 
-    report = commands.add_parser("report", help="experiment reports")
-    which = report.add_subparsers(dest="report", required=True)
-    anomalies = which.add_parser("anomalies", help="the thesis's chapter 5, rerun")
-    anomalies.add_argument("--out", default="docs/reports/anomalies")
-    anomalies.add_argument("--orbits", type=float, default=30.0)
-    anomalies.add_argument("--seed", type=int, default=1)
-    anomalies.add_argument("--quiet", action="store_true")
+    report = command("report", "experiment reports")
+    which = report.add_subparsers(dest="report", required=True, metavar="REPORT")
+    anomalies = which.add_parser("anomalies", help="the thesis's chapter 5, rerun",
+                                 description="the thesis's chapter 5, rerun",
+                                 formatter_class=_Formatter)
+    anomalies.add_argument("--out", default="docs/reports/anomalies",
+                           help="folder the report and its figures are written to")
+    anomalies.add_argument("--orbits", type=_POSITIVE_FLOAT, default=30.0,
+                           help="run length of each pass in orbits (> 0)")
+    anomalies.add_argument("--seed", type=int, default=1, help="noise seed of every pass")
+    anomalies.add_argument("--quiet", action="store_true", help="no progress bars")
     anomalies.set_defaults(handler=_report)
     return parser
 
 
+def _imported(*names: tuple[str, str]) -> tuple[type[BaseException], ...]:
+    """The exception classes `(module, name)` of the modules this run has imported (one not
+    imported cannot have raised)."""
+    return tuple(getattr(sys.modules[m], n) for m, n in names if m in sys.modules)
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Bad input or a refused resource (exit 2): the CLI's own, the file system's, a bad
+    scenario or MCAP file, a Zenoh endpoint that cannot be used."""
+    return (UsageError, OSError) + _imported(
+        ("fdir.simulator.scenario", "ScenarioError"), ("fdir.service.mcap_io", "McapError"),
+        ("zenoh", "ZError"))
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.handler(args)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, _interrupt)
+    args = None
+    try:
+        args = build_parser().parse_args(argv)
+        logs.configure(getattr(args, "log_format", "text"))
+        return args.handler(args)
+    except Interrupted as stop:
+        return 128 + stop.signum
+    except KeyboardInterrupt:
+        return 128 + signal.SIGINT
+    except Exception as exc:
+        failed = isinstance(exc, _imported(("fdir.service.demo", "RunFailed")))
+        if not failed and not isinstance(exc, _user_errors()):
+            raise
+        command = " ".join(filter(None, ("fdir", getattr(args, "command", None))))
+        print(f"{command}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1 if failed else 2
 
 
 if __name__ == "__main__":

@@ -4,9 +4,11 @@ and an index (index.json) of what each pass holds."""
 
 from __future__ import annotations
 
+import functools
 import json
+import logging
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import signal
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
@@ -20,6 +22,8 @@ from fdir.simulator.simulation import Simulation
 from .mcap_io import write_run
 
 YEAR_DAYS = 365.25
+
+log = logging.getLogger("fdir.dataset")
 
 
 @dataclass(frozen=True)
@@ -69,29 +73,51 @@ def run_pass(p: PassPlan, out_dir: str) -> dict:
     }
 
 
+def _warn_never_struck(entry: dict) -> None:
+    for anomaly in entry["anomalies"]:
+        if anomaly["active_fraction"] == 0.0:
+            log.warning("%s (%s, seed %d): the %s anomaly never struck in this pass "
+                        "(active_fraction 0.0); a longer run (--orbits) would let it",
+                        entry["file"], entry["scenario"], entry["seed"], anomaly["kind"],
+                        extra={"pass": entry["file"], "anomaly": anomaly["kind"]})
+
+
+def _worker_ignores_sigint():
+    # a terminal's Ctrl-C reaches the workers too; the parent alone stops the pool
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: int = 1,
                   orbits: float | None = None,
                   progress: Callable[[dict], None] | None = None) -> dict:
-    """Run every planned pass (in `jobs` processes) and write index.json; returns the index."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    """Run every planned pass (in `jobs` processes) and write index.json; returns the index.
+    Warns of every anomaly that never struck in its pass."""
+    if not scenarios or seeds < 1 or (orbits is not None and not orbits > 0):
+        raise ValueError("an empty dataset: give at least one scenario, seeds >= 1 and "
+                         "orbits > 0")
     for path in scenarios:
         load(path)  # refuse a bad scenario before any pass starts
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     passes = plan(scenarios, seeds, orbits)
     entries = []
+
+    def done(entry):
+        entries.append(entry)
+        _warn_never_struck(entry)
+        if progress:
+            progress(entry)
+
     if jobs <= 1:
         for p in passes:
-            entries.append(run_pass(p, str(out_dir)))
-            if progress:
-                progress(entries[-1])
+            done(run_pass(p, str(out_dir)))
     else:
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
-            futures = [pool.submit(run_pass, p, str(out_dir)) for p in passes]
-            for future in as_completed(futures):
-                entries.append(future.result())
-                if progress:
-                    progress(entries[-1])
+        # leaving the block terminates the workers, also when interrupted
+        with multiprocessing.get_context("spawn").Pool(
+                jobs, initializer=_worker_ignores_sigint) as pool:
+            for entry in pool.imap_unordered(functools.partial(run_pass, out_dir=str(out_dir)),
+                                             passes):
+                done(entry)
     entries.sort(key=lambda e: e["file"])
     index = {"format": "fdir-dataset/1", "passes": entries}
     (out_dir / "index.json").write_text(json.dumps(index, indent=2) + "\n")

@@ -5,6 +5,9 @@ are also flown in-process without FDIR for comparison."""
 from __future__ import annotations
 
 import json
+import logging
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,7 +27,13 @@ from fdir.simulator.simulation import Simulation
 from . import zenoh_io
 from .store import AlertStore
 
+log = logging.getLogger("fdir.demo")
+
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "sun_reflection.toml"
+
+
+class RunFailed(RuntimeError):
+    """A child process of the demo failed; the message says which and its last log line."""
 
 
 class _Monitor:
@@ -75,9 +84,71 @@ class _Monitor:
             h.close()
 
 
-def _spawn(args, log):
-    return subprocess.Popen([sys.executable, "-m", "fdir.service.cli", *args],
-                            stdout=log, stderr=subprocess.STDOUT)
+class _Children:
+    """The demo's child processes, all in one process group of their own, so that a
+    terminal's Ctrl-C reaches the demo alone and the demo stops them all on any exit: `close`
+    sends the group SIGTERM, then SIGKILL to what is still alive after `grace_s`."""
+
+    def __init__(self, log_path: Path, log_format: str):
+        self.log_path = log_path
+        self._log = open(log_path, "w")
+        self._log_format = log_format
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._group = 0
+
+    def spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "fdir.service.cli", *args, "--log-format", self._log_format],
+            stdout=self._log, stderr=subprocess.STDOUT, process_group=self._group)
+        self._group = self._group or proc.pid
+        self.procs[name] = proc
+        log.info("started %s (pid %d)", name, proc.pid, extra={"process": name, "pid": proc.pid})
+        return proc
+
+    def stop(self, names, timeout_s: float = 20.0) -> None:
+        """SIGTERM to each of `names` that runs, then wait for them (SIGKILL after timeout_s)."""
+        running = [self.procs[n] for n in names if n in self.procs]
+        for p in running:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in running:
+            try:
+                p.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def last_log_line(self) -> str:
+        self._log.flush()
+        lines = self.log_path.read_text(errors="replace").strip().splitlines()
+        return lines[-1] if lines else "(no log)"
+
+    def close(self, grace_s: float = 10.0) -> None:
+        # a second Ctrl-C must not cut the clean-up short and leave processes behind
+        previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            if self._group:
+                self._signal_group(signal.SIGTERM)
+                deadline = time.monotonic() + grace_s
+                for p in self.procs.values():
+                    try:
+                        p.wait(timeout=max(0.0, deadline - time.monotonic()))
+                    except subprocess.TimeoutExpired:
+                        pass
+                if any(p.poll() is None for p in self.procs.values()):
+                    self._signal_group(signal.SIGKILL)
+                for p in self.procs.values():
+                    p.wait()
+            self._log.close()
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    def _signal_group(self, signum: int) -> None:
+        try:
+            os.killpg(self._group, signum)
+        except ProcessLookupError:
+            pass  # every member has exited already
 
 
 def _stats(values):
@@ -87,73 +158,88 @@ def _stats(values):
     return {"mean": float(values.mean()), "p95": float(np.percentile(values, 95))}
 
 
-def run_demo(scenario_path=None, orbits: float = 2.0, speed: str = "max", recovery: str = "reset",
+def run_demo(scenario_path=None, orbits: float = 2.0, speed="max", recovery: str = "reset",
              serve: bool = False, record: str | None = None,
              summary_json: str | None = None, workdir: str | None = None, api_port: int = 0,
-             quiet: bool = False) -> dict:
+             quiet: bool = False, log_format: str = "text") -> dict:
+    """Fly the scenario through the processes; returns the run's figures. Every child is
+    stopped however this ends, and the work folder removed unless `workdir` was given."""
     scenario_path = str(scenario_path or DEFAULT_SCENARIO)
     scenario = load(scenario_path)
-    sat = scenario.satellite_id
     duration = scenario.duration_s(orbits=orbits)
+    work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="fdir-demo-"))
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+        children = _Children(work / "processes.log", log_format)
+        try:
+            return _run(scenario, scenario_path, duration, speed, recovery, serve, record,
+                        summary_json, work, bool(workdir), api_port, quiet, children)
+        finally:
+            children.close()
+    finally:
+        if not workdir:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summary_json, work,
+         keep, api_port, quiet, children) -> dict:
+    sat = scenario.satellite_id
     steps = int(round(duration / scenario.run.step_s))
-    work = Path(workdir or tempfile.mkdtemp(prefix="fdir-demo-"))
-    work.mkdir(parents=True, exist_ok=True)
     db = work / "alerts.db"
     for suffix in ("", "-wal", "-shm"):
         Path(f"{db}{suffix}").unlink(missing_ok=True)
     hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
     api_port = api_port or zenoh_io.free_port()
-    log = open(work / "processes.log", "w")
+    log.info("demo of %s, %d steps: router %s, API http://127.0.0.1:%d, work folder %s",
+             scenario_path, steps, hub, api_port, work,
+             extra={"router": hub, "url": f"http://127.0.0.1:{api_port}", "workdir": str(work)})
     # The demo itself is the Zenoh router and every process its client: all traffic goes
     # through one routing table, so once a process's liveliness token is seen, the
     # subscriptions it declared before it are in place for every publisher.
     session = zenoh_io.open_session(listen=[hub], mode="router")
     common = ["--mode", "client", "--connect", hub]
-    procs = {
-        "diagnose": _spawn(["diagnose", "--db", str(db), *common], log),
-        "estimator": _spawn(["estimator", "--scenario", scenario_path, "--recovery", recovery,
-                             *common], log),
-        "api": _spawn(["api", "--db", str(db), "--port", str(api_port)], log),
-    }
-    if record:
-        procs["record"] = _spawn(["record", "--out", str(record), *common], log)
-    bus = zenoh_io.ZenohBus(session)
-    monitor = _Monitor(bus, sat)
-    waits = ["--wait-for", "diagnose", "--wait-for", "monitor"]
-    if record:
-        waits += ["--wait-for", "record"]
-    procs["satellite"] = _spawn(["satellite", "--scenario", scenario_path, "--duration-s",
-                                 str(duration), "--speed", speed, *waits, *common], log)
-    started = time.monotonic()
     try:
-        with tqdm(total=steps, unit="step", desc="demo", disable=quiet) as bar:
-            while procs["satellite"].poll() is None:
-                time.sleep(0.5)
-                with monitor.lock:
-                    done = len(monitor.errors)
-                    current = monitor.errors.get(max(monitor.errors)) if monitor.errors else None
-                    alerts = monitor.alerts
-                bar.update(done - bar.n)
-                bar.set_postfix(alert_events=alerts,
-                                error_deg=f"{current:.2f}" if current is not None else "-")
-        if procs["satellite"].returncode != 0:
-            raise RuntimeError(f"the satellite process failed; see {work / 'processes.log'}")
-        time.sleep(2.0)  # let the last samples and command replies land
-    finally:
-        monitor.close()
-        bus.close()
-        stopping = [n for n in ("satellite", "record", "estimator", "diagnose") if n in procs]
-        for name in stopping:
-            p = procs[name]
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for name in stopping:
+        bus = zenoh_io.ZenohBus(session)
+        try:
+            monitor = _Monitor(bus, sat)
             try:
-                procs[name].wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                procs[name].kill()
+                children.spawn("diagnose", ["diagnose", "--db", str(db), "--create-db", *common])
+                children.spawn("estimator", ["estimator", "--scenario", scenario_path,
+                                             "--recovery", recovery, *common])
+                children.spawn("api", ["api", "--db", str(db), "--create-db",
+                                       "--port", str(api_port)])
+                waits = ["--wait-for", "diagnose", "--wait-for", "monitor"]
+                if record:
+                    children.spawn("record", ["record", "--out", str(record), *common])
+                    waits += ["--wait-for", "record"]
+                satellite = children.spawn(
+                    "satellite", ["satellite", "--scenario", scenario_path, "--duration-s",
+                                  str(duration), "--speed", str(speed), *waits, *common])
+                started = time.monotonic()
+                with tqdm(total=steps, unit="step", desc="demo", disable=quiet) as bar:
+                    while satellite.poll() is None:
+                        time.sleep(0.5)
+                        with monitor.lock:
+                            done = len(monitor.errors)
+                            current = (monitor.errors.get(max(monitor.errors))
+                                       if monitor.errors else None)
+                            alerts = monitor.alerts
+                        bar.update(done - bar.n)
+                        bar.set_postfix(alert_events=alerts, error_deg="-" if current is None
+                                        else f"{current:.2f}")
+                if satellite.returncode != 0:
+                    raise RunFailed(f"the satellite process failed (exit "
+                                       f"{satellite.returncode}): {children.last_log_line()}")
+                time.sleep(2.0)  # let the last samples and command replies land
+                # diagnose writes its store as it stops, before the store is read
+                children.stop(["record", "estimator", "diagnose"])
+                wall = time.monotonic() - started
+            finally:
+                monitor.close()
+        finally:
+            bus.close()
+    finally:
         session.close()
-    wall = time.monotonic() - started
 
     store = AlertStore(db)
     alerts, _ = store.alerts(limit=1000)
@@ -176,26 +262,25 @@ def run_demo(scenario_path=None, orbits: float = 2.0, speed: str = "max", recove
     }
     text = json.dumps(summary, indent=2)
     print(text)
-    from .plots import plot_demo
-
-    png = plot_demo(work / "demo.png", scenario.run.step_s, dict(monitor.errors), without,
-                    alerts, title=f"{sat}: {Path(scenario_path).name}")
-    print(f"(wall {wall:.1f} s; {len(with_fdir)} of {steps} steps paired with their truth; "
-          f"alerts in {db}; plot {png}; logs in {work / 'processes.log'})", file=sys.stderr)
     if summary_json:
         Path(summary_json).write_text(text + "\n")
+    paired = f"wall {wall:.1f} s; {len(with_fdir)} of {steps} steps paired with their truth"
+    if keep:
+        from .plots import plot_demo
+
+        png = plot_demo(work / "demo.png", scenario.run.step_s, dict(monitor.errors), without,
+                        alerts, title=f"{sat}: {Path(scenario_path).name}")
+        print(f"({paired}; alerts in {db}; plot {png}; logs in {children.log_path})",
+              file=sys.stderr)
+    else:
+        print(f"({paired}; give --workdir DIR to keep the alert store, a plot and the logs)",
+              file=sys.stderr)
     if serve:
         print(f"API on http://127.0.0.1:{api_port}/docs — Ctrl-C to stop", file=sys.stderr)
-        stop = zenoh_io.stop_event()
-        while not stop.wait(0.5) and procs["api"].poll() is None:
-            pass
-    procs["api"].send_signal(signal.SIGTERM)
-    try:
-        procs["api"].wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        procs["api"].kill()
-    log.close()
+        api = children.procs["api"]
+        while api.poll() is None:
+            time.sleep(0.5)
+        if api.returncode != 0:
+            raise RunFailed(f"the API process failed (exit {api.returncode}): "
+                               f"{children.last_log_line()}")
     return summary
-
-
-

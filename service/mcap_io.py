@@ -15,6 +15,10 @@ from fdir import telemetry
 from .messages import step_messages
 
 
+class McapError(ValueError):
+    """An MCAP file that cannot be read (missing, empty, truncated or corrupt), with why."""
+
+
 class McapRecorder:
     """Writes telemetry messages to an MCAP file; use as a context manager so the file is
     finished (summary and footer written) however the block ends."""
@@ -74,8 +78,29 @@ def write_run(path: str | Path, records, satellite: str, epoch: datetime, seed: 
 
 
 def read_messages(path: str | Path) -> Iterator[tuple[str, str, bytes, int]]:
-    """(topic, schema name, payload bytes, log time ns) of every message, in log-time order."""
-    with open(path, "rb") as stream:
-        reader = make_reader(stream)
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            yield channel.topic, schema.name if schema else "", message.data, message.log_time
+    """(topic, schema name, payload bytes, log time ns) of every message, in log-time order.
+    Raises McapError when the file cannot be opened or read to its end."""
+    try:
+        stream = open(path, "rb")
+    except OSError as exc:
+        raise McapError(f"cannot open {path}: {exc.strerror or exc}") from exc
+    with stream:
+        # the reader's errors (mcap's own, and struct or decompression errors of a corrupt
+        # chunk) are all about the file's bytes, never about the caller's code
+        try:
+            reader = make_reader(stream)
+            messages = reader.iter_messages(log_time_order=True)
+            for schema, channel, message in messages:
+                yield channel.topic, schema.name if schema else "", message.data, message.log_time
+        except Exception as exc:
+            reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            raise McapError(f"{path} is not a readable MCAP file ({' '.join(reason.split())}); "
+                            "an empty, truncated or unfinished recording?") from exc
+
+
+def scan(path: str | Path) -> dict[str, int]:
+    """Read the whole file once: messages by topic. Raises McapError as read_messages does."""
+    topics: dict[str, int] = {}
+    for topic, _, _, _ in read_messages(path):
+        topics[topic] = topics.get(topic, 0) + 1
+    return topics

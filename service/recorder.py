@@ -12,7 +12,7 @@ import zenoh
 
 from fdir import telemetry
 
-from .mcap_io import McapRecorder, read_messages
+from .mcap_io import McapRecorder, read_messages, scan
 
 
 class Recorder:
@@ -49,24 +49,48 @@ class Recorder:
                 self._file = None
 
 
+class Replayer:
+    """A publisher for every topic of a recorded file, declared before the first message, so
+    that whether anyone subscribes can be asked first."""
+
+    def __init__(self, session: zenoh.Session, topics):
+        self._publishers = {t: session.declare_publisher(
+            t, congestion_control=zenoh.CongestionControl.BLOCK) for t in topics}
+
+    def matched(self) -> list[str]:
+        """The topics that at least one subscriber somewhere matches."""
+        return sorted(t for t, p in self._publishers.items() if p.matching_status.matching)
+
+    def run(self, path: str | Path, speed: float | None = None,
+            stop: threading.Event | None = None) -> int:
+        """Publish every message of the file on its topic, with the recorded relative timing
+        divided by `speed` (None or "max": as fast as possible); returns how many."""
+        speed = None if speed == "max" else speed
+        first_log = None
+        started = time.monotonic()
+        count = 0
+        for topic, _, payload, log_ns in read_messages(path):
+            if stop is not None and stop.is_set():
+                break
+            if speed is not None:
+                first_log = log_ns if first_log is None else first_log
+                due = started + (log_ns - first_log) / 1e9 / speed
+                time.sleep(max(0.0, due - time.monotonic()))
+            self._publishers[topic].put(payload)
+            count += 1
+        return count
+
+    def close(self):
+        for p in self._publishers.values():
+            p.undeclare()
+        self._publishers.clear()
+
+
 def replay(session: zenoh.Session, path: str | Path, speed: float | None = None,
            stop: threading.Event | None = None) -> int:
     """Publish every message of the file on its topic; `speed` None = as fast as possible."""
-    publishers: dict = {}
-    first_log = None
-    started = time.monotonic()
-    count = 0
-    for topic, _, payload, log_ns in read_messages(path):
-        if stop is not None and stop.is_set():
-            break
-        if speed is not None:
-            first_log = log_ns if first_log is None else first_log
-            due = started + (log_ns - first_log) / 1e9 / speed
-            time.sleep(max(0.0, due - time.monotonic()))
-        if topic not in publishers:
-            publishers[topic] = session.declare_publisher(topic, congestion_control=zenoh.CongestionControl.BLOCK)
-        publishers[topic].put(payload)
-        count += 1
-    for p in publishers.values():
-        p.undeclare()
-    return count
+    replayer = Replayer(session, scan(path))
+    try:
+        return replayer.run(path, speed, stop)
+    finally:
+        replayer.close()
