@@ -341,11 +341,14 @@ def _api(args) -> int:
     from fdir.api.app import create_app
 
     _require_db(args)
-    # bound here, so that a port in use is one line, and --port 0 gets its real port logged
+    # bound and listening here, so that a port in use is one line, --port 0 gets its real
+    # port logged, and the URL logged takes connections from then on (they wait in the
+    # backlog until the server accepts)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind(("127.0.0.1", args.port))
+        sock.listen(2048)
     except OSError as exc:
         sock.close()
         raise UsageError(f"cannot listen on 127.0.0.1:{args.port}: {exc.strerror}; "

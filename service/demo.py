@@ -102,7 +102,7 @@ class _Children:
             stdout=self._log, stderr=subprocess.STDOUT, process_group=self._group)
         self._group = self._group or proc.pid
         self.procs[name] = proc
-        log.info("started %s (pid %d)", name, proc.pid, extra={"process": name, "pid": proc.pid})
+        log.info("started %s (pid %d)", name, proc.pid, extra={"child": name, "pid": proc.pid})
         return proc
 
     def stop(self, names, timeout_s: float = 20.0) -> None:

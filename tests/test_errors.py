@@ -1,0 +1,270 @@
+"""Bad input to the real `fdir` command gives one line on stderr and exit 2, never a traceback;
+SIGINT and SIGTERM stop a process cleanly with 130 and 143; `fdir demo` takes its whole
+process group and its temporary folder with it however it is stopped."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from fdir import telemetry
+from fdir.service.mcap_io import McapRecorder
+
+FDIR = str(Path(sys.executable).parent / "fdir")
+EXAMPLES = Path(__file__).parent.parent / "examples" / "scenarios"
+
+
+def _fdir(*args, timeout=120, **kwargs):
+    return subprocess.run([FDIR, *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, **kwargs)
+
+
+def _one_line_error(done, *words):
+    """Exit 2, exactly one line on stderr, naming every one of `words`, and no traceback."""
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
+    assert len(lines) == 1, done.stderr
+    assert "Traceback" not in done.stderr
+    for word in words:
+        assert str(word) in lines[0], (word, lines[0])
+    return lines[0]
+
+
+def _valid_mcap(path: Path, messages: int = 200) -> Path:
+    payload = b'{"x": "' + b"a" * 300 + b'"}'
+    with McapRecorder(path) as recorder:
+        for i in range(messages):
+            recorder.write(telemetry.key("cubesat-1", "sensors"), "sensors", payload,
+                           1_000_000_000 + i, i)
+    return path
+
+
+@pytest.fixture(scope="module")
+def bad_mcaps(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("mcap")
+    whole = _valid_mcap(folder / "whole.mcap").read_bytes()
+    files = {"missing": folder / "missing.mcap", "empty": folder / "empty.mcap",
+             "truncated": folder / "truncated.mcap", "garbage": folder / "garbage.mcap"}
+    files["empty"].write_bytes(b"")
+    files["truncated"].write_bytes(whole[: len(whole) // 2])
+    files["garbage"].write_bytes(bytes(range(256)) * 40)
+    return files
+
+
+@pytest.mark.parametrize("kind", ["missing", "empty", "truncated", "garbage"])
+@pytest.mark.parametrize("command", [("diagnose", "--from"), ("replay",)])
+def test_a_bad_mcap_file_is_one_line(bad_mcaps, kind, command):
+    path = bad_mcaps[kind]
+    line = _one_line_error(_fdir(*command, path), path.name)
+    # replay checks the file before it opens a session, so it never logs its start
+    assert "started" not in line
+
+
+@pytest.mark.parametrize("problem", ["missing", "toml", "field"])
+@pytest.mark.parametrize("command", ["demo", "satellite", "estimator", "simulate"])
+def test_a_bad_scenario_is_one_line(tmp_path, command, problem):
+    path = tmp_path / f"{problem}.toml"
+    expected = {"missing": "cannot read scenario", "toml": "not valid TOML",
+                "field": "unknown key 'orbitz'"}[problem]
+    if problem == "toml":
+        path.write_text("[run\n")
+    elif problem == "field":
+        path.write_text("[run]\norbitz = 1\n")
+    _one_line_error(_fdir(command, "--scenario", path), expected, path.name)
+
+
+@pytest.mark.parametrize("args", [
+    ("simulate", "--orbits", "-1"), ("simulate", "--duration-s", "0"),
+    ("demo", "--orbits", "-0.5"), ("dataset", "--scenarios", "x.toml", "--out", "d",
+                                   "--orbits", "0"),
+    ("report", "anomalies", "--orbits", "-3"), ("satellite", "--duration-s", "-5"),
+    ("satellite", "--orbits", "0"), ("simulate", "--orbits", "nan"),
+], ids=lambda a: " ".join(a))
+def test_a_run_length_not_above_zero_is_refused(args):
+    _one_line_error(_fdir(*args), args[-2], "not > 0")
+
+
+@pytest.mark.parametrize("option", ["--seeds", "--jobs"])
+def test_an_empty_or_idle_dataset_is_refused(tmp_path, option):
+    out = tmp_path / "d"
+    done = _fdir("dataset", "--scenarios", EXAMPLES / "dropout.toml", "--out", out, option, 0)
+    _one_line_error(done, option, "not > 0")
+    assert not out.exists()
+
+
+def test_a_dataset_without_scenarios_is_refused(tmp_path):
+    _one_line_error(_fdir("dataset", "--scenarios", "--out", tmp_path / "d"), "--scenarios")
+
+
+def test_a_scenario_whose_own_run_length_is_negative_is_refused(tmp_path):
+    path = tmp_path / "negative.toml"
+    path.write_text("[run]\norbits = -1\n")
+    _one_line_error(_fdir("simulate", "--scenario", path), path.name, "run length")
+
+
+@pytest.mark.parametrize("port", ["99999", "-1", "http"])
+def test_a_port_out_of_range_is_refused_at_parse_time(port):
+    _one_line_error(_fdir("api", f"--port={port}"), "--port", port)
+
+
+def test_a_port_in_use_is_one_line(tmp_path):
+    db = tmp_path / "a.db"
+    db.touch()
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        _one_line_error(_fdir("api", "--db", db, "--port", port), f"127.0.0.1:{port}",
+                        "--port")
+
+
+@pytest.mark.parametrize("command", [("diagnose",), ("api", "--port", "0")])
+def test_a_store_that_does_not_exist_is_refused_unless_created(tmp_path, command):
+    db = tmp_path / "typo.db"
+    _one_line_error(_fdir(*command, "--db", db), db.name, "--create-db")
+    assert not db.exists()
+
+
+class _Process:
+    """A real `fdir` process whose stderr lines are collected as they come."""
+
+    def __init__(self, *args, env=None):
+        self.proc = subprocess.Popen([FDIR, *map(str, args)], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True, env=env)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        # tqdm redraws its bar with carriage returns: each redraw counts as a line
+        for line in self.proc.stderr:
+            self.lines.extend(part for part in line.split("\r") if part.strip())
+
+    def wait_for(self, text: str, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                if text in line:
+                    return line
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{text!r} not on stderr within {timeout_s:g} s: "
+                             f"{''.join(self.lines)[-2000:]}")
+
+    def stop(self, signum: int, timeout_s: float = 30.0) -> int:
+        self.proc.send_signal(signum)
+        code = self.proc.wait(timeout=timeout_s)
+        self._reader.join(timeout=5)
+        return code
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+SIGNALS = [(signal.SIGINT, 130), (signal.SIGTERM, 143)]
+
+
+@pytest.mark.parametrize("signum,code", SIGNALS)
+def test_simulate_stops_cleanly_on_a_signal(signum, code):
+    run = _Process("simulate", "--orbits", "50")
+    try:
+        run.wait_for("simulate:", 300)  # its progress bar: the run is under way
+        assert run.stop(signum) == code
+    finally:
+        run.kill()
+    assert "Traceback" not in "".join(run.lines) and "KeyboardInterrupt" not in "".join(run.lines)
+
+
+@pytest.mark.parametrize("signum,code", SIGNALS)
+def test_diagnose_stops_cleanly_on_a_signal(tmp_path, signum, code):
+    db = tmp_path / "alerts.db"
+    run = _Process("diagnose", "--db", db, "--create-db", "--listen",
+                   f"tcp/127.0.0.1:{_free_port()}")
+    try:
+        run.wait_for("diagnose started", 120)
+        assert run.stop(signum) == code
+    finally:
+        run.kill()
+    assert "Traceback" not in "".join(run.lines)
+    assert db.exists()
+
+
+@pytest.mark.parametrize("signum,code", SIGNALS)
+def test_api_prints_its_url_serves_and_stops_cleanly_on_a_signal(tmp_path, signum, code):
+    db = tmp_path / "alerts.db"
+    run = _Process("api", "--db", db, "--create-db", "--port", "0", "--log-format", "json")
+    try:
+        start = json.loads(run.wait_for("api started", 120))
+        assert start["url"].startswith("http://127.0.0.1:") and start["url"] in start["message"]
+        assert start["version"] and start["logger"] == "fdir.api"
+        assert httpx.get(f"{start['url']}/health", timeout=10).status_code == 200
+        assert run.stop(signum) == code
+    finally:
+        run.kill()
+    assert "Traceback" not in "".join(run.lines)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _alive(pid: int) -> bool:
+    """A process that runs (a zombie, dead but not yet reaped, does not count)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.parametrize("signum,code", SIGNALS)
+def test_a_signal_to_the_demo_stops_every_child_and_removes_its_folder(tmp_path, signum, code):
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    # at 50 times real time the live loop lasts about 30 s, long enough to be interrupted
+    demo = _Process("demo", "--orbits", "0.3", "--speed", "50", "--quiet", "--log-format",
+                    "json", env={**os.environ, "TMPDIR": str(temp)})
+    pids = []
+    try:
+        work = Path(json.loads(demo.wait_for("work folder", 120))["workdir"])
+        assert work.parent == temp and work.name.startswith("fdir-demo-")
+        satellite = json.loads(demo.wait_for("started satellite", 60))
+        pids = [json.loads(line)["pid"] for line in demo.lines if '"child"' in line]
+        assert len(pids) == 4
+        # every child has said it started, so each is past its imports and on the bus
+        log = work / "processes.log"
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            started = {json.loads(line)["logger"] for line in log.read_text().splitlines()
+                       if line.startswith("{") and " started: " in line}
+            if started >= {"fdir.satellite", "fdir.estimator", "fdir.diagnose", "fdir.api"}:
+                break
+            time.sleep(0.1)
+        else:
+            raise AssertionError(f"children not all started: {log.read_text()[-2000:]}")
+        assert all(_alive(pid) for pid in pids)
+        assert demo.stop(signum, timeout_s=60) == code
+        left = [pid for pid in pids if _alive(pid)]
+    finally:
+        demo.kill()
+        for pid in pids:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    assert satellite["pid"] in pids
+    assert left == []
+    assert not work.exists()
+    assert list(temp.iterdir()) == []
+    assert "Traceback" not in "".join(demo.lines)
