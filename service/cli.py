@@ -484,6 +484,10 @@ def _zenoh_arguments(parser) -> None:
     from .zenoh_io import add_arguments
 
     add_arguments(parser)
+    mode = parser._option_string_actions["--mode"]
+    # zenoh_io declares the option without a word on it
+    mode.help = mode.help or ("Zenoh role: peer (talks to peers directly), client (through "
+                              "a router) or router")
     logs.add_argument(parser)
 
 
