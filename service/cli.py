@@ -92,8 +92,9 @@ def _log(args) -> logging.Logger:
 def _started(args, what: str, **fields) -> None:
     """The start line of a process: its version and its Zenoh endpoints."""
     endpoints = {"zenoh_mode": args.mode, "listen": args.listen, "connect": args.connect}
-    where = (f"zenoh {args.mode}, listen {', '.join(args.listen) or '(ephemeral port)'}, "
-             f"connect {', '.join(args.connect) or '(none)'}")
+    listen = ", ".join(args.listen) or ("an ephemeral loopback port" if args.mode == "peer"
+                                        else "nothing")
+    where = f"zenoh {args.mode}, listen {listen}, connect {', '.join(args.connect) or 'nothing'}"
     _log(args).info("fdir %s %s started: %s; %s", _version(), args.command, what, where,
                     extra={"version": _version(), **endpoints, **fields})
 
@@ -660,6 +661,11 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         logs.configure(getattr(args, "log_format", "text"))
         return args.handler(args)
+    except BrokenPipeError:
+        # whoever read the output has gone (`| head`): nothing more to tell them, and the
+        # interpreter's last flush must not fail on the closed pipe either
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except Interrupted as stop:
         return 128 + stop.signum
     except KeyboardInterrupt:
