@@ -16,7 +16,7 @@ import signal
 import sys
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 from tqdm import tqdm
@@ -231,8 +231,6 @@ def _satellite(args) -> int:
     duration = None
     if args.duration_s is not None or args.orbits is not None:
         duration = _run_length(scenarios[0], args.orbits, args.duration_s)
-    _started(args, f"{len(scenarios)} satellite(s) "
-                   f"({', '.join(s.satellite_id for s in scenarios)}), speed {args.speed}")
     session = zenoh_io.open_session(args.listen, args.connect, args.mode)
     bus = zenoh_io.ZenohBus(session)
     try:
@@ -241,6 +239,8 @@ def _satellite(args) -> int:
                                     wait_for=tuple(args.wait_for))
         try:
             stop = _Stop(node.stop.set)
+            _started(args, f"{len(scenarios)} satellite(s) "
+                           f"({', '.join(s.satellite_id for s in scenarios)}), speed {args.speed}")
             node.start()
             while not node.finished and not stop.wait(0.2):
                 pass
@@ -258,8 +258,6 @@ def _estimator(args) -> int:
     from .estimator import EstimatorService
 
     scenarios = _scenarios(args.scenario)
-    _started(args, f"flight software of {', '.join(s.satellite_id for s in scenarios)}, "
-                   f"recovery {args.recovery}")
     session = zenoh_io.open_session(args.listen, args.connect, args.mode)
     bus = zenoh_io.ZenohBus(session)
     try:
@@ -268,6 +266,8 @@ def _estimator(args) -> int:
                                     buffer_steps=args.buffer_steps)
         try:
             stop = _Stop()
+            _started(args, f"flight software of {', '.join(s.satellite_id for s in scenarios)}, "
+                           f"recovery {args.recovery}")
             stop.wait()
         finally:
             node.close()
@@ -300,24 +300,23 @@ def _diagnose(args) -> int:
         from .store import AlertStore
 
         _require_db(args)
-        _started(args, f"alert store {args.db}", store=args.db)
-        store = AlertStore(args.db)
-        session = zenoh_io.open_session(args.listen, args.connect, args.mode)
-        bus = zenoh_io.ZenohBus(session)
-        try:
+        with ExitStack() as cleanup:  # closed in reverse: bus, session, store
+            store = AlertStore(args.db)
+            cleanup.callback(store.close)
+            session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+            cleanup.callback(session.close)
+            bus = zenoh_io.ZenohBus(session)
+            cleanup.callback(bus.close)
             node = DiagnoseService(bus, store, DiagnosisPipeline(**options),
                                    command_timeout_s=args.command_timeout_s)
             try:
                 stop = _Stop()
+                _started(args, f"alert store {args.db}", store=args.db)
                 while not stop.wait(0.5):
                     node.tick()
             finally:
                 node.close()
             summary = _diagnose_summary(node.pipeline, store.events(), store.commands())
-        finally:
-            bus.close()
-            session.close()
-            store.close()
         code = stop.code()
     text = json.dumps(summary, indent=2)
     if args.summary_json:
@@ -371,12 +370,12 @@ def _record(args) -> int:
     from . import zenoh_io
     from .recorder import Recorder
 
-    _started(args, f"recording fdir/** to {args.out}", out=args.out)
     session = zenoh_io.open_session(args.listen, args.connect, args.mode)
     try:
         recorder = Recorder(session, args.out)
         try:
             stop = _Stop()
+            _started(args, f"recording fdir/** to {args.out}", out=args.out)
             stop.wait(args.duration_s)
         finally:
             recorder.close()

@@ -229,7 +229,7 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
                                         else f"{current:.2f}")
                 if satellite.returncode != 0:
                     raise RunFailed(f"the satellite process failed (exit "
-                                       f"{satellite.returncode}): {children.last_log_line()}")
+                                    f"{satellite.returncode}): {children.last_log_line()}")
                 time.sleep(2.0)  # let the last samples and command replies land
                 # diagnose writes its store as it stops, before the store is read
                 children.stop(["record", "estimator", "diagnose"])
@@ -282,5 +282,5 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
             time.sleep(0.5)
         if api.returncode != 0:
             raise RunFailed(f"the API process failed (exit {api.returncode}): "
-                               f"{children.last_log_line()}")
+                            f"{children.last_log_line()}")
     return summary

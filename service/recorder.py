@@ -61,8 +61,7 @@ class Replayer:
         """The topics that at least one subscriber somewhere matches."""
         return sorted(t for t, p in self._publishers.items() if p.matching_status.matching)
 
-    def run(self, path: str | Path, speed: float | None = None,
-            stop: threading.Event | None = None) -> int:
+    def run(self, path: str | Path, speed: float | None = None) -> int:
         """Publish every message of the file on its topic, with the recorded relative timing
         divided by `speed` (None or "max": as fast as possible); returns how many."""
         speed = None if speed == "max" else speed
@@ -70,8 +69,6 @@ class Replayer:
         started = time.monotonic()
         count = 0
         for topic, _, payload, log_ns in read_messages(path):
-            if stop is not None and stop.is_set():
-                break
             if speed is not None:
                 first_log = log_ns if first_log is None else first_log
                 due = started + (log_ns - first_log) / 1e9 / speed
@@ -86,11 +83,10 @@ class Replayer:
         self._publishers.clear()
 
 
-def replay(session: zenoh.Session, path: str | Path, speed: float | None = None,
-           stop: threading.Event | None = None) -> int:
+def replay(session: zenoh.Session, path: str | Path, speed: float | None = None) -> int:
     """Publish every message of the file on its topic; `speed` None = as fast as possible."""
     replayer = Replayer(session, scan(path))
     try:
-        return replayer.run(path, speed, stop)
+        return replayer.run(path, speed)
     finally:
         replayer.close()

@@ -16,7 +16,7 @@ import httpx
 import pytest
 
 from fdir import telemetry
-from fdir.service.mcap_io import McapRecorder
+from fdir.service.mcap_io import McapRecorder, scan
 
 FDIR = str(Path(sys.executable).parent / "fdir")
 EXAMPLES = Path(__file__).parent.parent / "examples" / "scenarios"
@@ -187,17 +187,29 @@ def test_simulate_stops_cleanly_on_a_signal(signum, code):
 
 
 @pytest.mark.parametrize("signum,code", SIGNALS)
-def test_diagnose_stops_cleanly_on_a_signal(tmp_path, signum, code):
-    db = tmp_path / "alerts.db"
-    run = _Process("diagnose", "--db", db, "--create-db", "--listen",
-                   f"tcp/127.0.0.1:{_free_port()}")
+@pytest.mark.parametrize("command", [
+    ("diagnose", "--db", "{tmp}/alerts.db", "--create-db"),
+    ("estimator",),
+    # lock-step, it waits for an estimator that never comes when the signal arrives
+    ("satellite", "--duration-s", "100"),
+    ("record", "--out", "{tmp}/pass.mcap"),
+], ids=lambda c: c[0] if isinstance(c, tuple) else None)
+def test_a_service_stops_cleanly_on_a_signal(tmp_path, command, signum, code):
+    args = [a.format(tmp=tmp_path) for a in command]
+    run = _Process(*args, "--listen", f"tcp/127.0.0.1:{_free_port()}")
     try:
-        run.wait_for("diagnose started", 120)
+        # logged once its subscriptions are declared and its signal handling is in place
+        run.wait_for(f"{command[0]} started", 180)
         assert run.stop(signum) == code
     finally:
         run.kill()
     assert "Traceback" not in "".join(run.lines)
-    assert db.exists()
+    if command[0] == "diagnose":
+        assert (tmp_path / "alerts.db").exists()
+    if command[0] == "record":
+        # finished: the summary and footer written, the file ends with MCAP's magic
+        assert (tmp_path / "pass.mcap").read_bytes().endswith(b"\x89MCAP0\r\n")
+        assert scan(tmp_path / "pass.mcap") == {}
 
 
 @pytest.mark.parametrize("signum,code", SIGNALS)
