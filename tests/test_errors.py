@@ -280,3 +280,23 @@ def test_a_signal_to_the_demo_stops_every_child_and_removes_its_folder(tmp_path,
     assert not work.exists()
     assert list(temp.iterdir()) == []
     assert "Traceback" not in "".join(demo.lines)
+
+
+def test_an_error_after_the_live_loop_still_stops_every_child_and_removes_the_folder(tmp_path):
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    summary = tmp_path / "no-such-folder" / "summary.json"
+    demo = _Process("demo", "--orbits", "0.1", "--quiet", "--log-format", "json",
+                    "--summary-json", summary, env={**os.environ, "TMPDIR": str(temp)})
+    try:
+        code = demo.proc.wait(timeout=600)
+        demo._reader.join(timeout=5)
+    finally:
+        demo.kill()
+    pids = [json.loads(line)["pid"] for line in demo.lines if '"child"' in line]
+    assert len(pids) == 4
+    assert [pid for pid in pids if _alive(pid)] == []
+    assert list(temp.iterdir()) == []
+    errors = [line for line in demo.lines if not line.startswith(("{", "  ", "}"))]
+    assert code == 2 and len(errors) == 1 and str(summary) in errors[0], demo.lines[-5:]
+    assert "Traceback" not in "".join(demo.lines)
