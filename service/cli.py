@@ -20,6 +20,7 @@ from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from . import logs
 
@@ -122,19 +123,24 @@ def _kernel_cached(kernel) -> bool:
     return any(Path(stats.cache_path).glob(f"{module}.{kernel.py_func.__name__}-*.nbi"))
 
 
+def _compiled(kernel) -> bool:
+    """Whether `kernel` was compiled in this process rather than loaded from the cache."""
+    stats = getattr(kernel, "stats", None)
+    return stats is not None and sum(stats.cache_misses.values()) > 0
+
+
 @contextmanager
 def _compiling(log: logging.Logger, *kernels):
     """Around the code that compiles `kernels` (or loads them from the cache): says so first
-    when the cache is cold, and afterwards how long it took. Yields a dict whose "seconds" is
-    that time once the block is done."""
-    cold = not all(_kernel_cached(k) for k in kernels)
-    if cold:
+    when the cache is cold, and afterwards, if they were compiled, how long it took. Yields a
+    dict whose "seconds" is that time once the block is done."""
+    if not all(_kernel_cached(k) for k in kernels):
         log.info(COMPILING)
     timing = {}
     started = time.perf_counter()
     yield timing
     timing["seconds"] = time.perf_counter() - started
-    if cold:
+    if any(_compiled(k) for k in kernels):
         log.info("kernels compiled in %.1f s (cached for the next runs)", timing["seconds"],
                  extra={"compile_seconds": timing["seconds"]})
 
@@ -159,7 +165,9 @@ def _simulate(args) -> int:
     if args.seed is not None:
         scenario.run.seed = args.seed
     duration = _run_length(scenario, args.orbits, args.duration_s)
-    kernels = (closed_loop_block, *_plant_kernels(), *_flight_kernels())
+    # a Simulation binds the live kernels as it is made; a batch run also needs the block
+    kernels = (*_plant_kernels(), *_flight_kernels()) + ((closed_loop_block,) if args.fdir is None
+                                                         else ())
     with _compiling(_log(args), *kernels) as compiled:
         sim = Simulation(scenario, duration_s=duration)
         if args.fdir is None:
@@ -202,7 +210,9 @@ def _dataset(args) -> int:
     from .dataset import build_dataset, plan
 
     total = len(plan(args.scenarios, args.seeds))
-    with tqdm(total=total, unit="pass", desc="dataset", disable=args.quiet) as bar:
+    # the passes' warnings print above the bar instead of through it
+    with logging_redirect_tqdm(), tqdm(total=total, unit="pass", desc="dataset",
+                                       disable=args.quiet) as bar:
         index = build_dataset(args.scenarios, args.seeds, args.out, jobs=args.jobs,
                               orbits=args.orbits, progress=lambda entry: bar.update(1))
     print(f"{len(index['passes'])} passes in {args.out} (index: {Path(args.out) / 'index.json'})")

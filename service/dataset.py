@@ -77,7 +77,8 @@ def _warn_never_struck(entry: dict) -> None:
     for anomaly in entry["anomalies"]:
         if anomaly["active_fraction"] == 0.0:
             log.warning("%s (%s, seed %d): the %s anomaly never struck in this pass "
-                        "(active_fraction 0.0); a longer run (--orbits) would let it",
+                        "(active_fraction 0.0): a longer run (--orbits) or an earlier onset in "
+                        "the scenario would give it some steps",
                         entry["file"], entry["scenario"], entry["seed"], anomaly["kind"],
                         extra={"pass": entry["file"], "anomaly": anomaly["kind"]})
 
