@@ -118,10 +118,20 @@ class _Children:
                 p.kill()
                 p.wait()
 
-    def last_log_line(self) -> str:
+    def check(self, finishing: str) -> None:
+        """Raises RunFailed if a child other than `finishing` (which ends by itself) has
+        exited: the others run until they are told to stop."""
+        for name, p in self.procs.items():
+            if name != finishing and p.poll() is not None:
+                raise RunFailed(f"the {name} process stopped (exit {p.returncode}): "
+                                f"{self.last_log_line(name)}")
+
+    def last_log_line(self, name: str) -> str:
+        """The last line the `name` process logged, or its one-line error."""
         self._log.flush()
-        lines = self.log_path.read_text(errors="replace").strip().splitlines()
-        return lines[-1] if lines else "(no log)"
+        lines = [line for line in self.log_path.read_text(errors="replace").splitlines()
+                 if f"fdir {name}" in line or f"fdir.{name}" in line]
+        return lines[-1] if lines else "(nothing logged)"
 
     def close(self, grace_s: float = 10.0) -> None:
         # a second Ctrl-C must not cut the clean-up short and leave processes behind
@@ -219,6 +229,7 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
                 with tqdm(total=steps, unit="step", desc="demo", disable=quiet) as bar:
                     while satellite.poll() is None:
                         time.sleep(0.5)
+                        children.check(finishing="satellite")
                         with monitor.lock:
                             done = len(monitor.errors)
                             current = (monitor.errors.get(max(monitor.errors))
@@ -228,8 +239,8 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
                         bar.set_postfix(alert_events=alerts, error_deg="-" if current is None
                                         else f"{current:.2f}")
                 if satellite.returncode != 0:
-                    raise RunFailed(f"the satellite process failed (exit "
-                                    f"{satellite.returncode}): {children.last_log_line()}")
+                    raise RunFailed(f"the satellite process failed (exit {satellite.returncode}"
+                                    f"): {children.last_log_line('satellite')}")
                 time.sleep(2.0)  # let the last samples and command replies land
                 # diagnose writes its store as it stops, before the store is read
                 children.stop(["record", "estimator", "diagnose"])
@@ -282,5 +293,5 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
             time.sleep(0.5)
         if api.returncode != 0:
             raise RunFailed(f"the API process failed (exit {api.returncode}): "
-                            f"{children.last_log_line()}")
+                            f"{children.last_log_line('api')}")
     return summary

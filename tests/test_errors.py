@@ -300,3 +300,28 @@ def test_an_error_after_the_live_loop_still_stops_every_child_and_removes_the_fo
     errors = [line for line in demo.lines if not line.startswith(("{", "  ", "}"))]
     assert code == 2 and len(errors) == 1 and str(summary) in errors[0], demo.lines[-5:]
     assert "Traceback" not in "".join(demo.lines)
+
+
+def test_a_child_that_stops_during_the_live_loop_ends_the_demo_in_one_line(tmp_path):
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        demo = _Process("demo", "--orbits", "0.3", "--speed", "50", "--quiet", "--port", port,
+                        env={**os.environ, "TMPDIR": str(temp)})
+        try:
+            code = demo.proc.wait(timeout=300)
+            demo._reader.join(timeout=5)
+        finally:
+            demo.kill()
+    pids = [int(line.split("(pid ")[1].strip().rstrip(")")) for line in demo.lines
+            if "(pid " in line]
+    assert len(pids) == 4
+    assert [pid for pid in pids if _alive(pid)] == []
+    assert list(temp.iterdir()) == []
+    last = demo.lines[-1].strip()
+    assert code == 1 and last.startswith("fdir demo: the api process stopped (exit 2)"), last
+    assert f"cannot listen on 127.0.0.1:{port}" in last
+    assert "Traceback" not in "".join(demo.lines)
