@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -115,13 +116,19 @@ def test_a_port_out_of_range_is_refused_at_parse_time(port):
     _one_line_error(_fdir("api", f"--port={port}"), "--port", port)
 
 
-def test_a_port_in_use_is_one_line(tmp_path):
-    db = tmp_path / "a.db"
-    db.touch()
+@contextmanager
+def _taken_port():
+    """A loopback port that a listening socket holds for the block."""
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
-        port = taken.getsockname()[1]
+        yield taken.getsockname()[1]
+
+
+def test_a_port_in_use_is_one_line(tmp_path):
+    db = tmp_path / "a.db"
+    db.touch()
+    with _taken_port() as port:
         _one_line_error(_fdir("api", "--db", db, "--port", port), f"127.0.0.1:{port}",
                         "--port")
 
@@ -282,12 +289,13 @@ def test_a_signal_to_the_demo_stops_every_child_and_removes_its_folder(tmp_path,
     assert "Traceback" not in "".join(demo.lines)
 
 
-def test_an_error_after_the_live_loop_still_stops_every_child_and_removes_the_folder(tmp_path):
+def _demo_to_its_end(tmp_path, *args):
+    """A demo run to its end with its temporary folder under tmp_path: (exit code, stderr
+    lines, children's pids), once every child is checked to be gone, and the folder too."""
     temp = tmp_path / "tmp"
     temp.mkdir()
-    summary = tmp_path / "no-such-folder" / "summary.json"
-    demo = _Process("demo", "--orbits", "0.1", "--quiet", "--log-format", "json",
-                    "--summary-json", summary, env={**os.environ, "TMPDIR": str(temp)})
+    demo = _Process("demo", "--quiet", "--log-format", "json", *args,
+                    env={**os.environ, "TMPDIR": str(temp)})
     try:
         code = demo.proc.wait(timeout=600)
         demo._reader.join(timeout=5)
@@ -297,31 +305,21 @@ def test_an_error_after_the_live_loop_still_stops_every_child_and_removes_the_fo
     assert len(pids) == 4
     assert [pid for pid in pids if _alive(pid)] == []
     assert list(temp.iterdir()) == []
-    errors = [line for line in demo.lines if not line.startswith(("{", "  ", "}"))]
-    assert code == 2 and len(errors) == 1 and str(summary) in errors[0], demo.lines[-5:]
     assert "Traceback" not in "".join(demo.lines)
+    return code, [line.strip() for line in demo.lines if not line.startswith("{")]
+
+
+def test_an_error_after_the_live_loop_still_stops_every_child_and_removes_the_folder(tmp_path):
+    summary = tmp_path / "no-such-folder" / "summary.json"
+    code, errors = _demo_to_its_end(tmp_path, "--orbits", "0.1", "--summary-json", summary)
+    # stdout has the figures; stderr nothing but the log lines and the one error
+    assert code == 2 and len(errors) == 1 and str(summary) in errors[0], errors
 
 
 def test_a_child_that_stops_during_the_live_loop_ends_the_demo_in_one_line(tmp_path):
-    temp = tmp_path / "tmp"
-    temp.mkdir()
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        port = taken.getsockname()[1]
-        demo = _Process("demo", "--orbits", "0.3", "--speed", "50", "--quiet", "--port", port,
-                        env={**os.environ, "TMPDIR": str(temp)})
-        try:
-            code = demo.proc.wait(timeout=300)
-            demo._reader.join(timeout=5)
-        finally:
-            demo.kill()
-    pids = [int(line.split("(pid ")[1].strip().rstrip(")")) for line in demo.lines
-            if "(pid " in line]
-    assert len(pids) == 4
-    assert [pid for pid in pids if _alive(pid)] == []
-    assert list(temp.iterdir()) == []
-    last = demo.lines[-1].strip()
-    assert code == 1 and last.startswith("fdir demo: the api process stopped (exit 2)"), last
-    assert f"cannot listen on 127.0.0.1:{port}" in last
-    assert "Traceback" not in "".join(demo.lines)
+    with _taken_port() as port:
+        code, errors = _demo_to_its_end(tmp_path, "--orbits", "0.3", "--speed", "50",
+                                        "--port", port)
+    assert code == 1 and len(errors) == 1, errors
+    assert errors[0].startswith("fdir demo: the api process stopped (exit 2)"), errors
+    assert f"cannot listen on 127.0.0.1:{port}" in errors[0]
