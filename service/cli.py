@@ -77,15 +77,6 @@ class _Stop:
         return otherwise if self.signum is None else 128 + self.signum
 
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("fdir")
-    except PackageNotFoundError:
-        return "unknown (not installed)"
-
-
 def _log(args) -> logging.Logger:
     return logging.getLogger(f"fdir.{args.command}")
 
@@ -96,8 +87,9 @@ def _started(args, what: str, **fields) -> None:
     listen = ", ".join(args.listen) or ("an ephemeral loopback port" if args.mode == "peer"
                                         else "nothing")
     where = f"zenoh {args.mode}, listen {listen}, connect {', '.join(args.connect) or 'nothing'}"
-    _log(args).info("fdir %s %s started: %s; %s", _version(), args.command, what, where,
-                    extra={"version": _version(), **endpoints, **fields})
+    version = logs.package_version()
+    _log(args).info("fdir %s %s started: %s; %s", version, args.command, what, where,
+                    extra={"version": version, **endpoints, **fields})
 
 
 def _require_db(args) -> None:
@@ -365,8 +357,9 @@ def _api(args) -> int:
                          "give another --port (0 picks a free one)") from exc
     port = sock.getsockname()[1]
     url = f"http://127.0.0.1:{port}"
-    _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", _version(), url,
-                    url, args.db, extra={"version": _version(), "url": url, "store": args.db})
+    version = logs.package_version()
+    _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version, url,
+                    url, args.db, extra={"version": version, "url": url, "store": args.db})
     try:
         server = uvicorn.Server(uvicorn.Config(create_app(args.db), log_level="warning",
                                                log_config=None))
@@ -459,6 +452,15 @@ _POSITIVE_INT = _number(int)
 _NON_NEGATIVE_FLOAT = _number(float, zero=True)
 
 
+def _output_file(text: str) -> str:
+    """An argparse type: a file to write, in a folder that exists (refused before a long run
+    rather than after it)."""
+    folder = Path(text).parent
+    if not folder.is_dir():
+        raise argparse.ArgumentTypeError(f"cannot write {text}: folder {folder} does not exist")
+    return text
+
+
 def _port(text: str) -> int:
     try:
         value = int(text)
@@ -504,7 +506,8 @@ def _zenoh_arguments(parser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="fdir", description="Streaming FDIR for CubeSat ADCS",
                      epilog=EXIT_STATUS, formatter_class=_Formatter)
-    parser.add_argument("--version", action="version", version=f"fdir {_version()}",
+    parser.add_argument("--version", action="version",
+                        version=f"fdir {logs.package_version()}",
                         help="print the version and exit")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -524,9 +527,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--scenario", help="scenario TOML file (default: the thesis satellite)")
     run_length(sim)
     sim.add_argument("--seed", type=int, help="overrides the scenario's [run] seed")
-    sim.add_argument("--out", help="write every step to this MCAP file")
-    sim.add_argument("--summary-json", help="write the summary figures to this file")
-    sim.add_argument("--plot", help="write a PNG of estimation and pointing error")
+    sim.add_argument("--out", type=_output_file, help="write every step to this MCAP file")
+    sim.add_argument("--summary-json", type=_output_file,
+                     help="write the summary figures to this file")
+    sim.add_argument("--plot", type=_output_file,
+                     help="write a PNG of estimation and pointing error")
     from .loop import DETECTOR_CHOICES
 
     sim.add_argument("--fdir", choices=DETECTOR_CHOICES,
@@ -578,7 +583,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="create the alert store if --db does not exist")
     node.add_argument("--from", dest="from_mcap",
                       help="diagnose a recorded MCAP pass offline (no Zenoh, no store)")
-    node.add_argument("--summary-json", help="write the run's alerts and counters here")
+    node.add_argument("--summary-json", type=_output_file,
+                      help="write the run's alerts and counters here")
     node.add_argument("--lease-s", type=_POSITIVE_FLOAT, default=60.0,
                       help="exclusion lease in message time, renewed while the alert is open")
     node.add_argument("--command-timeout-s", type=_POSITIVE_FLOAT, default=1.0,
@@ -596,7 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
     node.set_defaults(handler=_api)
 
     node = command("record", "record every fdir/@v1/** message to MCAP")
-    node.add_argument("--out", required=True, help="MCAP file to write")
+    node.add_argument("--out", required=True, type=_output_file, help="MCAP file to write")
     node.add_argument("--duration-s", type=_POSITIVE_FLOAT,
                       help="stop after this long (default: at SIGINT or SIGTERM)")
     _zenoh_arguments(node)
@@ -622,8 +628,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="the estimator's recovery mode (thesis chapter 7)")
     node.add_argument("--serve", action="store_true",
                       help="keep the API up afterwards, until SIGINT or SIGTERM")
-    node.add_argument("--record", help="also record every message to this MCAP file")
-    node.add_argument("--summary-json", help="write the run's figures to this file")
+    node.add_argument("--record", type=_output_file,
+                      help="also record every message to this MCAP file")
+    node.add_argument("--summary-json", type=_output_file,
+                      help="write the run's figures to this file")
     node.add_argument("--workdir",
                       help="keep the alert store, plot and logs in this folder (default: a "
                            "temporary folder, removed at the end)")

@@ -25,6 +25,7 @@ from fdir.simulator.scenario import load
 from fdir.simulator.simulation import Simulation
 
 from . import zenoh_io
+from .logs import package_version
 from .store import AlertStore
 
 log = logging.getLogger("fdir.demo")
@@ -200,9 +201,11 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
         Path(f"{db}{suffix}").unlink(missing_ok=True)
     hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
     api_port = api_port or zenoh_io.free_port()
-    log.info("demo of %s, %d steps: router %s, API http://127.0.0.1:%d, work folder %s",
-             scenario_path, steps, hub, api_port, work,
-             extra={"router": hub, "url": f"http://127.0.0.1:{api_port}", "workdir": str(work)})
+    url = f"http://127.0.0.1:{api_port}"
+    log.info("fdir %s demo started: %s, %d steps; router %s, API %s, work folder %s",
+             package_version(), scenario_path, steps, hub, url, work,
+             extra={"version": package_version(), "router": hub, "url": url,
+                    "workdir": str(work)})
     # The demo itself is the Zenoh router and every process its client: all traffic goes
     # through one routing table, so once a process's liveliness token is seen, the
     # subscriptions it declared before it are in place for every publisher.

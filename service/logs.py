@@ -44,6 +44,16 @@ class TextFormatter(logging.Formatter):
         return line
 
 
+def package_version() -> str:
+    """The installed fdir's version, which every process's start line gives."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("fdir")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def configure(fmt: str = "text", level: int = logging.INFO) -> None:
     """The root logger writes every record at `level` or above to stderr in `fmt` (text or
     json), replacing any handler it had."""

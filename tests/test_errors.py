@@ -111,6 +111,16 @@ def test_a_scenario_whose_own_run_length_is_negative_is_refused(tmp_path):
     _one_line_error(_fdir("simulate", "--scenario", path), path.name, "run length")
 
 
+@pytest.mark.parametrize("args", [
+    ("simulate", "--out"), ("simulate", "--summary-json"), ("simulate", "--plot"),
+    ("diagnose", "--from", "x.mcap", "--summary-json"), ("record", "--out"),
+    ("demo", "--record"), ("demo", "--summary-json")], ids=" ".join)
+def test_an_output_file_in_a_folder_that_does_not_exist_is_refused_before_the_run(tmp_path,
+                                                                                   args):
+    missing = tmp_path / "no-such-folder"
+    _one_line_error(_fdir(*args, missing / "out"), args[-1], f"folder {missing} does not exist")
+
+
 @pytest.mark.parametrize("port", ["99999", "-1", "http"])
 def test_a_port_out_of_range_is_refused_at_parse_time(port):
     _one_line_error(_fdir("api", f"--port={port}"), "--port", port)
@@ -310,7 +320,8 @@ def _demo_to_its_end(tmp_path, *args):
 
 
 def test_an_error_after_the_live_loop_still_stops_every_child_and_removes_the_folder(tmp_path):
-    summary = tmp_path / "no-such-folder" / "summary.json"
+    summary = tmp_path / "a-folder-not-a-file"
+    summary.mkdir()
     code, errors = _demo_to_its_end(tmp_path, "--orbits", "0.1", "--summary-json", summary)
     # stdout has the figures; stderr nothing but the log lines and the one error
     assert code == 2 and len(errors) == 1 and str(summary) in errors[0], errors
