@@ -27,6 +27,7 @@ from . import logs
 EXIT_STATUS = ("exit status: 0 done, 1 the run failed, 2 bad input, 130/143 stopped by "
                "SIGINT/SIGTERM after a clean stop")
 COMPILING = "compiling kernels (first run, about a minute)…"
+TICK_S = 0.25
 
 
 class UsageError(Exception):
@@ -233,7 +234,7 @@ def _satellite(args) -> int:
     duration = None
     if args.duration_s is not None or args.orbits is not None:
         duration = _run_length(scenarios[0], args.orbits, args.duration_s)
-    session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    session = zenoh_io.session_from_args(args)
     bus = zenoh_io.ZenohBus(session)
     try:
         with _compiling(_log(args), *_plant_kernels()):
@@ -260,17 +261,19 @@ def _estimator(args) -> int:
     from .estimator import EstimatorService
 
     scenarios = _scenarios(args.scenario)
-    session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    session = zenoh_io.session_from_args(args)
     bus = zenoh_io.ZenohBus(session)
     try:
         with _compiling(_log(args), *_flight_kernels()):
             node = EstimatorService(bus, scenarios, recovery=args.recovery,
-                                    buffer_steps=args.buffer_steps)
+                                    buffer_steps=args.buffer_steps,
+                                    log_interval_s=args.log_interval_s)
         try:
             stop = _Stop()
             _started(args, f"flight software of {', '.join(s.satellite_id for s in scenarios)}, "
                            f"recovery {args.recovery}")
-            stop.wait()
+            while not stop.wait(1.0):
+                node.log_counters()
         finally:
             node.close()
     finally:
@@ -305,16 +308,34 @@ def _diagnose(args) -> int:
         with ExitStack() as cleanup:  # closed in reverse: bus, session, store
             store = AlertStore(args.db)
             cleanup.callback(store.close)
-            session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+            session = zenoh_io.session_from_args(args)
             cleanup.callback(session.close)
             bus = zenoh_io.ZenohBus(session)
             cleanup.callback(bus.close)
+            metrics = None
+            if args.metrics_port is not None:
+                from .metrics import DiagnoseMetrics
+
+                metrics = DiagnoseMetrics()
+                try:
+                    metrics_port = metrics.serve(args.metrics_port)
+                except OSError as exc:
+                    raise UsageError(f"cannot serve metrics on 127.0.0.1:{args.metrics_port}: "
+                                     f"{exc.strerror}; give another --metrics-port (0 picks a "
+                                     "free one)") from exc
+                cleanup.callback(metrics.close)
             node = DiagnoseService(bus, store, DiagnosisPipeline(**options),
-                                   command_timeout_s=args.command_timeout_s)
+                                   command_timeout_s=args.command_timeout_s, gap_s=args.gap_s,
+                                   log_interval_s=args.log_interval_s, metrics=metrics)
             try:
                 stop = _Stop()
-                _started(args, f"alert store {args.db}", store=args.db)
-                while not stop.wait(0.5):
+                where = "" if metrics is None else \
+                    f", metrics http://127.0.0.1:{metrics_port}/metrics"
+                _started(args, f"alert store {args.db}, gap limit {args.gap_s:g} s{where}",
+                         store=args.db)
+                # a tick writes the health snapshot /health ages: often enough that an outage
+                # shows within a second of the gap limit
+                while not stop.wait(TICK_S):
                     node.tick()
             finally:
                 node.close()
@@ -341,6 +362,7 @@ def _api(args) -> int:
     import uvicorn
 
     from fdir.api.app import create_app
+    from fdir.api.auth import TokenError
 
     _require_db(args)
     # bound and listening here, so that a port in use is one line, --port 0 gets its real
@@ -361,8 +383,12 @@ def _api(args) -> int:
     _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version, url,
                     url, args.db, extra={"version": version, "url": url, "store": args.db})
     try:
-        server = uvicorn.Server(uvicorn.Config(create_app(args.db), log_level="warning",
-                                               log_config=None))
+        try:
+            app = create_app(args.db, create=args.create_db, token_file=args.token_file,
+                             stale_after_s=args.stale_after_s)
+        except TokenError as exc:
+            raise UsageError(f"API token: {exc}") from exc
+        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", log_config=None))
         server.run(sockets=[sock])
     finally:
         sock.close()
@@ -373,7 +399,7 @@ def _record(args) -> int:
     from . import zenoh_io
     from .recorder import Recorder
 
-    session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    session = zenoh_io.session_from_args(args)
     try:
         recorder = Recorder(session, args.out)
         try:
@@ -397,7 +423,7 @@ def _replay(args) -> int:
     topics = scan(args.file)  # a file that cannot be read is refused before any session
     _started(args, f"replaying {sum(topics.values())} messages on {len(topics)} topics of "
                    f"{args.file}", file=args.file, topics=sorted(topics))
-    session = zenoh_io.open_session(args.listen, args.connect, args.mode)
+    session = zenoh_io.session_from_args(args)
     try:
         replayer = Replayer(session, topics)
         try:
@@ -492,6 +518,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
+def _log_interval(parser) -> None:
+    parser.add_argument("--log-interval-s", type=_POSITIVE_FLOAT, default=10.0,
+                        help="log the counters (samples, rate, drops by reason) this often")
+
+
 def _zenoh_arguments(parser) -> None:
     from .zenoh_io import add_arguments
 
@@ -574,6 +605,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="what the EKF does when a sensor is excluded (thesis chapter 7)")
     node.add_argument("--buffer-steps", type=_POSITIVE_INT, default=30,
                       help="EKF-reset buffer length in steps")
+    _log_interval(node)
     _zenoh_arguments(node)
     node.set_defaults(handler=_estimator)
 
@@ -589,6 +621,13 @@ def build_parser() -> argparse.ArgumentParser:
                       help="exclusion lease in message time, renewed while the alert is open")
     node.add_argument("--command-timeout-s", type=_POSITIVE_FLOAT, default=1.0,
                       help="wait this long for the estimator's reply (then no_reply, retried)")
+    node.add_argument("--gap-s", type=_POSITIVE_FLOAT, default=3.0,
+                      help="no estimate from a satellite (or its process gone) this long while "
+                           "its pass is on opens an operational alert")
+    node.add_argument("--metrics-port", type=_port, default=None,
+                      help="serve Prometheus /metrics on this 127.0.0.1 port (0 picks a free "
+                           "one; default: none)")
+    _log_interval(node)
     _zenoh_arguments(node)
     node.set_defaults(handler=_diagnose)
 
@@ -598,6 +637,11 @@ def build_parser() -> argparse.ArgumentParser:
                       help="create the alert store if --db does not exist")
     node.add_argument("--port", type=_port, default=8000,
                       help="TCP port on 127.0.0.1 (0..65535; 0 picks a free one)")
+    node.add_argument("--token-file",
+                      help="bearer token for the mutating endpoints, created (mode 0600) if "
+                           "missing; FDIR_API_TOKEN overrides it (default: <db>.token)")
+    node.add_argument("--stale-after-s", type=_POSITIVE_FLOAT, default=3.0,
+                      help="/health is degraded when the diagnosis's snapshot is older")
     logs.add_argument(node)
     node.set_defaults(handler=_api)
 
@@ -667,7 +711,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     scenario or MCAP file, a Zenoh endpoint that cannot be used."""
     return (UsageError, OSError) + _imported(
         ("fdir.simulator.scenario", "ScenarioError"), ("fdir.service.mcap_io", "McapError"),
-        ("zenoh", "ZError"))
+        ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"))
 
 
 def main(argv: list[str] | None = None) -> int:

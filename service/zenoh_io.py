@@ -26,6 +26,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+class ConfigError(ValueError):
+    """A Zenoh config file that cannot be used."""
+
+
 def config(listen: list[str] | None = None, connect: list[str] | None = None,
            mode: str = "peer", config_file: str | None = None) -> zenoh.Config:
     """A session's configuration: Zenoh's own config file if given (authentication, TLS,
@@ -40,7 +44,8 @@ def config(listen: list[str] | None = None, connect: list[str] | None = None,
         try:
             c = zenoh.Config.from_file(str(config_file))
         except (zenoh.ZError, OSError) as exc:
-            raise ValueError(f"cannot load Zenoh config {config_file}: {exc}") from None
+            why = str(exc).split(" at /")[0]  # the rest is the library's source location
+            raise ConfigError(f"cannot load Zenoh config {config_file}: {why}") from None
     c.insert_json5("mode", json.dumps(mode))
     if listen or config_file is None:
         c.insert_json5("listen/endpoints", json.dumps(list(listen or [])))

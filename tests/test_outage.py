@@ -26,8 +26,9 @@ SCENARIO = f"""
 id = "{SATELLITE}"
 
 [run]
-duration_s = 1200
+duration_s = 3000
 """
+COMPILE_S = 300.0  # a cold numba cache (a fresh clone) compiles the kernels first
 OUTAGE_S = 5.0
 SEEN_WITHIN_S = 5.0
 ROUTER = ("import sys; from fdir.service import zenoh_io; "
@@ -65,6 +66,9 @@ def loop(tmp_path_factory):
             procs[name] = subprocess.Popen(args, stdin=subprocess.PIPE,
                                            stdout=open(tmp / f"{name}.log", "w"),
                                            stderr=subprocess.STDOUT)
+            if name == "estimator":  # so that the pass does not start without its estimates
+                until(lambda: "estimator started" in (tmp / "estimator.log").read_text(),
+                      COMPILE_S, "the estimator up")
             if name == "diagnose":  # the api opens the store the diagnosis created
                 until(db.exists, 30, "the store created")
                 procs["api"] = subprocess.Popen(
@@ -72,7 +76,7 @@ def loop(tmp_path_factory):
                      str(port)], stdin=subprocess.PIPE, stdout=open(tmp / "api.log", "w"),
                     stderr=subprocess.STDOUT)
         base = f"http://127.0.0.1:{port}"
-        until(lambda: _healthy(base), 120, "the loop up and /health 200")
+        until(lambda: _healthy(base), COMPILE_S, "the loop up and /health 200")
         yield base, procs, tmp
     finally:
         for p in procs.values():
@@ -113,6 +117,8 @@ def test_a_5_s_outage_shows_up_within_5_s_and_clears(loop, name):
             until(lambda: _open_operational(base), SEEN_WITHIN_S - seen_health,
                   "an open operational alert")
         seen = time.monotonic() - stopped
+        print(f"{name} stopped: /health 503 after {seen_health:.2f} s, seen in full after "
+              f"{seen:.2f} s")
         assert seen <= SEEN_WITHIN_S
         time.sleep(max(0.0, OUTAGE_S - seen))
     finally:
