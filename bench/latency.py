@@ -56,7 +56,7 @@ def main():
     bus = zenoh_io.ZenohBus(router)
     cli = [sys.executable, "-m", "fdir.service.cli"]
     client = ["--mode", "client", "--connect", hub]
-    procs = [subprocess.Popen(cli + ["diagnose", "--db", str(work / "a.db"), *client],
+    procs = [subprocess.Popen(cli + ["diagnose", "--db", str(work / "a.db"), "--create-db", *client],
                               stderr=subprocess.DEVNULL),
              subprocess.Popen(cli + ["estimator", "--scenario", str(SCENARIO), *client],
                               stderr=subprocess.DEVNULL)]

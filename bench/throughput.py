@@ -68,7 +68,7 @@ def live(satellites: list[int], orbits: float):
         cli = [sys.executable, "-m", "fdir.service.cli"]
         client = ["--mode", "client", "--connect", hub]
         scen = [a for p in paths for a in ("--scenario", p)]
-        procs = [subprocess.Popen(cli + ["diagnose", "--db", str(db), *client],
+        procs = [subprocess.Popen(cli + ["diagnose", "--db", str(db), "--create-db", *client],
                                   stderr=subprocess.DEVNULL),
                  subprocess.Popen(cli + ["estimator", *scen, *client], stderr=subprocess.DEVNULL)]
         duration = load(paths[0]).duration_s(orbits=orbits)

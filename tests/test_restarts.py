@@ -62,7 +62,7 @@ class _Loop:
                                    m["t_s"], m["excluded"]))
 
     def start(self, name):
-        args = {"diagnose": ["diagnose", "--db", str(self.db)],
+        args = {"diagnose": ["diagnose", "--db", str(self.db), "--create-db"],
                 "estimator": ["estimator", "--scenario", str(self.scenario), "--recovery",
                               "reset"],
                 "satellite": ["satellite", "--scenario", str(self.scenario), "--speed", SPEED]}
