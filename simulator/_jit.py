@@ -1,7 +1,9 @@
 """One place that sets how the per-step kernels are compiled.
 
 numba compiles the kernels once per machine and source version (cache=True keeps the machine
-code under ~/.cache/fdir/numba/<digest of the sources>, or under $NUMBA_CACHE_DIR). fastmath stays off so that a kernel gives the same bits as its Python reading.
+code under ~/.cache/fdir/numba/<digest of the sources>/kernels, or under $NUMBA_CACHE_DIR,
+wherever the package is installed). fastmath stays off so that a kernel gives the same bits
+as its Python reading.
 Setting FDIR_NO_JIT=1 runs the kernels as plain Python, for debugging.
 """
 
@@ -12,6 +14,7 @@ from pathlib import Path
 
 import numba
 from numba.core import types
+from numba.core.caching import CacheImpl, UserProvidedCacheLocator
 from numba.experimental import structref
 
 _DISABLED = os.environ.get("FDIR_NO_JIT") == "1"
@@ -30,6 +33,28 @@ def _source_digest() -> str:
 numba.config.CACHE_DIR = str(
     Path(os.environ.get("NUMBA_CACHE_DIR") or Path.home() / ".cache" / "fdir" / "numba")
     / _source_digest())
+
+
+class _PackageCacheLocator(UserProvidedCacheLocator):
+    """Caches this package's kernels in one folder of the digest-keyed CACHE_DIR, not in a
+    folder named after where the package is installed: the same sources installed elsewhere
+    (a wheel, another checkout) load the kernels compiled by the first instead of compiling
+    them again. numba still checks each file's content hash against the cache index."""
+
+    @classmethod
+    def get_suitable_cache_subpath(cls, py_file):
+        return "kernels"
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        if Path(py_file).resolve().parent != _HERE:
+            return None
+        return super().from_function(py_func, py_file)
+
+
+_HERE = Path(__file__).resolve().parent
+if _PackageCacheLocator not in CacheImpl._locator_classes:
+    CacheImpl._locator_classes.insert(0, _PackageCacheLocator)
 
 
 def njit(function):

@@ -150,6 +150,17 @@ def test_a_store_that_does_not_exist_is_refused_unless_created(tmp_path, command
     assert not db.exists()
 
 
+@pytest.mark.parametrize("problem", ["missing", "json5"])
+@pytest.mark.parametrize("command", [("satellite",), ("diagnose", "--create-db")])
+def test_a_zenoh_config_file_that_cannot_be_used_is_refused(tmp_path, command, problem):
+    config = tmp_path / "client.json5"
+    if problem == "json5":
+        config.write_text("{ mode: ")
+    _one_line_error(_fdir(*command, "--db", tmp_path / "a.db", "--zenoh-config", config)
+                    if command[0] == "diagnose" else _fdir(*command, "--zenoh-config", config),
+                    "cannot load Zenoh config", config.name)
+
+
 class _Process:
     """A real `fdir` process whose stderr lines are collected as they come."""
 
@@ -237,7 +248,10 @@ def test_api_prints_its_url_serves_and_stops_cleanly_on_a_signal(tmp_path, signu
         start = json.loads(run.wait_for("api started", 120))
         assert start["url"].startswith("http://127.0.0.1:") and start["url"] in start["message"]
         assert start["version"] and start["logger"] == "fdir.api"
-        assert httpx.get(f"{start['url']}/health", timeout=10).status_code == 200
+        health = httpx.get(f"{start['url']}/health", timeout=10)
+        # it serves, and says the truth: no diagnosis has reported to this store
+        assert health.status_code == 503
+        assert any("diagnos" in p for p in health.json()["problems"])
         assert run.stop(signum) == code
     finally:
         run.kill()

@@ -1,8 +1,8 @@
 """The wheel, as a user installs it: built from a copy of the checkout, installed into a fresh
 virtual environment, and its `fdir` run from an empty folder, where no checkout file is in
-reach. The environment shares one build and one numba cache across the module: a fresh
-install compiles the kernels once (they are cached per source path), and the demo's processes
-then load them."""
+reach. The environment shares one build across the module, and the user's numba cache: the
+kernels are cached by the digest of their sources, not by where they are installed, so the
+wheel loads the kernels its checkout compiled (and compiles them once if they are not there)."""
 
 from __future__ import annotations
 
@@ -34,8 +34,7 @@ class Installed:
     def __init__(self, wheel: Path, venv_dir: Path, home: Path):
         self.wheel, self.home = wheel, home
         self.bin = venv_dir / "bin"
-        self.env = {**os.environ, "NUMBA_CACHE_DIR": str(home / "numba-cache"),
-                    "TMPDIR": str(home / "tmp"), "PYTHONNOUSERSITE": "1"}
+        self.env = {**os.environ, "TMPDIR": str(home / "tmp"), "PYTHONNOUSERSITE": "1"}
         self.env.pop("PYTHONPATH", None)
         (home / "tmp").mkdir()
         self.cwd = home / "empty"
