@@ -151,7 +151,9 @@ def test_api_over_the_real_sqlite_file(demo):
                 break
             except httpx.TransportError:
                 time.sleep(0.1)
-        assert health.status_code == 200 and health.json()["status"] == "ok"
+        # the pass is over and its diagnosis gone: the store is fine, the snapshot stale
+        assert health.status_code == 503 and health.json()["status"] == "degraded"
+        assert health.json()["store"]["writable"] and not health.json()["diagnose"]["fresh"]
         assert health.json()["counters"]["samples"] > 0
         everything = httpx.get(f"{base}/alerts").json()
         assert everything["total"] >= 2
@@ -165,7 +167,11 @@ def test_api_over_the_real_sqlite_file(demo):
         assert all(a["opened_t_s"] >= sun[0]["opened_t_s"] + 1 for a in late["items"])
         one = httpx.get(f"{base}/alerts/{sun[0]['id']}").json()
         assert one["events"][0]["event"] == "opened" and one["commands"]
-        acked = httpx.post(f"{base}/alerts/{sun[0]['id']}/ack", json={"by": "test"}).json()
+        ack = f"{base}/alerts/{sun[0]['id']}/ack"
+        assert httpx.post(ack, json={"by": "test"}).status_code == 401
+        token = (work / "alerts.db.token").read_text().strip()
+        acked = httpx.post(ack, json={"by": "test"},
+                           headers={"Authorization": f"Bearer {token}"}).json()
         assert acked["acked"] is True and acked["acked_by"] == "test"
         assert httpx.get(f"{base}/alerts/nope").status_code == 404
         assert httpx.get(f"{base}/alerts", params={"severity": "BAD"}).status_code == 422
