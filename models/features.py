@@ -1,0 +1,285 @@
+"""The learned diagnosis's feature table: which features, their parameters, the columns' names
+and order, computed in batch over dataset passes and streaming one step at a time.
+
+Feature groups (thesis chapter 6 and the EKF's own consistency test):
+* `lof`: the rolling LOF of the measurement vector (magnetometer, sun sensor, horizon sensor)
+  against a nominal reference (thesis 6.1, models/lof.py), column `lof`; with a window also
+  `lof_window`, which is 1 (nominal) until the window holds more than k samples, so that
+  every row is finite;
+* `regression`: the regression innovation (thesis 6.2, models/regression_innovation.py): SAVMA
+  and the norm of each sensor's block of the standardised innovation (`regression_savma`,
+  `regression_e_<sensor>`, `regression_e_wheels`), the latter so that an isolator can tell
+  whose measurement departs from the dynamics;
+* `nis`: each sensor's EKF NIS (models/nis.py), 0 without a reading and capped at `NIS_CAP`
+  (a covariance that is not positive definite has an infinite NIS), with `has_<sensor>`, 1
+  where the sensor has a reading;
+* `raw`: the measurements themselves (magnetometer in tesla, unit vectors, wheel speeds).
+
+Feature parameters (the LOF reference, A and B of the regression) are fitted on the
+anomaly-free steps of nominal passes by `FittedFeatures.fit` and exported as JSON and arrays.
+The streaming state (the regression's innovation window, the LOF window) starts afresh with
+each pass: `table` computes each pass on its own and stacks the rows, and `FeatureStream`
+equals it row for row over one pass.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from fdir.telemetry import SENSORS
+
+from .lof import RollingLOF
+from .nis import SensorNIS
+from .regression_innovation import RegressionInnovation, control_torque_nm
+
+GROUPS = ("lof", "regression", "nis", "raw")
+NIS_CAP = 1e6
+_LOF_SENSORS = ("magnetometer", "sun_sensor", "horizon_sensor")
+_REGRESSION_BLOCKS = ("magnetometer", "sun_sensor", "horizon_sensor", "wheels")
+_SENSOR_INDEX = [SENSORS.index(s) for s in _LOF_SENSORS]
+_RAW = ("magnetometer_T", "sun_sensor", "horizon_sensor", "wheel_speed_rad_s")
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """Which feature groups, in the order of GROUPS, and their parameters."""
+
+    features: tuple = ("lof", "regression", "nis")
+    lof_k: int = 20
+    lof_window: int | None = None
+    lof_max_reference: int = 4000
+    regression_gain: float = 0.001
+    regression_window: int = 30
+
+    def __post_init__(self):
+        unknown = [f for f in self.features if f not in GROUPS]
+        if unknown or not self.features:
+            raise ValueError(f"unknown feature group(s) {', '.join(unknown) or '(none given)'}; "
+                             f"choose from {', '.join(GROUPS)}")
+        object.__setattr__(self, "features", tuple(g for g in GROUPS if g in self.features))
+
+    @property
+    def names(self) -> list[str]:
+        """Column names of the table, in order."""
+        names = []
+        if "lof" in self.features:
+            names += ["lof"] + (["lof_window"] if self.lof_window is not None else [])
+        if "regression" in self.features:
+            names += ["regression_savma"] + [f"regression_e_{b}" for b in _REGRESSION_BLOCKS]
+        if "nis" in self.features:
+            names += [f"nis_{s}" for s in SENSORS] + [f"has_{s}" for s in SENSORS]
+        if "raw" in self.features:
+            names += [f"{field}_{axis}" for field in _RAW for axis in "xyz"]
+        return names
+
+    def to_json(self) -> dict:
+        out = asdict(self)
+        out["features"] = list(self.features)
+        out["names"] = self.names
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict) -> "FeatureSpec":
+        data = dict(data)
+        names = data.pop("names", None)
+        spec = cls(**{**data, "features": tuple(data["features"])})
+        if names is not None and names != spec.names:
+            raise ValueError(f"feature names {names} do not follow from the specification "
+                             f"({spec.names})")
+        return spec
+
+
+def _lof_inputs(magnetometer_T, sun_sensor, horizon_sensor) -> np.ndarray:
+    return np.hstack([magnetometer_T, sun_sensor, horizon_sensor])
+
+
+def _regression_inputs(magnetometer_T, sun_sensor, horizon_sensor, wheel_speed_rad_s,
+                       sensor_valid, wheel_torque_nm, magnetorquer_dipole_am2):
+    """X: every sensor measurement with each column's validity, Y: the control torques."""
+    X = np.hstack([magnetometer_T, sun_sensor, horizon_sensor, wheel_speed_rad_s])
+    valid = np.hstack([np.repeat(sensor_valid[:, _SENSOR_INDEX], 3, axis=1),
+                       np.ones((len(X), 3), bool)])
+    Y = control_torque_nm(wheel_torque_nm, magnetorquer_dipole_am2, magnetometer_T)
+    return X, Y, valid
+
+
+def _pass_inputs(p):
+    return _regression_inputs(p.magnetometer_T, p.sun_sensor, p.horizon_sensor,
+                              p.wheel_speed_rad_s, p.sensor_valid, p.wheel_torque_nm,
+                              p.magnetorquer_dipole_am2)
+
+
+def _block_norms(innovations: np.ndarray) -> np.ndarray:
+    """(T, 4): the norm of each 3-channel block of the innovation."""
+    return np.linalg.norm(innovations.reshape(len(innovations), -1, 3), axis=2)
+
+
+def _nis_columns(nis: np.ndarray) -> np.ndarray:
+    has = ~np.isnan(nis)
+    return np.hstack([np.where(has, np.minimum(np.nan_to_num(nis, nan=0.0), NIS_CAP), 0.0),
+                      has.astype(float)])
+
+
+@dataclass
+class FittedFeatures:
+    """A specification with its fitted parameters."""
+
+    spec: FeatureSpec
+    lof: RollingLOF | None = None
+    regression: RegressionInnovation | None = None
+    nominal_samples: int = field(default=0)
+
+    @classmethod
+    def fit(cls, spec: FeatureSpec, passes) -> "FittedFeatures":
+        """Fit LOF and regression on the anomaly-free steps of `passes` (a step with an active
+        anomaly is left out of the LOF reference and of every regression pair it is in)."""
+        passes = list(passes)
+        nominal = [~p.anomalous for p in passes]
+        count = int(sum(m.sum() for m in nominal))
+        if count == 0:
+            raise ValueError("no anomaly-free steps to fit the feature parameters on")
+        lof = regression = None
+        if "lof" in spec.features:
+            X = np.vstack([_lof_inputs(p.magnetometer_T, p.sun_sensor, p.horizon_sensor)[m]
+                           for p, m in zip(passes, nominal)])
+            lof = RollingLOF(k=spec.lof_k, window=spec.lof_window,
+                             max_reference=spec.lof_max_reference).fit(X)
+        if "regression" in spec.features:
+            triples = []
+            for p, m in zip(passes, nominal):
+                X, Y, valid = _pass_inputs(p)
+                triples.append((X, Y, valid & m[:, None]))
+            regression = RegressionInnovation(gain=spec.regression_gain,
+                                              window=spec.regression_window).fit(triples)
+        return cls(spec=spec, lof=lof, regression=regression, nominal_samples=count)
+
+    @property
+    def names(self) -> list[str]:
+        return self.spec.names
+
+    def _pass_table(self, p) -> np.ndarray:
+        columns = []
+        if self.lof is not None:
+            X = _lof_inputs(p.magnetometer_T, p.sun_sensor, p.horizon_sensor)
+            if self.spec.lof_window is None:
+                columns.append(self.lof.score(X)[:, None])
+            else:
+                reference, own = self.lof.score(X)
+                columns.append(np.column_stack([reference, np.nan_to_num(own, nan=1.0)]))
+        if self.regression is not None:
+            innovations, savma = self.regression.transform(*_pass_inputs(p))
+            columns.append(np.column_stack([savma, _block_norms(innovations)]))
+        if "nis" in self.spec.features:
+            nis, _ = SensorNIS().transform(p.residual, p.covariance, p.innovation_valid,
+                                           p.applied)
+            columns.append(_nis_columns(nis))
+        if "raw" in self.spec.features:
+            columns.append(np.hstack([getattr(p, name) for name in _RAW]))
+        return np.hstack(columns)
+
+    def table(self, pass_or_passes) -> tuple[np.ndarray, list[str]]:
+        """(X (n, f), column names): every pass's rows, each pass computed from its start."""
+        passes = [pass_or_passes] if hasattr(pass_or_passes, "t_s") else list(pass_or_passes)
+        if not passes:
+            return np.empty((0, len(self.names))), self.names
+        return np.vstack([self._pass_table(p) for p in passes]), self.names
+
+    def stream(self) -> "FeatureStream":
+        return FeatureStream(self)
+
+    def to_arrays(self) -> tuple[dict, dict]:
+        """(JSON-able description, arrays named `<feature>.<array>`); `from_arrays` inverts."""
+        params, arrays = {"spec": self.spec.to_json(), "nominal_samples": self.nominal_samples}, {}
+        for name, model in (("lof", self.lof), ("regression", self.regression)):
+            if model is not None:
+                p, a = model.to_arrays()
+                params[name] = p
+                arrays.update({f"{name}.{key}": value for key, value in a.items()})
+        return params, arrays
+
+    @classmethod
+    def from_arrays(cls, params: dict, arrays: dict) -> "FittedFeatures":
+        spec = FeatureSpec.from_json(params["spec"])
+
+        def part(name):
+            return {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith(name + ".")}
+
+        lof = RollingLOF.from_arrays(params["lof"], part("lof")) \
+            if "lof" in spec.features else None
+        regression = RegressionInnovation.from_arrays(params["regression"], part("regression")) \
+            if "regression" in spec.features else None
+        return cls(spec=spec, lof=lof, regression=regression,
+                   nominal_samples=int(params.get("nominal_samples", 0)))
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_arrays()[0], sort_keys=True)
+
+
+class FeatureStream:
+    """One satellite's features, one step (its sensors, actuators and estimate messages) at a
+    time; `reset` at the start of a pass. Row k equals row k of `FittedFeatures.table`."""
+
+    def __init__(self, fitted: FittedFeatures):
+        self.fitted = fitted
+        self._nis = SensorNIS()
+        # private copies, so that streams of several satellites do not share state
+        params, arrays = fitted.to_arrays()
+        self._features = FittedFeatures.from_arrays(params, arrays)
+        self.reset()
+
+    def reset(self):
+        for model in (self._features.lof, self._features.regression):
+            if model is not None:
+                model.reset()
+
+    def update(self, sensors: dict, actuators: dict, estimate: dict) -> np.ndarray:
+        """The feature row (f,) of one step."""
+        spec = self.fitted.spec
+        magnetometer = np.asarray(sensors["magnetometer_T"], float)
+        sun = np.asarray(sensors["sun_sensor"], float)
+        horizon = np.asarray(sensors["horizon_sensor"], float)
+        wheel_speed = np.asarray(sensors["wheel_speed_rad_s"], float)
+        row = []
+        if self._features.lof is not None:
+            score = self._features.lof.score_one(np.concatenate([magnetometer, sun, horizon]))
+            if spec.lof_window is None:
+                row.append(score)
+            else:
+                reference, own = score
+                row += [reference, 1.0 if np.isnan(own) else own]
+        if self._features.regression is not None:
+            valid = np.array([[sensors["magnetometer_valid"], sensors["horizon_sensor_valid"],
+                               sensors["sun_sensor_valid"], len(sensors["star_tracker"]) == 2]])
+            X, Y, valid_x = _regression_inputs(
+                magnetometer[None], sun[None], horizon[None], wheel_speed[None], valid,
+                np.asarray(actuators["wheel_torque_nm"], float)[None],
+                np.asarray(actuators["magnetorquer_dipole_am2"], float)[None])
+            e, savma = self._features.regression.update(X[0], Y[0], valid_x[0])
+            row += [savma, *_block_norms(e[None])[0]]
+        if "nis" in spec.features:
+            nis, _ = self._nis.update(estimate)
+            row += list(_nis_columns(nis[None])[0])
+        if "raw" in spec.features:
+            row += [*magnetometer, *sun, *horizon, *wheel_speed]
+        return np.asarray(row, dtype=float)
+
+
+def targets(pass_or_passes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Labels row for row with `table`: anomalous (n,) bool, the sensors an active anomaly
+    affects (n, 4) bool in SENSORS order, and the anomaly kind (n,) str, 'none' where no
+    anomaly is active (the first active one in the pass's label order where several are)."""
+    passes = [pass_or_passes] if hasattr(pass_or_passes, "t_s") else list(pass_or_passes)
+    y, sensors, kinds = [], [], []
+    for p in passes:
+        y.append(p.anomalous)
+        sensors.append(p.sensor_anomalous)
+        kind = np.full(len(p), "none", dtype=object)
+        for j in reversed(range(len(p.labels))):
+            kind[p.label_active[:, j]] = p.labels[j][0]
+        kinds.append(kind)
+    if not passes:
+        return np.zeros(0, bool), np.zeros((0, len(SENSORS)), bool), np.zeros(0, object)
+    return np.concatenate(y), np.vstack(sensors), np.concatenate(kinds).astype(str)
