@@ -1,0 +1,54 @@
+"""ONNX export of the scikit-learn estimators (skl2onnx) and their inference through
+onnxruntime, so that a bundle holds no pickle and the served model is the exported one.
+
+ONNX tree and SVM operators compute in float32: inputs are cast to float32 on both sides of a
+comparison (scikit-learn's trees do so themselves), and scores agree to float32 precision.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+_OPSET = 17
+
+
+def to_onnx(estimator, n_features: int) -> bytes:
+    """The serialised ONNX graph of a fitted estimator with one float input `X` (n, f);
+    classifiers return probabilities as a tensor (no ZipMap)."""
+    from skl2onnx import convert_sklearn
+    from skl2onnx.common.data_types import FloatTensorType
+
+    final = estimator.steps[-1][1] if hasattr(estimator, "steps") else estimator
+    options = {id(final): {"zipmap": False}} if hasattr(final, "classes_") else None
+    with warnings.catch_warnings():
+        # the converter reads SVC's deprecated probA_/probB_ even without probabilities
+        warnings.simplefilter("ignore", FutureWarning)
+        model = convert_sklearn(estimator,
+                                initial_types=[("X", FloatTensorType([None, n_features]))],
+                                target_opset={"": _OPSET, "ai.onnx.ml": 3}, options=options)
+    return model.SerializeToString()
+
+
+class OnnxModel:
+    """An onnxruntime session over one exported graph; `run(X)` gives its outputs by name."""
+
+    def __init__(self, serialized: bytes):
+        import onnxruntime
+
+        options = onnxruntime.SessionOptions()
+        # one thread: the diagnosis scores one sample at a time beside other processes
+        options.intra_op_num_threads = 1
+        options.inter_op_num_threads = 1
+        self.session = onnxruntime.InferenceSession(serialized, options,
+                                                    providers=["CPUExecutionProvider"])
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1 or len(inputs[0].shape) != 2:
+            raise ValueError("expected one 2-D input")
+        self.n_features = inputs[0].shape[1]
+        self.output_names = [o.name for o in self.session.get_outputs()]
+
+    def run(self, X) -> dict:
+        X = np.ascontiguousarray(X, dtype=np.float32)
+        return dict(zip(self.output_names, self.session.run(None, {"X": X})))
