@@ -1,0 +1,195 @@
+"""Model bundles: a folder holding a trained diagnosis (features, detector, isolator) without
+pickle, and its `model.json` card.
+
+Files: `features.json` and `features.npz` (the feature specification and fitted parameters:
+the LOF reference, the regression's A, B, c), `detector.onnx` for a scikit-learn detector or
+`detector.isotree` (isotree's own serialisation) for the extended isolation forest, and one
+`isolator.<output>.onnx` per isolator classifier. The card says what the bundle is: name and
+version, the detector and isolator with their hyper-parameters and exported state, the
+feature specification, the training data, library versions, validation metrics, creation
+time and, for every file, its size, sha256 and declared shapes (the ONNX input width, each
+array's shape). `load` checks all of it against the files and refuses a mismatch with a
+`BundleError` naming the file; the loaded detector and isolator predict through onnxruntime
+(isotree for the extended forest).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import platform
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from .detectors import DETECTORS, canonical_json
+from .features import FittedFeatures
+from .isolators import ISOLATORS
+
+FORMAT = "fdir-bundle/1"
+CARD = "model.json"
+_LIBRARIES = ("numpy", "scikit-learn", "skl2onnx", "onnx", "onnxruntime", "isotree")
+
+
+class BundleError(ValueError):
+    """A bundle that cannot be loaded; the message says which file and why."""
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _npz_bytes(arrays: dict) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, **{k: np.asarray(v) for k, v in arrays.items()})
+    return buffer.getvalue()
+
+
+def _onnx_input_width(data: bytes):
+    import onnx
+
+    graph = onnx.load_from_string(data).graph
+    dims = graph.input[0].type.tensor_type.shape.dim
+    return [d.dim_value if d.HasField("dim_value") else None for d in dims]
+
+
+def library_versions() -> dict:
+    versions = {"python": platform.python_version()}
+    for name in _LIBRARIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def bundle_version(features: FittedFeatures, detector, isolator) -> str:
+    params, arrays = features.to_arrays()
+    h = hashlib.sha256(canonical_json(params).encode())
+    for key in sorted(arrays):
+        h.update(key.encode())
+        h.update(np.ascontiguousarray(arrays[key]).tobytes())
+    h.update(f"{detector.name}/{detector.version}|{isolator.name}/{isolator.version}".encode())
+    return h.hexdigest()[:12]
+
+
+def save(out_dir, features: FittedFeatures, detector, isolator, training: dict,
+         validation: dict) -> dict:
+    """Write the bundle folder; returns the card."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if detector.feature_names_ != features.names or isolator.feature_names_ != features.names:
+        raise ValueError("detector, isolator and features disagree on the feature columns")
+    params, arrays = features.to_arrays()
+    detector_state, detector_files = detector.export()
+    isolator_state, isolator_files = isolator.export()
+    files = {"features.json": json.dumps(params, indent=2, sort_keys=True).encode(),
+             "features.npz": _npz_bytes(arrays), **detector_files, **isolator_files}
+    described = {}
+    for name, data in files.items():
+        (out_dir / name).write_bytes(data)
+        entry = {"sha256": _sha256(data), "bytes": len(data)}
+        if name.endswith(".onnx"):
+            entry["input_shape"] = _onnx_input_width(data)
+        if name.endswith(".npz"):
+            entry["arrays"] = {k: list(np.shape(v)) for k, v in arrays.items()}
+        described[name] = entry
+    card = {
+        "format": FORMAT,
+        "name": f"{detector.name}+{isolator.name}",
+        "version": bundle_version(features, detector, isolator),
+        "created_utc": datetime.now(timezone.utc).isoformat().replace("+00:00", "Z"),
+        "features": features.spec.to_json(),
+        "detector": {"name": detector.name, "version": detector.version, **detector_state},
+        "isolator": {"name": isolator.name, "version": isolator.version, **isolator_state},
+        "training": training,
+        "validation": validation,
+        "libraries": library_versions(),
+        "files": described,
+    }
+    (out_dir / CARD).write_text(json.dumps(card, indent=2, default=float) + "\n")
+    return card
+
+
+@dataclass
+class Bundle:
+    """A loaded bundle: the card and the models it describes."""
+
+    path: Path
+    card: dict
+    features: FittedFeatures
+    detector: object
+    isolator: object
+
+    @property
+    def name(self) -> str:
+        return self.card["name"]
+
+    @property
+    def version(self) -> str:
+        return self.card["version"]
+
+
+def _read_files(path: Path, card: dict) -> dict:
+    files = {}
+    for name, entry in card["files"].items():
+        file = path / name
+        try:
+            data = file.read_bytes()
+        except FileNotFoundError:
+            raise BundleError(f"{file}: listed in {CARD} but missing") from None
+        if _sha256(data) != entry["sha256"]:
+            raise BundleError(f"{file}: sha256 {_sha256(data)[:12]}... differs from the card's "
+                              f"{entry['sha256'][:12]}...; the bundle was changed after "
+                              f"training, train it again")
+        if "input_shape" in entry and _onnx_input_width(data) != entry["input_shape"]:
+            raise BundleError(f"{file}: input shape {_onnx_input_width(data)}, the card "
+                              f"declares {entry['input_shape']}")
+        files[name] = data
+    return files
+
+
+def load(path) -> Bundle:
+    """Read and check a bundle folder; raises BundleError on any mismatch."""
+    path = Path(path)
+    try:
+        card = json.loads((path / CARD).read_text())
+    except FileNotFoundError:
+        raise BundleError(f"{path / CARD}: no model card; is {path} a bundle written by "
+                          f"`fdir train`?") from None
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{path / CARD}: not JSON ({exc})") from None
+    if card.get("format") != FORMAT:
+        raise BundleError(f"{path / CARD}: format {card.get('format')!r}, expected {FORMAT!r}")
+    files = _read_files(path, card)
+    with np.load(io.BytesIO(files["features.npz"]), allow_pickle=False) as stored:
+        arrays = {k: stored[k] for k in stored.files}
+    declared = card["files"]["features.npz"].get("arrays", {})
+    shapes = {k: list(v.shape) for k, v in arrays.items()}
+    if shapes != declared:
+        raise BundleError(f"{path / 'features.npz'}: arrays {shapes}, the card declares "
+                          f"{declared}")
+    try:
+        features = FittedFeatures.from_arrays(json.loads(files["features.json"]), arrays)
+        if features.spec.to_json() != card["features"]:
+            raise ValueError("features.json's specification differs from the card's")
+        detector_card, isolator_card = card["detector"], card["isolator"]
+        if detector_card["name"] not in DETECTORS or isolator_card["name"] not in ISOLATORS:
+            raise ValueError(f"unknown detector {detector_card['name']!r} or isolator "
+                             f"{isolator_card['name']!r}")
+        detector = DETECTORS[detector_card["name"]].load(detector_card, files)
+        isolator = ISOLATORS[isolator_card["name"]].load(isolator_card, files)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise BundleError(f"{path}: {exc}") from None
+    for label, model in (("detector", detector), ("isolator", isolator)):
+        if model.feature_names_ != features.names:
+            raise BundleError(f"{path / CARD}: the {label}'s feature columns differ from the "
+                              f"feature specification's")
+        if model.version != card[label]["version"]:
+            raise BundleError(f"{path / CARD}: the {label} loads as version {model.version}, "
+                              f"the card says {card[label]['version']}")
+    return Bundle(path=path, card=card, features=features, detector=detector, isolator=isolator)
