@@ -243,6 +243,27 @@ def _demo(args) -> int:
     return 0
 
 
+def _train(args) -> int:
+    from fdir.models.bundle import BundleError
+
+    from .passes import PassError
+    from .train import TrainError, train
+
+    started = time.perf_counter()
+    try:
+        card = train(args.dataset, args.detector, args.isolator, args.out,
+                     features=[f.strip() for f in args.features.split(",") if f.strip()],
+                     validation_seeds=args.validation_seeds, quiet=args.quiet)
+    except (PassError, TrainError, BundleError) as exc:
+        print(f"fdir train: {exc}", file=sys.stderr)
+        return 2
+    detection = card["validation"]["detector"]
+    print(f"{card['name']} {card['version']} written to {args.out} in "
+          f"{time.perf_counter() - started:.1f} s; validation accuracy {detection['accuracy']:.4f}, "
+          f"precision {detection['precision']}, recall {detection['recall']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fdir", description="Streaming FDIR for CubeSat ADCS")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -347,6 +368,19 @@ def build_parser() -> argparse.ArgumentParser:
     anomalies.add_argument("--seed", type=int, default=1)
     anomalies.add_argument("--quiet", action="store_true")
     anomalies.set_defaults(handler=_report)
+
+    node = commands.add_parser("train", help="train a detector and an isolator into a bundle")
+    node.add_argument("--dataset", required=True, help="a dataset written by `fdir dataset`")
+    node.add_argument("--detector", required=True, help="decision-tree, random-forest, svm, "
+                      "isolation-forest, extended-isolation-forest, lof or innovation-chi2")
+    node.add_argument("--isolator", required=True, help="decision-tree, random-forest or svm")
+    node.add_argument("--features", default="lof,regression,nis",
+                      help="comma-separated feature groups: lof, regression, nis, raw")
+    node.add_argument("--validation-seeds", type=int, nargs="+",
+                      help="seeds held out for validation (default: the largest)")
+    node.add_argument("--out", required=True, help="bundle directory to write")
+    node.add_argument("--quiet", action="store_true")
+    node.set_defaults(handler=_train)
     return parser
 
 

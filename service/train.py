@@ -1,0 +1,183 @@
+"""Training a diagnosis bundle from a dataset (`fdir train`).
+
+The passes are split by seed and epoch, never by shuffled samples: the validation passes are
+those of the validation seeds (by default the dataset's largest seed), and a training pass
+that shares an epoch with a validation pass is left out, so that no validation sample has a
+sibling of the same geometry in training. The feature parameters (LOF reference, regression
+A and B) are fitted on the anomaly-free steps of the training passes, the detector and the
+isolator on the training passes' feature table, and the validation metrics are computed pass
+by pass (a stateful detector starts afresh with each).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from fdir.models import bundle
+from fdir.models.detectors import DETECTORS
+from fdir.models.features import FeatureSpec, FittedFeatures, targets
+from fdir.models.isolators import ISOLATORS
+from fdir.telemetry import SENSORS
+
+from .passes import read_dataset
+
+log = logging.getLogger(__name__)
+
+
+class TrainError(ValueError):
+    """Training input that cannot be used; the message says what to change."""
+
+
+def split(passes, validation_seeds=None) -> tuple[list, list, list]:
+    """(training, validation, left out): validation are the passes of `validation_seeds`
+    (default: the largest seed), training the others except those sharing an epoch with a
+    validation pass."""
+    seeds = sorted({p.seed for p in passes})
+    if validation_seeds is None:
+        if len(seeds) < 2:
+            raise TrainError(f"the dataset has one seed ({seeds[0] if seeds else 'none'}); "
+                             f"a validation split by seed needs at least two (fdir dataset "
+                             f"--seeds 2)")
+        validation_seeds = [seeds[-1]]
+    validation_seeds = set(validation_seeds)
+    validation = [p for p in passes if p.seed in validation_seeds]
+    epochs = {p.epoch for p in validation}
+    rest = [p for p in passes if p.seed not in validation_seeds]
+    training = [p for p in rest if p.epoch not in epochs]
+    left_out = [p for p in rest if p.epoch in epochs]
+    if not validation:
+        raise TrainError(f"no pass has a validation seed {sorted(validation_seeds)} "
+                         f"(seeds in the dataset: {seeds})")
+    if not training:
+        raise TrainError("no training pass is left: every other pass has a validation seed or "
+                         "shares an epoch with a validation pass")
+    return training, validation, left_out
+
+
+def _ratio(numerator, denominator):
+    return float(numerator / denominator) if denominator else None
+
+
+def sample_metrics(truth: np.ndarray, predicted: np.ndarray) -> dict:
+    """Accuracy, precision and recall of per-sample binary decisions (None where undefined)."""
+    truth, predicted = np.asarray(truth, bool), np.asarray(predicted, bool)
+    tp = int((truth & predicted).sum())
+    return {"samples": int(truth.size), "accuracy": _ratio((truth == predicted).sum(), truth.size),
+            "precision": _ratio(tp, predicted.sum()), "recall": _ratio(tp, truth.sum())}
+
+
+def _describe(passes) -> dict:
+    return {"passes": [{"file": p.file, "scenario": p.scenario, "seed": p.seed, "epoch": p.epoch,
+                        "steps": len(p)} for p in passes],
+            "scenarios": sorted({Path(p.scenario).stem for p in passes}),
+            "seeds": sorted({p.seed for p in passes}),
+            "epochs": sorted({p.epoch for p in passes}),
+            "samples": int(sum(len(p) for p in passes))}
+
+
+def validate(features: FittedFeatures, detector, isolator, passes) -> dict:
+    """The detector's and isolator's per-sample metrics on `passes`."""
+    y_all, predicted, sensors_true, sensors_pred, kinds_true, kinds_pred = [], [], [], [], [], []
+    for p in passes:
+        X, _ = features.table(p)
+        y, sensors, kinds = targets(p)
+        detector.reset()
+        predicted.append(detector.predict(X))
+        s, k = isolator.predict(X)
+        y_all.append(y)
+        sensors_true.append(sensors)
+        sensors_pred.append(s)
+        kinds_true.append(kinds)
+        kinds_pred.append(k)
+    y, predicted = np.concatenate(y_all), np.concatenate(predicted)
+    sensors_true, sensors_pred = np.vstack(sensors_true), np.vstack(sensors_pred)
+    kinds_true, kinds_pred = np.concatenate(kinds_true), np.concatenate(kinds_pred)
+    return {
+        "detector": sample_metrics(y, predicted),
+        "isolator": {
+            "sensors": sample_metrics(sensors_true.ravel(), sensors_pred.ravel()),
+            "sensors_exact": _ratio((sensors_true == sensors_pred).all(axis=1).sum(), len(y)),
+            "by_sensor": {s: sample_metrics(sensors_true[:, j], sensors_pred[:, j])
+                          for j, s in enumerate(SENSORS)},
+            "kind_accuracy": _ratio((kinds_true == kinds_pred).sum(), len(y)),
+        },
+    }
+
+
+def train(dataset_dir, detector: str, isolator: str, out_dir,
+          features=("lof", "regression", "nis"), validation_seeds=None,
+          detector_params: dict | None = None, isolator_params: dict | None = None,
+          quiet: bool = False) -> dict:
+    """Fit features, detector and isolator on a dataset and write a bundle; returns its card."""
+    if detector not in DETECTORS:
+        raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
+    if isolator not in ISOLATORS:
+        raise TrainError(f"unknown isolator {isolator!r}; choose from {', '.join(ISOLATORS)}")
+    try:
+        spec = FeatureSpec(features=tuple(features))
+        detector_model = DETECTORS[detector](**(detector_params or {}))
+        isolator_model = ISOLATORS[isolator](**(isolator_params or {}))
+    except (TypeError, ValueError) as exc:
+        raise TrainError(str(exc)) from None
+    dataset_dir = Path(dataset_dir)
+    timings, started = {}, {}
+    # no bar where stderr is not a terminal, and none left behind: an error stays one line
+    with tqdm(total=6, unit="stage", desc="train", disable=True if quiet else None,
+              leave=False) as bar:
+        def stage(name):
+            bar.set_postfix_str(name)
+            started[name] = time.perf_counter()
+
+        def done(name):
+            timings[name] = time.perf_counter() - started[name]
+            log.info("train: %s took %.2f s", name, timings[name])
+            bar.update(1)
+
+        stage("read")
+        passes = read_dataset(dataset_dir)
+        index_sha256 = hashlib.sha256((dataset_dir / "index.json").read_bytes()).hexdigest()
+        training, validation, left_out = split(passes, validation_seeds)
+        done("read")
+
+        stage("features")
+        try:
+            fitted = FittedFeatures.fit(spec, training)
+        except ValueError as exc:
+            raise TrainError(f"cannot fit the features on the training passes: {exc}") from None
+        X, names = fitted.table(training)
+        y, sensors, kinds = targets(training)
+        done("features")
+
+        stage("detector")
+        try:
+            detector_model.fit(X, y, feature_names=names)
+        except ValueError as exc:
+            raise TrainError(f"cannot train the {detector} detector: {exc}") from None
+        done("detector")
+
+        stage("isolator")
+        isolator_model.fit(X, sensors, kinds, feature_names=names)
+        done("isolator")
+
+        stage("validate")
+        metrics = validate(fitted, detector_model, isolator_model, validation)
+        done("validate")
+
+        stage("export")
+        card = bundle.save(out_dir, fitted, detector_model, isolator_model, training={
+            "dataset": str(dataset_dir), "index_sha256": index_sha256,
+            "split": {"rule": "validation: the passes of the validation seeds; training: the "
+                              "other passes that share no epoch with a validation pass",
+                      "validation_seeds": sorted({p.seed for p in validation})},
+            "training": _describe(training), "validation": _describe(validation),
+            "left_out": [p.file for p in left_out], "nominal_samples": fitted.nominal_samples,
+            "timings_s": {k: round(v, 3) for k, v in timings.items()},
+        }, validation=metrics)
+        done("export")
+    return card
