@@ -1,0 +1,339 @@
+"""Feature table, detectors, isolators, bundles and `fdir train` on a small dataset simulated
+here: six short passes (a magnetometer bias, horizon-sensor noise, nominal; seeds 1 and 2,
+epochs spread over the year as `fdir dataset` plans them)."""
+
+import hashlib
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from fdir.models import bundle
+from fdir.models.baseline import InnovationChiSquare
+from fdir.models.checks import check_detector, check_isolator
+from fdir.models.detectors import DETECTORS, ChiSquareDetector
+from fdir.models.features import FeatureSpec, FittedFeatures, targets
+from fdir.models.isolators import ISOLATORS
+from fdir.service.dataset import plan, run_pass
+from fdir.service.passes import read_dataset
+from fdir.service.train import split, train
+from fdir.telemetry import SENSORS
+from test_features import messages_by_step
+
+ORBITS = 0.2
+SCENARIOS = {
+    "mag_bias": """[satellite]\nid = "cubesat-magbias"\n[[anomaly]]\nkind = "bias"
+sensor = "magnetometer"\nbias_deg = 8.0\nstart_s = 300\nduration_s = 500\n""",
+    "horizon_noise": """[satellite]\nid = "cubesat-hnoise"\n[[anomaly]]\nkind = "noise"
+sensor = "horizon_sensor"\nnoise_factor = 10.0\nstart_s = 400\nduration_s = 500\n""",
+    "plain": """[satellite]\nid = "cubesat-plain"\n""",
+}
+FAST = {"random-forest": {"n_estimators": 15}, "svm": {"max_samples": 800},
+        "isolation-forest": {"n_estimators": 50}, "extended-isolation-forest": {"ntrees": 50}}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("models")
+    paths = []
+    for name, text in SCENARIOS.items():
+        paths.append(root / f"{name}.toml")
+        paths[-1].write_text(text)
+    out = root / "data"
+    out.mkdir()
+    entries = [run_pass(p, str(out)) for p in plan([str(p) for p in paths], 2, ORBITS)]
+    (out / "index.json").write_text(json.dumps({"format": "fdir-dataset/1", "passes": entries}))
+    return out
+
+
+@pytest.fixture(scope="module")
+def passes(dataset):
+    return read_dataset(dataset)
+
+
+@pytest.fixture(scope="module")
+def fitted(passes):
+    training, _, _ = split(passes)
+    return FittedFeatures.fit(FeatureSpec(), training)
+
+
+@pytest.fixture(scope="module")
+def tables(passes, fitted):
+    """Training rows: the nominal passes', then the anomalous passes' with their labels."""
+    training, _, _ = split(passes)
+    nominal = [p for p in training if not p.labels]
+    anomalous = [p for p in training if p.labels]
+    X_nominal, names = fitted.table(nominal)
+    X_anomalous, _ = fitted.table(anomalous)
+    return {"X_nominal": X_nominal, "X_anomalous": X_anomalous, "names": names,
+            "nominal": targets(nominal), "anomalous": targets(anomalous)}
+
+
+# --- features --------------------------------------------------------------------------------
+
+def test_the_dataset_has_what_the_tests_need(passes):
+    assert [(p.seed, tuple(k for k, _ in p.labels)) for p in passes] == [
+        (1, ("bias",)), (2, ("bias",)), (1, ("noise",)), (2, ("noise",)), (1, ()), (2, ())]
+    assert len({p.epoch for p in passes}) == 6
+    for p in passes[:4]:
+        assert 0.3 < p.anomalous.mean() < 0.5
+
+
+def test_feature_spec_names_and_json():
+    spec = FeatureSpec(features=("nis", "lof"), lof_window=40, lof_k=10)
+    assert spec.features == ("lof", "nis")  # the canonical order
+    assert spec.names[:2] == ["lof", "lof_window"]
+    assert spec.names[2:] == [f"nis_{s}" for s in SENSORS] + [f"has_{s}" for s in SENSORS]
+    again = FeatureSpec.from_json(json.loads(json.dumps(spec.to_json())))
+    assert again == spec and again.names == spec.names
+    with pytest.raises(ValueError, match="unknown feature group.*bogus"):
+        FeatureSpec(features=("lof", "bogus"))
+    bad = spec.to_json()
+    bad["names"] = bad["names"][::-1]
+    with pytest.raises(ValueError, match="do not follow"):
+        FeatureSpec.from_json(bad)
+
+
+def test_feature_stream_equals_the_table_and_parameters_round_trip(dataset, passes, tmp_path):
+    spec = FeatureSpec(features=("lof", "regression", "nis", "raw"), lof_k=10, lof_window=40)
+    training, _, _ = split(passes)
+    features = FittedFeatures.fit(spec, training)
+    bias = passes[1]  # a validation pass
+    X, names = features.table(bias)
+    assert X.shape == (len(bias), len(names)) and np.isfinite(X).all()
+    raw = messages_by_step(dataset / bias.file)
+    stream = features.stream()
+    streamed = np.array([stream.update(raw["sensors"][k], raw["actuators"][k],
+                                       raw["estimate"][k]) for k in map(int, bias.sequence)])
+    assert np.abs(streamed - X).max() < 1e-9
+    stream.reset()
+    k = int(bias.sequence[0])
+    assert np.abs(stream.update(raw["sensors"][k], raw["actuators"][k], raw["estimate"][k])
+                  - X[0]).max() < 1e-9
+    # two passes stack, each from its own start
+    both, _ = features.table([bias, passes[3]])
+    assert np.array_equal(both[:len(bias)], X)
+    assert np.array_equal(both[len(bias):], features.table(passes[3])[0])
+
+    params, arrays = features.to_arrays()
+    np.savez(tmp_path / "f.npz", **arrays)
+    with np.load(tmp_path / "f.npz", allow_pickle=False) as stored:
+        again = FittedFeatures.from_arrays(json.loads(json.dumps(params)), dict(stored))
+    assert np.array_equal(again.table(bias)[0], X)
+    # the anomaly-free steps only entered the fit
+    assert features.nominal_samples == sum(int((~p.anomalous).sum()) for p in training)
+
+
+def test_features_see_the_anomalies(passes, fitted):
+    """Held-out passes: the magnetometer's NIS and regression innovation rise with its bias,
+    the horizon sensor's with its noise (the NIS by a factor of 40 or more here, the
+    innovation by 2 to 3)."""
+    names = fitted.names
+    for p, sensor in ((passes[1], "magnetometer"), (passes[3], "horizon_sensor")):
+        X, _ = fitted.table(p)
+        active = p.anomalous
+        for column, factor in ((f"nis_{sensor}", 10.0), (f"regression_e_{sensor}", 1.5)):
+            j = names.index(column)
+            assert np.median(X[active, j]) > factor * np.median(X[~active, j]), column
+
+
+# --- detectors and isolators ------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", sorted(DETECTORS))
+def test_detector_contract(name, tables):
+    X_nominal, X_anomalous, names = tables["X_nominal"], tables["X_anomalous"], tables["names"]
+    y = tables["anomalous"][0]
+    model = DETECTORS[name](**FAST.get(name, {}))
+    check_detector(model, X_nominal, X_anomalous, y, feature_names=names)
+    scores = model.score(X_anomalous) if not model.stateful else \
+        np.array([model.step(row).score for row in X_anomalous])
+    # the anomalous samples score higher than the nominal ones, on the training data at least
+    assert np.median(scores[y]) > np.median(scores[~y])
+
+
+def test_chi_square_detector_on_the_table_is_the_baseline_on_the_messages(dataset, passes,
+                                                                           fitted):
+    bias = passes[1]
+    estimates = messages_by_step(dataset / bias.file)["estimate"]
+    X, names = fitted.table(bias)
+    wrapped = ChiSquareDetector().fit(X, feature_names=names)
+    baseline = InnovationChiSquare()
+    failing = [baseline.update(estimates[int(k)]).failing for k in bias.sequence]
+    verdicts = [wrapped.step(row) for row in X]
+    assert [set(v.implicated) for v in verdicts] == failing
+    assert any(failing)
+
+
+@pytest.mark.parametrize("name", sorted(ISOLATORS))
+def test_isolator_contract(name, tables):
+    X = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
+    sensors = np.vstack([tables["nominal"][1], tables["anomalous"][1]])
+    kinds = np.concatenate([tables["nominal"][2], tables["anomalous"][2]])
+    model = ISOLATORS[name](**FAST.get(name, {}))
+    check_isolator(model, X, sensors, kinds, feature_names=tables["names"])
+    assert set(model.kinds_) == {"none", "bias", "noise"}
+    predicted, predicted_kinds = model.predict(X)
+    # on its training data it names the right sensors and kind most of the time
+    assert (predicted == sensors).all(axis=1).mean() > 0.9
+    assert (predicted_kinds == kinds).mean() > 0.9
+
+
+# --- bundles ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("detector,isolator", [("random-forest", "svm"),
+                                               ("isolation-forest", "decision-tree"),
+                                               ("extended-isolation-forest", "random-forest")])
+def test_bundle_predicts_through_onnxruntime_as_the_fitted_models(detector, isolator, passes,
+                                                                   fitted, tables, tmp_path):
+    X_train = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
+    y = np.concatenate([tables["nominal"][0], tables["anomalous"][0]])
+    sensors = np.vstack([tables["nominal"][1], tables["anomalous"][1]])
+    kinds = np.concatenate([tables["nominal"][2], tables["anomalous"][2]])
+    det = DETECTORS[detector](**FAST.get(detector, {})).fit(X_train, y,
+                                                             feature_names=tables["names"])
+    iso = ISOLATORS[isolator](**FAST.get(isolator, {})).fit(X_train, sensors, kinds,
+                                                             feature_names=tables["names"])
+    card = bundle.save(tmp_path / "b", fitted, det, iso, training={"dataset": "test"},
+                       validation={})
+    loaded = bundle.load(tmp_path / "b")
+    assert loaded.version == card["version"] and loaded.name == f"{detector}+{isolator}"
+    assert loaded.detector.version == det.version and loaded.isolator.version == iso.version
+    if detector != "extended-isolation-forest":
+        assert loaded.detector.session_ is not None and loaded.detector.estimator_ is None
+    assert all(o.session is not None or o.constant is not None
+               for o in loaded.isolator.sensor_outputs_)
+    # held-out passes, through the loaded features too
+    X, _ = loaded.features.table(passes[1::2])
+    assert np.array_equal(X, fitted.table(passes[1::2])[0])
+    scores, again = det.score(X), loaded.detector.score(X)
+    np.testing.assert_allclose(again, scores, rtol=1e-5, atol=1e-5)
+    clear = np.abs(scores - det.threshold_) > 1e-4
+    assert np.array_equal(loaded.detector.predict(X)[clear], det.predict(X)[clear])
+    for a, b in zip(loaded.isolator.predict(X), iso.predict(X)):
+        assert np.array_equal(a, b)
+    np.testing.assert_allclose(loaded.isolator.score(X), iso.score(X), rtol=1e-5, atol=1e-5)
+    # the card: what the bundle holds, with the sha256 of every file
+    assert card["features"]["names"] == tables["names"]
+    assert card["detector"]["params"] == det.get_params()
+    assert set(card["files"]) == {p.name for p in (tmp_path / "b").iterdir()} - {"model.json"}
+    for name, entry in card["files"].items():
+        data = (tmp_path / "b" / name).read_bytes()
+        assert not data.startswith(b"\x80")
+        if name.endswith(".onnx"):
+            assert entry["input_shape"] == [None, len(tables["names"])]
+    assert {"numpy", "scikit-learn", "skl2onnx", "onnxruntime", "isotree"} <= set(
+        card["libraries"])
+
+
+def test_a_changed_bundle_is_refused(fitted, tables, tmp_path):
+    X_train = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
+    y = np.concatenate([tables["nominal"][0], tables["anomalous"][0]])
+    sensors = np.vstack([tables["nominal"][1], tables["anomalous"][1]])
+    kinds = np.concatenate([tables["nominal"][2], tables["anomalous"][2]])
+    det = DETECTORS["decision-tree"]().fit(X_train, y, feature_names=tables["names"])
+    iso = ISOLATORS["decision-tree"]().fit(X_train, sensors, kinds, feature_names=tables["names"])
+    path = tmp_path / "b"
+    bundle.save(path, fitted, det, iso, training={}, validation={})
+    bundle.load(path)
+    card = json.loads((path / "model.json").read_text())
+
+    onnx = path / "detector.onnx"
+    original = onnx.read_bytes()
+    onnx.write_bytes(original[:-1] + bytes([original[-1] ^ 1]))
+    with pytest.raises(bundle.BundleError, match="detector.onnx: sha256 .* differs"):
+        bundle.load(path)
+    onnx.unlink()
+    with pytest.raises(bundle.BundleError, match="detector.onnx: listed in model.json but missing"):
+        bundle.load(path)
+    onnx.write_bytes(original)
+
+    changed = json.loads(json.dumps(card))
+    changed["files"]["features.npz"]["arrays"]["lof.reference"][0] += 1
+    (path / "model.json").write_text(json.dumps(changed))
+    with pytest.raises(bundle.BundleError, match="features.npz: arrays .* the card declares"):
+        bundle.load(path)
+    changed = json.loads(json.dumps(card))
+    changed["files"]["detector.onnx"]["input_shape"] = [None, 3]
+    (path / "model.json").write_text(json.dumps(changed))
+    with pytest.raises(bundle.BundleError, match="detector.onnx: input shape"):
+        bundle.load(path)
+    changed = json.loads(json.dumps(card))
+    changed["detector"]["params"]["max_depth"] = 3
+    (path / "model.json").write_text(json.dumps(changed))
+    with pytest.raises(bundle.BundleError, match="detector loads as version"):
+        bundle.load(path)
+    (path / "model.json").write_text(json.dumps(card))
+    assert bundle.load(path).version == card["version"]
+    with pytest.raises(bundle.BundleError, match="no model card"):
+        bundle.load(tmp_path)
+
+
+# --- training -------------------------------------------------------------------------------------
+
+def test_split_is_by_seed_and_epoch(passes):
+    training, validation, left_out = split(passes)
+    assert {p.seed for p in training} == {1} and {p.seed for p in validation} == {2}
+    assert not {p.epoch for p in training} & {p.epoch for p in validation}
+    assert left_out == []
+    training, validation, _ = split(passes, validation_seeds=[1])
+    assert {p.seed for p in validation} == {1}
+
+
+def test_train_library_writes_a_bundle_with_validation_metrics(dataset, tmp_path):
+    started = time.perf_counter()
+    # NIS only: on three training passes the LOF reference and the regression know one
+    # epoch each and misjudge the validation epochs' nominal samples
+    card = train(dataset, "decision-tree", "decision-tree", tmp_path / "b", features=["nis"],
+                 quiet=True)
+    elapsed = time.perf_counter() - started
+    print(f"train decision-tree + decision-tree on {card['training']['training']['samples']} "
+          f"samples: {elapsed:.1f} s ({card['training']['timings_s']}); validation "
+          f"{card['validation']['detector']}")
+    training = card["training"]
+    assert training["training"]["seeds"] == [1] and training["validation"]["seeds"] == [2]
+    assert training["training"]["scenarios"] == ["horizon_noise", "mag_bias", "plain"]
+    index = (dataset / "index.json").read_bytes()
+    assert training["index_sha256"] == hashlib.sha256(index).hexdigest()
+    detection = card["validation"]["detector"]
+    assert detection["samples"] == training["validation"]["samples"]
+    assert detection["accuracy"] > 0.8 and detection["recall"] > 0.9
+    assert detection["precision"] > 0.6
+    assert card["validation"]["isolator"]["sensors_exact"] > 0.75
+    loaded = bundle.load(tmp_path / "b")
+    assert loaded.card == card
+
+
+def test_fdir_train_command(dataset, tmp_path):
+    out = tmp_path / "bundle"
+    done = subprocess.run(
+        [sys.executable, "-m", "fdir.service.cli", "train", "--dataset", str(dataset),
+         "--detector", "lof", "--isolator", "random-forest", "--features", "lof,nis",
+         "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "lof+random-forest" in done.stdout and str(out) in done.stdout
+    card = json.loads((out / "model.json").read_text())
+    assert card["features"]["features"] == ["lof", "nis"]
+    assert bundle.load(out).detector.threshold_ == 2.0
+
+    def fails(*args):
+        run = subprocess.run([sys.executable, "-m", "fdir.service.cli", "train", *args],
+                             capture_output=True, text=True, timeout=300)
+        assert run.returncode == 2, run.stderr
+        lines = run.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
+        return lines[0]
+
+    common = ["--isolator", "decision-tree", "--out", str(tmp_path / "x")]
+    assert "no index.json" in fails("--dataset", str(tmp_path / "none"), "--detector", "svm",
+                                    *common)
+    assert "unknown detector 'forest'" in fails("--dataset", str(dataset), "--detector",
+                                                "forest", *common)
+    assert "unknown feature group" in fails("--dataset", str(dataset), "--detector", "svm",
+                                            "--features", "lof,magic", *common)
+    assert "needs the nis features" in fails("--dataset", str(dataset), "--detector",
+                                             "innovation-chi2", "--features", "lof", *common)
+    assert "no pass has a validation seed [7]" in fails(
+        "--dataset", str(dataset), "--detector", "svm", "--validation-seeds", "7", *common)
