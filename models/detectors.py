@@ -21,8 +21,11 @@ Families (thesis chapter 8):
 * unsupervised, trained on nominal samples only (a y given to `fit` selects its zeros; thesis
   8.2): `isolation-forest` (Liu, Ting & Zhou 2008; the score is s(x, n) = 2^(-E(h(x))/c(n)),
   eq 8.11-8.13), `extended-isolation-forest` (Hariri, Kind & Brunner 2021, isotree with
-  ndim >= 2 hyperplane slopes), `lof` (the feature's LOF against the thesis's threshold 2);
-  their threshold is a quantile of the nominal training scores unless given;
+  ndim >= 2 hyperplane slopes), both anomalous above s = 1/2 by default (Liu et al.: s near
+  1 is anomalous, well below 1/2 normal) or, with threshold None, above a quantile of their
+  nominal training scores (the nominal steps hold the EKF's start-up and eclipse transients,
+  so a high quantile misses most anomalies), and `lof` (the feature's LOF against the
+  thesis's threshold 2);
 * `innovation-chi2`: the chi-square baseline (models/baseline.py) fed the table's NIS
   columns, the one detector here that names the sensors it implicates.
 """
@@ -46,6 +49,8 @@ from .onnx import OnnxModel, to_onnx
 
 @dataclass(frozen=True)
 class Verdict:
+    """One sample's detection: its score, whether it is anomalous, the sensors implicated."""
+
     score: float
     anomalous: bool
     implicated: tuple = ()
@@ -165,8 +170,8 @@ class Detector(Model):
 # --- scikit-learn detectors, exported to and served from ONNX ----------------------------------
 
 class _SklearnDetector(Detector):
-    """A scikit-learn estimator and, once exported, its onnxruntime session; `score` uses the
-    session when there is one (`from_onnx`), the estimator otherwise."""
+    """A scikit-learn estimator or, loaded from an export, its onnxruntime session (`load`);
+    `score` uses whichever it has."""
 
     estimator_ = None
     session_ = None
@@ -184,10 +189,9 @@ class _SklearnDetector(Detector):
         return X, y
 
     def _state(self):
-        return None if self.estimator_ is None else (self.estimator_, self._extra_state())
-
-    def _extra_state(self):
-        return {"threshold": self.threshold_, "features": self.feature_names_}
+        if self.estimator_ is None:
+            return None
+        return self.estimator_, {"threshold": self.threshold_, "features": self.feature_names_}
 
     def fit(self, X, y=None, feature_names=None):
         X = _matrix(X)
@@ -396,7 +400,7 @@ class IsolationForestDetector(_Unsupervised, _SklearnDetector):
     name = "isolation-forest"
 
     def __init__(self, n_estimators: int = 100, max_samples: int | str = 256,
-                 threshold: float | None = None, nominal_quantile: float = 0.999,
+                 threshold: float | None = 0.5, nominal_quantile: float = 0.99,
                  random_state: int = 0):
         self.n_estimators = n_estimators
         self.max_samples = max_samples
@@ -448,7 +452,7 @@ class ExtendedIsolationForestDetector(_Unsupervised, Detector):
     name = "extended-isolation-forest"
 
     def __init__(self, ntrees: int = 100, ndim: int = 2, sample_size: int = 256,
-                 threshold: float | None = None, nominal_quantile: float = 0.999,
+                 threshold: float | None = 0.5, nominal_quantile: float = 0.99,
                  random_state: int = 0):
         self.ntrees = ntrees
         self.ndim = ndim

@@ -32,7 +32,8 @@ sensor = "horizon_sensor"\nnoise_factor = 10.0\nstart_s = 400\nduration_s = 500\
     "plain": """[satellite]\nid = "cubesat-plain"\n""",
 }
 FAST = {"random-forest": {"n_estimators": 15}, "svm": {"max_samples": 800},
-        "isolation-forest": {"n_estimators": 50}, "extended-isolation-forest": {"ntrees": 50}}
+        "isolation-forest": {"n_estimators": 50},
+        "extended-isolation-forest": {"ntrees": 50, "threshold": None, "nominal_quantile": 0.99}}
 
 
 @pytest.fixture(scope="module")
