@@ -257,10 +257,10 @@ def _train(args) -> int:
     except (PassError, TrainError, BundleError) as exc:
         print(f"fdir train: {exc}", file=sys.stderr)
         return 2
-    detection = card["validation"]["detector"]
+    figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
+                        for k, v in card["validation"]["detector"].items() if k != "samples")
     print(f"{card['name']} {card['version']} written to {args.out} in "
-          f"{time.perf_counter() - started:.1f} s; validation accuracy {detection['accuracy']:.4f}, "
-          f"precision {detection['precision']}, recall {detection['recall']}")
+          f"{time.perf_counter() - started:.1f} s; validation {figures}")
     return 0
 
 
