@@ -77,13 +77,35 @@ def bundle_version(features: FittedFeatures, detector, isolator) -> str:
     return h.hexdigest()[:12]
 
 
+def _clear(out_dir: Path):
+    """Make `out_dir` an empty place for a bundle: a bundle written before is replaced (the
+    files its card lists go), any other non-empty directory is refused."""
+    if not out_dir.exists():
+        out_dir.mkdir(parents=True)
+        return
+    if not out_dir.is_dir():
+        raise BundleError(f"{out_dir}: exists and is not a directory")
+    old_card = out_dir / CARD
+    if old_card.exists():
+        try:
+            listed = json.loads(old_card.read_text()).get("files", {})
+        except json.JSONDecodeError:
+            listed = {}
+        for name in listed:
+            if "/" not in name:
+                (out_dir / name).unlink(missing_ok=True)
+        old_card.unlink()
+    if any(out_dir.iterdir()):
+        raise BundleError(f"{out_dir}: not empty and not a bundle; choose a new --out directory")
+
+
 def save(out_dir, features: FittedFeatures, detector, isolator, training: dict,
          validation: dict) -> dict:
     """Write the bundle folder; returns the card."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     if detector.feature_names_ != features.names or isolator.feature_names_ != features.names:
         raise ValueError("detector, isolator and features disagree on the feature columns")
+    _clear(out_dir)
     params, arrays = features.to_arrays()
     detector_state, detector_files = detector.export()
     isolator_state, isolator_files = isolator.export()

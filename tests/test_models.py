@@ -338,3 +338,26 @@ def test_fdir_train_command(dataset, tmp_path):
                                              "innovation-chi2", "--features", "lof", *common)
     assert "no pass has a validation seed [7]" in fails(
         "--dataset", str(dataset), "--detector", "svm", "--validation-seeds", "7", *common)
+
+
+def test_a_bundle_replaces_the_one_before_and_nothing_else(fitted, tables, tmp_path):
+    X = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
+    y = np.concatenate([tables["nominal"][0], tables["anomalous"][0]])
+    sensors = np.vstack([tables["nominal"][1], tables["anomalous"][1]])
+    kinds = np.concatenate([tables["nominal"][2], tables["anomalous"][2]])
+    names = tables["names"]
+    iso = ISOLATORS["decision-tree"]().fit(X, sensors, kinds, feature_names=names)
+    path = tmp_path / "b"
+    bundle.save(path, fitted, DETECTORS["decision-tree"]().fit(X, y, feature_names=names), iso,
+                training={}, validation={})
+    assert (path / "detector.onnx").exists()
+    forest = DETECTORS["extended-isolation-forest"](ntrees=20).fit(X, y, feature_names=names)
+    bundle.save(path, fitted, forest, iso, training={}, validation={})
+    assert not (path / "detector.onnx").exists() and (path / "detector.isotree").exists()
+    assert bundle.load(path).detector.version == forest.version
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(bundle.BundleError, match="not empty and not a bundle"):
+        bundle.save(other, fitted, forest, iso, training={}, validation={})
+    assert (other / "notes.txt").read_text() == "mine"
