@@ -44,7 +44,7 @@ import numpy as np
 from fdir.telemetry import SENSORS
 
 from .baseline import InnovationChiSquare
-from .onnx import OnnxModel, to_onnx
+from .onnx_export import OnnxModel, to_onnx
 
 
 @dataclass(frozen=True)

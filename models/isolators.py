@@ -23,7 +23,7 @@ from fdir.telemetry import SENSORS
 
 from .detectors import (DecisionTreeEstimator, Model, RandomForestEstimator, SVMEstimator,
                         PROBABILITY_DECIMALS, _matrix, _spaced)
-from .onnx import OnnxModel, to_onnx
+from .onnx_export import OnnxModel, to_onnx
 
 
 class _Output:
