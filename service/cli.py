@@ -534,6 +534,27 @@ def _zenoh_arguments(parser) -> None:
     logs.add_argument(parser)
 
 
+def _train(args) -> int:
+    from fdir.models.bundle import BundleError
+
+    from .passes import PassError
+    from .train import TrainError, train
+
+    started = time.perf_counter()
+    try:
+        card = train(args.dataset, args.detector, args.isolator, args.out,
+                     features=[f.strip() for f in args.features.split(",") if f.strip()],
+                     validation_seeds=args.validation_seeds, quiet=args.quiet)
+    except (PassError, TrainError, BundleError) as exc:
+        print(f"fdir train: {exc}", file=sys.stderr)
+        return 2
+    figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
+                        for k, v in card["validation"]["detector"].items() if k != "samples")
+    print(f"{card['name']} {card['version']} written to {args.out} in "
+          f"{time.perf_counter() - started:.1f} s; validation {figures}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="fdir", description="Streaming FDIR for CubeSat ADCS",
                      epilog=EXIT_STATUS, formatter_class=_Formatter)
@@ -697,6 +718,19 @@ def build_parser() -> argparse.ArgumentParser:
     anomalies.add_argument("--seed", type=int, default=1, help="noise seed of every pass")
     anomalies.add_argument("--quiet", action="store_true", help="no progress bars")
     anomalies.set_defaults(handler=_report)
+
+    node = command("train", "train a detector and an isolator into a model bundle")
+    node.add_argument("--dataset", required=True, help="a dataset written by `fdir dataset`")
+    node.add_argument("--detector", required=True, help="decision-tree, random-forest, svm, "
+                      "isolation-forest, extended-isolation-forest, lof or innovation-chi2")
+    node.add_argument("--isolator", required=True, help="decision-tree, random-forest or svm")
+    node.add_argument("--features", default="lof,regression,nis",
+                      help="comma-separated feature groups: lof, regression, nis, raw")
+    node.add_argument("--validation-seeds", type=int, nargs="+",
+                      help="seeds held out for validation (default: the largest)")
+    node.add_argument("--out", required=True, help="bundle directory to write")
+    node.add_argument("--quiet", action="store_true", help="no progress bar")
+    node.set_defaults(handler=_train)
     return parser
 
 
