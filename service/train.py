@@ -125,6 +125,10 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         isolator_model = ISOLATORS[isolator](**(isolator_params or {}))
     except (TypeError, ValueError) as exc:
         raise TrainError(str(exc)) from None
+    if detector == "innovation-chi2" and "nis" not in spec.features:
+        # known before the passes are read: refused at once, in one line
+        raise TrainError("the innovation-chi2 detector needs the nis features: add nis to "
+                         "--features")
     dataset_dir = Path(dataset_dir)
     timings, started = {}, {}
     # no bar where stderr is not a terminal, and none left behind: an error stays one line
