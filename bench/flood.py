@@ -37,6 +37,7 @@ def diagnosed(i: int, pad: int = 0) -> bytes:
 
 SENDER = """
 import select, sys, time
+import zenoh
 from fdir import telemetry
 from fdir.service import zenoh_io
 sys.path.insert(0, sys.argv[2])
@@ -51,10 +52,11 @@ while not select.select([sys.stdin], [], [], 0.05)[0]:
     session.put(key, probe)
 sys.stdin.readline()
 big = b" " * (5 * 2**20) + diagnosed(0)
+block = zenoh.CongestionControl.BLOCK  # count at the receiver all that was sent
 for _ in range(50):
-    session.put(key, big)
+    session.put(key, big, congestion_control=block)
 for i in range(int(sys.argv[3])):
-    session.put(key, diagnosed(i, pad=4000))
+    session.put(key, diagnosed(i, pad=4000), congestion_control=block)
 print("sent", flush=True)
 sys.stdin.readline()
 session.close()

@@ -6,8 +6,14 @@ from __future__ import annotations
 
 import threading
 
+import zenoh
+
 from fdir import telemetry
 from zenoh_helpers import buses, until
+
+# the sender waits rather than drops when the link is full: what the receiver counts is then
+# what it was sent (Zenoh's default for a put drops under congestion)
+BLOCK = zenoh.CongestionControl.BLOCK
 
 
 def _diagnosed(i: int, session: str = "flood") -> bytes:
@@ -33,8 +39,8 @@ def test_oversize_payloads_are_counted_and_never_reach_a_handler():
         until(lambda: _routed(sender, key, got), 10, "subscription routed")
         big = b" " * receiver.max_payload_bytes + _diagnosed(1)
         for _ in range(50):
-            sender.session.put(key, big)
-        sender.session.put(key, _diagnosed(2))
+            sender.session.put(key, big, congestion_control=BLOCK)
+        sender.session.put(key, _diagnosed(2), congestion_control=BLOCK)
         until(lambda: "flood" in got, 10, "the message after the flood")
         assert receiver.dropped["oversize"] == 50
         assert set(got) == {"probe", "flood"} and receiver.queued_bytes == 0
@@ -60,7 +66,8 @@ def test_a_flood_beyond_the_queue_is_dropped_counted_and_the_rest_delivered():
         sent = 200
         for i in range(sent):
             message = _diagnosed(i)
-            sender.session.put(key, b" " * (1000 - len(message)) + message)
+            sender.session.put(key, b" " * (1000 - len(message)) + message,
+                               congestion_control=BLOCK)
         until(lambda: receiver.dropped["queue_full"] + receiver._queue.qsize() >= sent - 1,
               10, "every payload queued or counted")
         release.set()
