@@ -90,12 +90,14 @@ def chi2_quantile(probability: float, dof: int) -> float:
 @dataclass
 class Decision:
     """One sample's verdict: NIS per tested sensor, which tests fail, and the isolated sensor
-    (None when no test fails)."""
+    (None when no test fails); `implicated`, where a detector isolates several sensors at
+    once, all of them (the isolated one first)."""
 
     statistic: dict
     failing: set
     isolated: str | None
     threshold: float
+    implicated: tuple = ()
 
 
 @dataclass

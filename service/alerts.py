@@ -131,8 +131,9 @@ class AlertMachine:
             if not state.exclude and self._wants_out(state):
                 state.exclude = True
                 state.reason = f"{state.severity}: statistic {value:.1f} > {threshold:.1f}"
-        sensor = decision.isolated
-        if sensor is not None and sensor not in self.open:
+        for sensor in decision.implicated or (decision.isolated,):
+            if sensor is None or sensor in self.open:
+                continue
             value = decision.statistic[sensor]
             state = _Open(alert_id=self.new_id(sensor), severity=severity_of(value / threshold),
                           exclude=False, reason="",

@@ -286,6 +286,10 @@ def _diagnose(args) -> int:
     from .pipeline import DiagnosisPipeline
 
     options = {"lease_s": args.lease_s}
+    if args.model is not None:
+        from fdir.models.served import ServedBundle
+
+        options["detector_factory"] = ServedBundle.factory(args.model)
     if args.from_mcap:
         from .mcap_io import read_messages
 
@@ -497,6 +501,18 @@ def _port(text: str) -> int:
     return value
 
 
+def _detector(choices):
+    """An argparse type: one of `choices`, or a bundle folder (it holds a model card)."""
+    def parse(text: str) -> str:
+        from fdir.models.served import is_bundle
+
+        if text in choices or is_bundle(text):
+            return text
+        raise argparse.ArgumentTypeError(f"{text!r} is neither one of {', '.join(choices)} "
+                                         "nor a model bundle folder (no model.json in it)")
+    return parse
+
+
 def _speed(text: str):
     return "max" if text == "max" else _POSITIVE_FLOAT(text)
 
@@ -586,10 +602,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="write a PNG of estimation and pointing error")
     from .loop import DETECTOR_CHOICES
 
-    sim.add_argument("--fdir", choices=DETECTOR_CHOICES,
-                     help="fly with the diagnosis in the loop (in process, the processes' own "
-                          "code over an in-memory bus); oracle = perfect detection from the "
-                          "truth labels, in-process only; default: no diagnosis")
+    sim.add_argument("--fdir", type=_detector(DETECTOR_CHOICES), metavar="DETECTOR",
+                     help=f"fly with the diagnosis in the loop (in process, the processes' own "
+                          f"code over an in-memory bus): {', '.join(DETECTOR_CHOICES)}, or a "
+                          f"model bundle folder (fdir train); oracle = perfect detection from "
+                          f"the truth labels, in-process only; default: no diagnosis")
     sim.add_argument("--recovery", default="ignore", choices=("ignore", "reset", "combination"),
                      help="the estimator's recovery with --fdir (thesis chapter 7)")
     sim.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -642,6 +659,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="exclusion lease in message time, renewed while the alert is open")
     node.add_argument("--command-timeout-s", type=_POSITIVE_FLOAT, default=1.0,
                       help="wait this long for the estimator's reply (then no_reply, retried)")
+    node.add_argument("--model", metavar="BUNDLE",
+                      help="diagnose with a trained model bundle (fdir train) instead of the "
+                           "chi-square baseline")
     node.add_argument("--gap-s", type=_POSITIVE_FLOAT, default=3.0,
                       help="no estimate from a satellite (or its process gone) this long while "
                            "its pass is on opens an operational alert")
@@ -745,7 +765,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     scenario or MCAP file, a Zenoh endpoint that cannot be used."""
     return (UsageError, OSError) + _imported(
         ("fdir.simulator.scenario", "ScenarioError"), ("fdir.service.mcap_io", "McapError"),
-        ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"))
+        ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"),
+        ("fdir.models.bundle", "BundleError"))
 
 
 def main(argv: list[str] | None = None) -> int:

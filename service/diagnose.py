@@ -59,6 +59,8 @@ class DiagnoseService:
         if store is not None:
             self._take_over(store.open_alerts())
         self._handles = [bus.subscribe(telemetry.all_satellites("estimate"), self.on_estimate)]
+        self._handles += [bus.subscribe(telemetry.all_satellites(kind), self.on_message)
+                          for kind in self.pipeline.needs if kind != "estimate"]
         if measure_latency:
             self._handles.append(bus.subscribe(telemetry.all_satellites("sensors"),
                                                self._on_sensors))
@@ -89,18 +91,23 @@ class DiagnoseService:
             self.arrivals.popitem(last=False)
 
     def on_estimate(self, key: str, message: dict):
+        self.on_message(key, message, estimate=True)
+
+    def on_message(self, key: str, message: dict, estimate: bool = False):
+        """An estimate, or a part of a step the detector joins (sensors, actuators)."""
         arrived = time.perf_counter()
         with self.lock:
             out = self.pipeline.feed(key, message)
-            gap_events = self.watch.saw(message, self.clock())
-        self.samples_by_satellite[message["satellite"]] += 1
+            gap_events = self.watch.saw(message, self.clock()) if estimate else []
+        if estimate:
+            self.samples_by_satellite[message["satellite"]] += 1
         self._emit(gap_events + out.events)
         for command in out.commands:
             self._send(command)
         if out.diagnosed is not None:
             self.bus.publish(telemetry.key(out.diagnosed["satellite"], "diagnosed"),
                              out.diagnosed)
-        if self.metrics is not None:
+        if self.metrics is not None and out.diagnosed is not None:
             self.metrics.decision_latency.observe(time.perf_counter() - arrived)
         if self.store is not None and self.clock() - self._counters_saved > 1.0:
             self.save_counters()

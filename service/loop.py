@@ -3,8 +3,9 @@ processes run, wired over the in-memory bus (bus.py), where delivery is synchron
 command issued on step k's estimate takes effect at step k + 1, exactly as in the lock-step
 loop over Zenoh. `fdir simulate --fdir` runs it; the thesis experiments are measured with it.
 
-The detector is one of fdir.models.DETECTORS, or "oracle" (perfect detection and isolation
-from the truth labels, models/oracle.py), which only an in-process run can have.
+The detector is one of fdir.models.DETECTORS, a trained bundle's folder (models/served.py),
+or "oracle" (perfect detection and isolation from the truth labels, models/oracle.py), which
+only an in-process run can have.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from fdir import telemetry
 from fdir.models import DETECTORS
 from fdir.models.oracle import TruthLabels, TruthOracle
+from fdir.models.served import ServedBundle, is_bundle
 from fdir.simulator import environment as env
 from fdir.simulator.records import Records
 from fdir.simulator.scenario import Scenario
@@ -78,8 +80,9 @@ def fly(scenario: Scenario, detector: str | None = "innovation-chi2", recovery: 
         progress: Callable[[int, int], None] | None = None) -> LoopResult:
     """One satellite's pass with FDIR in the loop (detector None: without FDIR, through the
     same services)."""
-    if detector is not None and detector not in DETECTOR_CHOICES:
-        raise ValueError(f"detector must be one of {', '.join(DETECTOR_CHOICES)}")
+    if detector is not None and detector not in DETECTOR_CHOICES and not is_bundle(detector):
+        raise ValueError(f"detector must be one of {', '.join(DETECTOR_CHOICES)}, or a "
+                         f"bundle folder (written by fdir train)")
     bus = InMemoryBus()
     satellite_id = scenario.satellite_id
     diagnose = None
@@ -88,8 +91,10 @@ def fly(scenario: Scenario, detector: str | None = "innovation-chi2", recovery: 
             labels = TruthLabels()
             bus.subscribe(telemetry.key(satellite_id, "truth"), lambda k, m: labels.observe(m))
             factory = lambda: TruthOracle(labels)  # noqa: E731
-        else:
+        elif detector in DETECTORS:
             factory = DETECTORS[detector]
+        else:
+            factory = ServedBundle.factory(detector)
         diagnose = DiagnoseService(bus, pipeline=DiagnosisPipeline(factory),
                                    measure_latency=False)
     satellite = SatelliteService(bus, [scenario], speed="max", duration_s=duration_s,
@@ -121,7 +126,7 @@ def fly(scenario: Scenario, detector: str | None = "innovation-chi2", recovery: 
         "alerts_closed": sum(e["event"] == "closed" for e in events),
         "commands_sent": sum(replies.values()),
         "commands_acked": replies.get("ack", 0),
-        "fdir": {"detector": detector, "recovery": recovery,
+        "fdir": {"detector": None if detector is None else str(detector), "recovery": recovery,
                  "model_version": diagnose.pipeline.model_version if diagnose else None},
     })
     for service in (satellite, estimator) + ((diagnose,) if diagnose else ()):

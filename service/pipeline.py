@@ -1,6 +1,9 @@
-"""The diagnosis pipeline: a pure object fed one decoded estimate message at a time (live from
-a bus, offline from an MCAP file, in-process from the in-memory bus: the same code), with one
-detector, alert machine and exclusion reconciler per satellite.
+"""The diagnosis pipeline: a pure object fed one decoded message at a time (live from a bus,
+offline from an MCAP file, in-process from the in-memory bus: the same code), with one
+detector, alert machine and exclusion reconciler per satellite. The χ² baseline takes the
+estimates alone; a detector that `needs` more (a trained bundle: sensors, actuators and
+estimate) gets each step joined on its sensor sample (join.py), decided once its last part
+is in.
 
 Per satellite, estimates are taken by session and sequence (fdir.streams); what is refused is
 counted by reason (duplicate, out_of_order, sequence_jump, time_jump, time_back,
@@ -25,6 +28,7 @@ from fdir.streams import DUPLICATE, StreamGuard
 
 from .alerts import AlertMachine, AlertPolicy
 from .exclusions import Exclusions
+from .join import StepJoin, step_key
 
 log = logging.getLogger("fdir.diagnose")
 
@@ -45,6 +49,7 @@ class _Satellite:
         self.exclusions = Exclusions(satellite, pipeline.sender.session,
                                      lambda: uuid.uuid4().hex, **pipeline.exclusion_options)
         self.guard = StreamGuard()
+        self.join = StepJoin(pipeline.needs, pipeline.dropped) if pipeline.joined else None
         self.source_session: str | None = None
         self.estimator_session: str | None = None
         self.resumed: list[dict] = []
@@ -61,7 +66,10 @@ class DiagnosisPipeline:
         self.satellites: dict[str, _Satellite] = {}
         self.dropped: Counter = Counter()
         self.samples = 0
-        self.model_version = detector_factory().model_version
+        probe = detector_factory()
+        self.model_version = probe.model_version
+        self.needs = tuple(getattr(probe, "needs", ("estimate",)))
+        self.joined = self.needs != ("estimate",)
 
     def _satellite(self, satellite: str) -> _Satellite:
         sat = self.satellites.get(satellite)
@@ -85,30 +93,36 @@ class DiagnosisPipeline:
     def feed_bytes(self, key: str, payload: bytes) -> Output:
         """One raw message (offline, from a file): decoded and validated first."""
         parsed = telemetry.parse_key(key)
-        if parsed is None or parsed[1] != "estimate":
+        if parsed is None or parsed[1] not in self.needs:
             return Output()
         try:
-            message = telemetry.decode("estimate", payload)
+            message = telemetry.decode(parsed[1], payload)
         except telemetry.DecodeError as exc:
             self.dropped[exc.reason] += 1
             return Output()
         return self.feed(key, message)
 
     def feed(self, key: str, message: dict) -> Output:
-        """One decoded estimate message from `key`."""
+        """One decoded message from `key`: an estimate, or with a detector that needs them,
+        the step's sensors or actuators too."""
         out = Output()
         parsed = telemetry.parse_key(key)
-        if parsed is None or parsed[1] != "estimate":
+        if parsed is None or parsed[1] not in self.needs:
             return out
-        satellite = parsed[0]
+        satellite, kind = parsed
         if message["satellite"] != satellite:
             self.dropped["key_mismatch"] += 1
             return out
         sat = self._satellite(satellite)
+        if kind != "estimate":
+            step = sat.join.add(kind, message)
+            return out if step is None else self._decide(sat, satellite, step)
         reason = sat.guard.check(message["session"], message["sequence"], message["t_s"],
                                  message["source"]["session"])
         if reason is not None:
             self.dropped[reason] += 1
+            if sat.join is not None and reason != DUPLICATE:
+                sat.join.settle(step_key("estimate", message))
             if reason == DUPLICATE:  # a lock-step resend: its watermark may have been lost
                 out.diagnosed = self._stamp(message, "diagnosed", {"commands": 0})
             return out
@@ -126,12 +140,26 @@ class DiagnosisPipeline:
             sat.detector = self.detector_factory()
         sat.source_session = source_session
         sat.estimator_session = message["session"]
+        if sat.join is None:
+            return self._decide(sat, satellite, message, out)
+        step = sat.join.add("estimate", message)
+        if step is not None:
+            return self._decide(sat, satellite, step, out)
+        out.events = [self._stamp(message, "alerts", e) for e in out.events]
+        return out
+
+    def _decide(self, sat: _Satellite, satellite: str, step: dict,
+                out: Output | None = None) -> Output:
+        """The detector, alerts and commands of one taken step (an estimate message, or the
+        joined step {kind: message})."""
+        out = out or Output()
+        message = step["estimate"] if sat.join is not None else step
         for alert in sat.resumed:
             out.events.append(sat.machine.resume(alert["sensor"], alert["id"],
                                                  alert["severity"], alert["threshold"]))
         sat.resumed.clear()
         self.samples += 1
-        decision = sat.detector.update(message)
+        decision = sat.detector.update(step)
         out.events += sat.machine.step(decision)
         out.events = [self._stamp(message, "alerts", e) for e in out.events]
         out.commands = sat.exclusions.reconcile(message, sat.machine.wanted(),

@@ -1,0 +1,75 @@
+"""A trained bundle (models/bundle.py) as the diagnosis pipeline's detector: fed one joined
+step at a time (the satellite's sensor sample, the applied actuators and the estimate of
+that step), it computes the bundle's features (FeatureStream), its detector's verdict and,
+when the detector alarms, its isolator's sensors; and returns a `baseline.Decision`, as the
+χ² baseline does, so that alerts, exclusion commands and recovery are the same code.
+
+The Decision's statistic of a sensor is the isolator's probability that the sensor is at
+fault while the detector alarms, and 0 while it does not; the threshold is ½. An alert opens
+for every sensor the isolator implicates (several at once if it says so) and closes after the
+alert policy's calm steps below ¼. Sensors without a reading at this step are not tested.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from fdir.telemetry import SENSORS
+
+from .baseline import Decision
+from .bundle import Bundle, load
+
+THRESHOLD = 0.5
+NEEDS = ("sensors", "actuators", "estimate")
+
+
+def is_bundle(path) -> bool:
+    """Whether `path` names a bundle folder (it holds a model card)."""
+    return (Path(path) / "model.json").is_file()
+
+
+class ServedBundle:
+    """One satellite's stream through a bundle. `needs` names the messages of a step it
+    takes."""
+
+    needs = NEEDS
+    threshold = THRESHOLD
+
+    def __init__(self, bundle: Bundle):
+        self.bundle = bundle
+        self.stream = bundle.features.stream()
+        self.model_version = f"{bundle.name}@{bundle.version}"
+        bundle.detector.reset()
+
+    @classmethod
+    def factory(cls, path):
+        """A per-satellite factory: the bundle is read and checked once; a stateful
+        detector (the χ² wrapper keeps per-stream tracks) is read again per satellite, so
+        satellites never share its state."""
+        first = load(path)
+        if not getattr(first.detector, "stateful", False):
+            return lambda: cls(first)
+        return lambda: cls(load(path))
+
+    def update(self, step: dict) -> Decision:
+        estimate = step["estimate"]
+        row = self.stream.update(step["sensors"], step["actuators"], estimate)
+        verdict = self.bundle.detector.step(row)
+        tested = [s for s in SENSORS
+                  if s in estimate["innovations"] and estimate["innovations"][s]["valid"]]
+        if not verdict.anomalous:
+            return Decision(statistic={s: 0.0 for s in tested}, failing=set(), isolated=None,
+                            threshold=THRESHOLD)
+        probability = dict(zip(SENSORS, np.atleast_2d(
+            self.bundle.isolator.score(row[None, :]))[0]))
+        implicated, _ = self.bundle.isolator.predict_one(row)
+        implicated = [s for s in (*implicated, *verdict.implicated) if s in tested]
+        statistic = {s: float(probability[s]) for s in tested}
+        for s in implicated:  # the detector's own isolation (the χ² wrapper) counts too
+            statistic[s] = max(statistic[s], THRESHOLD)
+        ranked = sorted(set(implicated), key=lambda s: -statistic[s])
+        return Decision(statistic=statistic, failing=set(ranked),
+                        isolated=ranked[0] if ranked else None, threshold=THRESHOLD,
+                        implicated=tuple(ranked))

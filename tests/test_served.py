@@ -1,0 +1,117 @@
+"""A trained bundle in the diagnosis pipeline: steps joined from sensors, actuators and
+estimate whatever order their parts arrive in, the same alerts offline as in process, in the
+closed loop with its version on every alert and command, and from the command line."""
+
+import json
+import subprocess
+import sys
+from collections import Counter
+
+import pytest
+
+from fdir.models.served import ServedBundle
+from fdir.service.dataset import plan, run_pass
+from fdir.service.join import StepJoin
+from fdir.service.loop import fly
+from fdir.service.mcap_io import read_messages
+from fdir.service.pipeline import DiagnosisPipeline
+from fdir.service.train import train
+from fdir.simulator.scenario import load
+from test_models import ORBITS, SCENARIOS
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("served")
+    paths = []
+    for name, text in SCENARIOS.items():
+        paths.append(root / f"{name}.toml")
+        paths[-1].write_text(text)
+    data = root / "data"
+    data.mkdir()
+    entries = [run_pass(p, str(data)) for p in plan([str(p) for p in paths], 2, ORBITS)]
+    (data / "index.json").write_text(json.dumps({"format": "fdir-dataset/1", "passes": entries}))
+    card = train(data, "decision-tree", "decision-tree", root / "bundle",
+                 features=["nis", "regression"], quiet=True)
+    return root, data, entries, card
+
+
+def _diagnose(pipeline, messages):
+    events = []
+    for topic, payload in messages:
+        events += pipeline.feed_bytes(topic, payload).events
+    return [(e["source"]["sequence"], e["sensor"], e["event"], e["statistic"]) for e in events]
+
+
+def test_a_step_is_joined_whatever_order_its_parts_come_in_and_bounded():
+    dropped = Counter()
+    join = StepJoin(("sensors", "actuators", "estimate"), dropped, max_pending=2)
+    part = {"sensors": {"session": "s", "sequence": 1},
+            "actuators": {"source": {"session": "s", "sequence": 1}},
+            "estimate": {"source": {"session": "s", "sequence": 1}}}
+    assert join.add("estimate", part["estimate"]) is None
+    assert join.add("sensors", part["sensors"]) is None
+    assert join.add("actuators", part["actuators"]) == part
+    assert join.add("sensors", part["sensors"]) is None  # a resend of a step done with
+    assert dropped == {"join_late": 1}
+    for k in (2, 3, 4):  # three steps lacking their estimates: the oldest goes
+        join.add("sensors", {"session": "s", "sequence": k})
+        join.add("actuators", {"source": {"session": "s", "sequence": k}})
+    assert dropped == {"join_late": 1, "join_missing_estimate": 1}
+
+
+def test_offline_the_bundle_gives_the_same_alerts_whatever_the_order_within_a_step(trained):
+    root, data, entries, card = trained
+    entry = next(e for e in entries if "mag_bias" in e["scenario"])
+    by_step = {}
+    for topic, _, payload, _ in read_messages(data / entry["file"]):
+        if topic.rsplit("/", 1)[-1] in ("sensors", "actuators", "estimate"):
+            message = json.loads(payload)
+            step = message["sequence"] if topic.endswith("/sensors") else \
+                message["source"]["sequence"]
+            by_step.setdefault(step, []).append((topic, payload))
+    in_order = [m for k in sorted(by_step) for m in by_step[k]]
+    reversed_within = [m for k in sorted(by_step) for m in reversed(by_step[k])]
+    first = DiagnosisPipeline(ServedBundle.factory(root / "bundle"))
+    second = DiagnosisPipeline(ServedBundle.factory(root / "bundle"))
+    events = _diagnose(first, in_order)
+    assert events == _diagnose(second, reversed_within)
+    assert first.samples == second.samples == len(by_step)
+    assert dict(first.dropped) == {} and dict(second.dropped) == {}
+    assert any(sensor == "magnetometer" and event == "opened" for _, sensor, event, _ in events)
+
+
+def test_the_bundle_in_the_closed_loop_names_its_version(trained):
+    root, _, _, card = trained
+    scenario = load(root / "mag_bias.toml")
+    result = fly(scenario, str(root / "bundle"), "reset",
+                 duration_s=scenario.duration_s(orbits=ORBITS))
+    version = f"{card['name']}@{card['version']}"
+    assert result.summary["fdir"]["model_version"] == version
+    opened = [e for e in result.events if e["event"] == "opened"]
+    assert opened and {e["detector"] for e in result.events} == {version}
+    assert any(e["sensor"] == "magnetometer" for e in opened)
+    assert result.commands and {c["model_version"] for c, _ in result.commands} == {version}
+    assert all(status == "ack" for _, status in result.commands)
+
+
+def test_simulate_and_diagnose_take_a_bundle_on_the_command_line(trained, tmp_path):
+    root, data, entries, card = trained
+    cli = [sys.executable, "-m", "fdir.service.cli"]
+    done = subprocess.run([*cli, "simulate", "--scenario", str(root / "mag_bias.toml"),
+                           "--duration-s", "200", "--fdir", str(root / "bundle"), "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads(done.stdout)["fdir"]["model_version"] == \
+        f"{card['name']}@{card['version']}"
+    entry = next(e for e in entries if "mag_bias" in e["scenario"])
+    done = subprocess.run([*cli, "diagnose", "--from", str(data / entry["file"]), "--model",
+                           str(root / "bundle")], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads(done.stdout)["alerts_opened"] >= 1
+    for bad in (["simulate", "--fdir", str(tmp_path)],
+                ["diagnose", "--from", str(data / entry["file"]), "--model", str(tmp_path)]):
+        done = subprocess.run([*cli, *bad], capture_output=True, text=True, timeout=120)
+        lines = done.stderr.strip().splitlines()
+        assert done.returncode == 2 and len(lines) == 1 and "Traceback" not in done.stderr, \
+            done.stderr
