@@ -555,6 +555,25 @@ def _train(args) -> int:
     return 0
 
 
+def _evaluate(args) -> int:
+    from fdir.models.bundle import BundleError
+
+    from .evaluate import EvaluateError, evaluate
+    from .passes import PassError
+
+    try:
+        summary = evaluate(args.model, args.dataset, seeds=args.seeds, baseline=args.baseline,
+                           orbit_period_s=args.orbit_period_s, quiet=args.quiet)
+    except (PassError, EvaluateError, BundleError) as exc:
+        print(f"fdir evaluate: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    text = json.dumps(summary, indent=2)
+    print(text)
+    if args.summary_json:
+        Path(args.summary_json).write_text(text + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="fdir", description="Streaming FDIR for CubeSat ADCS",
                      epilog=EXIT_STATUS, formatter_class=_Formatter)
@@ -731,6 +750,22 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--out", required=True, help="bundle directory to write")
     node.add_argument("--quiet", action="store_true", help="no progress bar")
     node.set_defaults(handler=_train)
+
+    node = command("evaluate", "evaluate a model bundle on dataset passes, offline")
+    node.add_argument("--model", required=True, help="a bundle directory written by `fdir train`")
+    node.add_argument("--dataset", required=True, help="a dataset written by `fdir dataset`")
+    node.add_argument("--seeds", type=int, nargs="+",
+                      help="evaluate the passes of these seeds only (default: every pass)")
+    node.add_argument("--baseline", action="store_true",
+                      help="also score the chi-square baseline on the same passes "
+                           "(innovation_chi2)")
+    node.add_argument("--orbit-period-s", type=_POSITIVE_FLOAT,
+                      help="orbital period for the false alerts per 30 orbits (default: each "
+                           "anomaly-free pass's scenario file)")
+    node.add_argument("--summary-json", type=_output_file,
+                      help="also write the figures (printed as JSON) to this file")
+    node.add_argument("--quiet", action="store_true", help="no progress bar")
+    node.set_defaults(handler=_evaluate)
     return parser
 
 

@@ -1,0 +1,272 @@
+"""Offline evaluation of a model bundle on dataset passes (`fdir evaluate`).
+
+The dataset is read once (service/passes.py). Each pass is streamed sample by sample through
+the loaded bundle as the diagnosis service runs it: the feature stream fed the step's
+sensors, actuators and estimate messages, the detector's `step` on the feature row, and the
+isolator on the same row; the bundle's alarm is the detector's decision and the sensors it
+implicates are the isolator's. The messages are rebuilt from the pass's arrays, which hold
+every field the diagnosis reads (`step_messages`). `samples_per_second` times that stream
+alone (features, detector, isolator), not the reading.
+
+The figures (models/scoring.py defines the event-wise ones):
+* `sample`: accuracy, precision and recall of the per-step alarms against "some anomaly is
+  active" (the thesis's prediction accuracy);
+* `event`: ESA-ADB's corrected event-wise precision, recall and F0.5; `isolation_f05` the
+  channel-aware one (`isolation` holds its parts);
+* `detection_delay_s`: median and p95 over detected events of the first alarm's time inside
+  the event minus the event's start;
+* `false_alerts_per_30_orbits`: alarm onsets on the anomaly-free passes per 30 orbits of
+  those passes (orbital periods from their scenario files, or `orbit_period_s`);
+* `by_kind`: per anomaly kind, the sample figures on the passes with that kind (its active
+  steps against the anomaly-free ones), the event figures with that kind's runs as the events
+  (false alarms and TNR over every pass, as ESA-ADB's label selection) and the delays.
+With `baseline`, the same figures under `innovation_chi2` for models/baseline.py's chi-square
+test on the passes' EKF innovations, its isolated sensor as the one implicated (the sensor the
+service would exclude). Closed-loop figures (the bundle flying in the loop) are another
+block beside these, computed from simulations rather than from the recorded passes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from fdir.models import bundle as bundles
+from fdir.models.baseline import InnovationChiSquare
+from fdir.models.scoring import (alarm_onsets, correct_isolation, delay_summary,
+                                 detection_delays_s, event_counts, event_scores,
+                                 per_30_orbits, EventCounts)
+from fdir.telemetry import SENSORS
+
+from .passes import Pass, read_dataset
+from .train import sample_metrics
+
+log = logging.getLogger(__name__)
+
+_VALID = {name: f"{name}_valid" for name in ("magnetometer", "horizon_sensor", "sun_sensor")}
+
+
+class EvaluateError(ValueError):
+    """Evaluation input that cannot be used; the message says what to change."""
+
+
+def step_messages(p: Pass, i: int) -> tuple[dict, dict, dict]:
+    """Step i's sensors, actuators and estimate messages, with the fields the diagnosis reads
+    (an innovation the recorded message left out is left out again: the reader marks it with
+    NaN)."""
+    valid = p.sensor_valid[i]
+    sensors = {"t_s": float(p.t_s[i]), "session": p.session, "sequence": int(p.sequence[i]),
+               "magnetometer_T": p.magnetometer_T[i].tolist(),
+               "sun_sensor": p.sun_sensor[i].tolist(),
+               "horizon_sensor": p.horizon_sensor[i].tolist(),
+               "wheel_speed_rad_s": p.wheel_speed_rad_s[i].tolist(),
+               "star_tracker": p.star_tracker[i].tolist() if valid[SENSORS.index(
+                   "star_tracker")] else []}
+    for name, key in _VALID.items():
+        sensors[key] = bool(valid[SENSORS.index(name)])
+    source = {"session": p.session, "sequence": int(p.sequence[i])}
+    actuators = {"source": source, "wheel_torque_nm": p.wheel_torque_nm[i].tolist(),
+                 "magnetorquer_dipole_am2": p.magnetorquer_dipole_am2[i].tolist()}
+    innovations = {name: {"valid": bool(p.innovation_valid[i, j]),
+                          "applied": bool(p.applied[i, j]),
+                          "residual": p.residual[i, j].tolist(),
+                          "covariance": p.covariance[i, j].tolist()}
+                   for j, name in enumerate(SENSORS) if not np.isnan(p.residual[i, j]).all()}
+    estimate = {"source": source, "innovations": innovations,
+                "excluded": [name for j, name in enumerate(SENSORS) if p.excluded[i, j]]}
+    return sensors, actuators, estimate
+
+
+class Outputs:
+    """One pass's diagnosis: score (T,), alarms (T,) bool, implicated (T, 4) bool (SENSORS
+    order), and the seconds the models took."""
+
+    def __init__(self, n: int):
+        self.score = np.zeros(n)
+        self.alarms = np.zeros(n, dtype=bool)
+        self.implicated = np.zeros((n, len(SENSORS)), dtype=bool)
+        self.elapsed_s = 0.0
+
+
+def stream_bundle(loaded: bundles.Bundle, p: Pass, messages=None) -> Outputs:
+    """The bundle over one pass, one step at a time (features start afresh with the pass)."""
+    messages = [step_messages(p, i) for i in range(len(p))] if messages is None else messages
+    out = Outputs(len(messages))
+    features, detector, isolator = loaded.features.stream(), loaded.detector, loaded.isolator
+    detector.reset()
+    started = time.perf_counter()
+    for i, (sensors, actuators, estimate) in enumerate(messages):
+        row = features.update(sensors, actuators, estimate)
+        verdict = detector.step(row)
+        implicated, _ = isolator.predict_one(row)
+        out.score[i], out.alarms[i] = verdict.score, verdict.anomalous
+        out.implicated[i] = [s in implicated for s in SENSORS]
+    out.elapsed_s = time.perf_counter() - started
+    return out
+
+
+def batch_bundle(loaded: bundles.Bundle, p: Pass) -> Outputs:
+    """The bundle over one pass through its feature table (the training path)."""
+    out = Outputs(len(p))
+    started = time.perf_counter()
+    X, _ = loaded.features.table(p)
+    loaded.detector.reset()
+    out.score = loaded.detector.score(X)
+    loaded.detector.reset()
+    out.alarms = loaded.detector.predict(X)
+    out.implicated, _ = loaded.isolator.predict(X)
+    out.elapsed_s = time.perf_counter() - started
+    return out
+
+
+def stream_baseline(p: Pass, messages=None) -> Outputs:
+    """models/baseline.py's test over one pass's estimate messages; the isolated sensor is
+    the one implicated."""
+    messages = [step_messages(p, i) for i in range(len(p))] if messages is None else messages
+    out = Outputs(len(messages))
+    test = InnovationChiSquare()
+    started = time.perf_counter()
+    for i, (_, _, estimate) in enumerate(messages):
+        decision = test.update(estimate)
+        out.score[i] = max(decision.statistic.values(), default=0.0) / decision.threshold
+        out.alarms[i] = bool(decision.failing)
+        if decision.isolated is not None:
+            out.implicated[i, SENSORS.index(decision.isolated)] = True
+    out.elapsed_s = time.perf_counter() - started
+    return out
+
+
+def _duration_s(p: Pass) -> float:
+    """The pass's length: its steps times its step."""
+    return float(len(p) * np.median(np.diff(p.t_s))) if len(p) > 1 else 0.0
+
+
+def orbit_periods_s(passes, orbit_period_s: float | None = None) -> dict:
+    """Orbital period of each pass's scenario (by scenario as the index names it)."""
+    from fdir.simulator.scenario import ScenarioError, load
+
+    periods = {}
+    for scenario in sorted({p.scenario for p in passes}):
+        if orbit_period_s is not None:
+            periods[scenario] = float(orbit_period_s)
+            continue
+        try:
+            periods[scenario] = float(load(scenario).orbit().period_s)
+        except (OSError, ScenarioError) as exc:
+            raise EvaluateError(f"cannot read the orbital period from scenario {scenario!r} "
+                                f"({' '.join(str(exc).split())}); give --orbit-period-s") from None
+    return periods
+
+
+def score(passes, outputs, periods_s: dict) -> dict:
+    """Every figure (module docstring) of one diagnosis's `outputs` (one Outputs per pass)."""
+    truth = np.concatenate([p.anomalous for p in passes]) if passes else np.zeros(0, bool)
+    alarms = np.concatenate([o.alarms for o in outputs]) if outputs else np.zeros(0, bool)
+    counts, delays = EventCounts(), []
+    for p, o in zip(passes, outputs):
+        correct = correct_isolation(o.alarms, o.implicated, p.sensor_anomalous)
+        counts += event_counts(p.anomalous, o.alarms, correct=correct)
+        delays.append(detection_delays_s(p.anomalous, o.alarms, p.t_s))
+    clean = [(p, o) for p, o in zip(passes, outputs) if not p.anomalous.any()]
+    orbits = sum(_duration_s(p) / periods_s[p.scenario] for p, _ in clean)
+    onsets = sum(alarm_onsets(o.alarms) for _, o in clean)
+    isolation = event_scores(counts, isolation=True)
+    summary = {
+        "sample": sample_metrics(truth, alarms),
+        "event": event_scores(counts),
+        "isolation_f05": isolation["f05"],
+        "isolation": isolation,
+        "detection_delay_s": delay_summary(np.concatenate(delays) if delays else []),
+        "false_alerts_per_30_orbits": per_30_orbits(onsets, orbits) if clean else None,
+        "false_alerts": {"onsets": onsets, "orbits": orbits, "passes": len(clean)},
+        "by_kind": {},
+    }
+    kinds = sorted({kind for p in passes for kind, _ in p.labels})
+    for kind in kinds:
+        counts, delays, truth_k, alarms_k = EventCounts(), [], [], []
+        for p, o in zip(passes, outputs):
+            events = p.active(kind)
+            correct = correct_isolation(o.alarms, o.implicated, p.sensor_anomalous)
+            counts += event_counts(p.anomalous, o.alarms, events=events, correct=correct)
+            delays.append(detection_delays_s(events, o.alarms, p.t_s))
+            if any(k == kind for k, _ in p.labels):
+                scored = events | ~p.anomalous
+                truth_k.append(events[scored])
+                alarms_k.append(o.alarms[scored])
+        isolation = event_scores(counts, isolation=True)
+        summary["by_kind"][kind] = {
+            "passes": len(truth_k),
+            "sample": sample_metrics(np.concatenate(truth_k), np.concatenate(alarms_k)),
+            "event": event_scores(counts),
+            "isolation_f05": isolation["f05"],
+            "isolation": isolation,
+            "detection_delay_s": delay_summary(np.concatenate(delays)),
+        }
+    return summary
+
+
+def _seen_in_training(card: dict, passes) -> list[str]:
+    """The passes the bundle was trained on: same scenario, seed and epoch (one simulation)."""
+    trained = {(Path(d["scenario"]).stem, d["seed"], d["epoch"])
+               for d in card.get("training", {}).get("training", {}).get("passes", [])}
+    return [p.file for p in passes if (Path(p.scenario).stem, p.seed, p.epoch) in trained]
+
+
+def _timed(block: dict, samples: int, elapsed_s: float) -> dict:
+    return {"samples": samples,
+            "samples_per_second": samples / elapsed_s if elapsed_s > 0 else None, **block}
+
+
+def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
+             orbit_period_s: float | None = None, quiet: bool = False) -> dict:
+    """The summary (module docstring) of the bundle at `model_dir` on the passes of
+    `dataset_dir` (those of `seeds` when given)."""
+    dataset_dir = Path(dataset_dir)
+    loaded = bundles.load(model_dir)
+    passes = read_dataset(dataset_dir, seeds=seeds)
+    if not passes:
+        raise EvaluateError(f"{dataset_dir}: no pass to evaluate"
+                            + (f" with seeds {sorted(seeds)}" if seeds else ""))
+    clean = [p for p in passes if not p.anomalous.any()]
+    periods = orbit_periods_s(clean, orbit_period_s)
+    seen = _seen_in_training(loaded.card, passes)
+    if seen:
+        log.warning("evaluate: %d of %d passes were in the bundle's training data (%s); "
+                    "choose held-out seeds with --seeds", len(seen), len(passes),
+                    ", ".join(seen[:3]) + (" ..." if len(seen) > 3 else ""))
+    samples = int(sum(len(p) for p in passes))
+    outputs, baseline_outputs = [], []
+    # no bar where stderr is not a terminal, and none left behind: an error stays one line
+    with tqdm(total=samples * (2 if baseline else 1), unit="sample", desc="evaluate",
+              disable=True if quiet else None, leave=False) as bar:
+        for p in passes:
+            messages = [step_messages(p, i) for i in range(len(p))]
+            outputs.append(stream_bundle(loaded, p, messages))
+            bar.update(len(p))
+            if baseline:
+                baseline_outputs.append(stream_baseline(p, messages))
+                bar.update(len(p))
+    elapsed_s = sum(o.elapsed_s for o in outputs)
+    summary = {
+        "model": {"path": str(model_dir), "name": loaded.name, "version": loaded.version},
+        "dataset": {"path": str(dataset_dir),
+                    "index_sha256": hashlib.sha256(
+                        (dataset_dir / "index.json").read_bytes()).hexdigest(),
+                    "passes": len(passes), "seeds": sorted({p.seed for p in passes}),
+                    "scenarios": sorted({Path(p.scenario).stem for p in passes}),
+                    "passes_seen_in_training": seen},
+        **_timed(score(passes, outputs, periods), samples, elapsed_s),
+    }
+    f05 = summary["event"]["f05"]
+    log.info("evaluate: %s %s on %d samples, %.0f samples/s, event F0.5 %s", loaded.name,
+             loaded.version, samples, summary["samples_per_second"] or 0.0,
+             "n/a" if f05 is None else f"{f05:.4f}")
+    if baseline:
+        summary["innovation_chi2"] = _timed(score(passes, baseline_outputs, periods), samples,
+                                            sum(o.elapsed_s for o in baseline_outputs))
+    return summary
