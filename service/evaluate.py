@@ -5,8 +5,8 @@ the loaded bundle as the diagnosis service runs it: the feature stream fed the s
 sensors, actuators and estimate messages, the detector's `step` on the feature row, and the
 isolator on the same row; the bundle's alarm is the detector's decision and the sensors it
 implicates are the isolator's. The messages are rebuilt from the pass's arrays, which hold
-every field the diagnosis reads (`step_messages`). `samples_per_second` times that stream
-alone (features, detector, isolator), not the reading.
+every field the diagnosis reads (`step_messages`), one step at a time. `samples_per_second`
+times the models alone (features, detector, isolator), not the reading or the rebuilding.
 
 The figures (models/scoring.py defines the event-wise ones):
 * `sample`: accuracy, precision and recall of the per-step alarms against "some anomaly is
@@ -48,6 +48,7 @@ from .train import sample_metrics
 
 log = logging.getLogger(__name__)
 
+_PROGRESS_STEPS = 1000
 _VALID = {name: f"{name}_valid" for name in ("magnetometer", "horizon_sensor", "sun_sensor")}
 
 
@@ -93,20 +94,32 @@ class Outputs:
         self.elapsed_s = 0.0
 
 
-def stream_bundle(loaded: bundles.Bundle, p: Pass, messages=None) -> Outputs:
-    """The bundle over one pass, one step at a time (features start afresh with the pass)."""
-    messages = [step_messages(p, i) for i in range(len(p))] if messages is None else messages
-    out = Outputs(len(messages))
+def _steps(p: Pass, messages):
+    return (step_messages(p, i) for i in range(len(p))) if messages is None else messages
+
+
+def _progress(progress, i: int):
+    if progress is not None and i % _PROGRESS_STEPS == _PROGRESS_STEPS - 1:
+        progress(_PROGRESS_STEPS)
+
+
+def stream_bundle(loaded: bundles.Bundle, p: Pass, messages=None, progress=None) -> Outputs:
+    """The bundle over one pass, one step at a time (features start afresh with the pass);
+    `messages` (default: `step_messages`) yields each step's (sensors, actuators, estimate),
+    `progress(n)` is told of every n steps done."""
+    out = Outputs(len(p))
     features, detector, isolator = loaded.features.stream(), loaded.detector, loaded.isolator
     detector.reset()
-    started = time.perf_counter()
-    for i, (sensors, actuators, estimate) in enumerate(messages):
+    clock = time.perf_counter
+    for i, (sensors, actuators, estimate) in enumerate(_steps(p, messages)):
+        started = clock()
         row = features.update(sensors, actuators, estimate)
         verdict = detector.step(row)
         implicated, _ = isolator.predict_one(row)
+        out.elapsed_s += clock() - started
         out.score[i], out.alarms[i] = verdict.score, verdict.anomalous
         out.implicated[i] = [s in implicated for s in SENSORS]
-    out.elapsed_s = time.perf_counter() - started
+        _progress(progress, i)
     return out
 
 
@@ -124,20 +137,21 @@ def batch_bundle(loaded: bundles.Bundle, p: Pass) -> Outputs:
     return out
 
 
-def stream_baseline(p: Pass, messages=None) -> Outputs:
+def stream_baseline(p: Pass, messages=None, progress=None) -> Outputs:
     """models/baseline.py's test over one pass's estimate messages; the isolated sensor is
-    the one implicated."""
-    messages = [step_messages(p, i) for i in range(len(p))] if messages is None else messages
-    out = Outputs(len(messages))
+    the one implicated (arguments as `stream_bundle`'s)."""
+    out = Outputs(len(p))
     test = InnovationChiSquare()
-    started = time.perf_counter()
-    for i, (_, _, estimate) in enumerate(messages):
+    clock = time.perf_counter
+    for i, (_, _, estimate) in enumerate(_steps(p, messages)):
+        started = clock()
         decision = test.update(estimate)
+        out.elapsed_s += clock() - started
         out.score[i] = max(decision.statistic.values(), default=0.0) / decision.threshold
         out.alarms[i] = bool(decision.failing)
         if decision.isolated is not None:
             out.implicated[i, SENSORS.index(decision.isolated)] = True
-    out.elapsed_s = time.perf_counter() - started
+        _progress(progress, i)
     return out
 
 
@@ -245,12 +259,11 @@ def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
     with tqdm(total=samples * (2 if baseline else 1), unit="sample", desc="evaluate",
               disable=True if quiet else None, leave=False) as bar:
         for p in passes:
-            messages = [step_messages(p, i) for i in range(len(p))]
-            outputs.append(stream_bundle(loaded, p, messages))
-            bar.update(len(p))
+            outputs.append(stream_bundle(loaded, p, progress=bar.update))
+            bar.update(len(p) % _PROGRESS_STEPS)
             if baseline:
-                baseline_outputs.append(stream_baseline(p, messages))
-                bar.update(len(p))
+                baseline_outputs.append(stream_baseline(p, progress=bar.update))
+                bar.update(len(p) % _PROGRESS_STEPS)
     elapsed_s = sum(o.elapsed_s for o in outputs)
     summary = {
         "model": {"path": str(model_dir), "name": loaded.name, "version": loaded.version},
