@@ -7,11 +7,11 @@ import json
 import subprocess
 import sys
 import time
-from datetime import datetime, timedelta, timezone
 
 import httpx
 import numpy as np
 import pytest
+import zenoh
 
 from fdir import telemetry
 from fdir.service import zenoh_io
@@ -235,27 +235,32 @@ def test_hostile_input_is_refused_counted_by_reason_and_survived(tmp_path):
         estimator = EstimatorService(est_bus, [scenario])
         diagnose = DiagnoseService(diag_bus, store)
         sensors = telemetry.key("sat-a", "sensors")
-        raw = evil.session
+        session = evil.session
+
+        def put(key, payload):
+            # hostile, but waiting rather than dropping when the link is full (a put's
+            # default drops under congestion): what the services count is what was sent
+            session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
         # a good sample first: once it is in, everything after it from here arrives too
         probes = []
-        until(lambda: (probes.append(raw.put(sensors, telemetry.encode(good[0]["sensors"])))
+        until(lambda: (probes.append(put(sensors, telemetry.encode(good[0]["sensors"])))
                        or estimator.processed == 1), 10, "first sample processed")
         until(lambda: diagnose.pipeline.samples == 1, 10, "first estimate diagnosed")
         s = good[0]["sensors"]
-        raw.put(sensors, b"\x00\xff not json")
-        raw.put(sensors, b'{"magnetometer_T": [NaN, 0, 0]}')
-        raw.put(sensors, json.dumps({"satellite": "sat-a"}).encode())
-        raw.put(sensors, b"[" * 100000)
-        raw.put(sensors, telemetry.encode(dict(s, sequence=2**63)))  # beyond any JSON integer
-        raw.put(sensors, telemetry.encode(dict(s, sequence=10**7, t_s=10.0**7)))  # far ahead
-        raw.put(sensors, telemetry.encode(dict(s, sequence=1, t_s=1e9)))  # time far ahead
-        raw.put(sensors, telemetry.encode(s))  # a repeat
-        raw.put(telemetry.key("sat-zz", "sensors"), telemetry.encode(s))
-        raw.put(sensors, telemetry.encode(good[1]["sensors"]))  # a good one still goes through
+        put(sensors, b"\x00\xff not json")
+        put(sensors, b'{"magnetometer_T": [NaN, 0, 0]}')
+        put(sensors, json.dumps({"satellite": "sat-a"}).encode())
+        put(sensors, b"[" * 100000)
+        put(sensors, telemetry.encode(dict(s, sequence=2**63)))  # beyond any JSON integer
+        put(sensors, telemetry.encode(dict(s, sequence=10**7, t_s=10.0**7)))  # far ahead
+        put(sensors, telemetry.encode(dict(s, sequence=1, t_s=1e9)))  # time far ahead
+        put(sensors, telemetry.encode(s))  # a repeat
+        put(telemetry.key("sat-zz", "sensors"), telemetry.encode(s))
+        put(sensors, telemetry.encode(good[1]["sensors"]))  # a good one still goes through
         until(lambda: estimator.processed == 2, 10, "second sample processed")
         # a new satellite session (a restarted satellite) is taken, the old one then refused
-        raw.put(sensors, telemetry.encode(dict(good[0]["sensors"], session="restarted")))
-        raw.put(sensors, telemetry.encode(good[2]["sensors"]))
+        put(sensors, telemetry.encode(dict(good[0]["sensors"], session="restarted")))
+        put(sensors, telemetry.encode(good[2]["sensors"]))
         until(lambda: estimator.processed == 3 and estimator.dropped["stale_session"] == 1)
         assert dict(est_bus.dropped) == {"not_json": 1, "oversize": 1, "nan": 1, "schema": 2}
         estimator.dropped["duplicate"] -= len(probes) - 1  # the probe may have gone twice
@@ -266,15 +271,15 @@ def test_hostile_input_is_refused_counted_by_reason_and_survived(tmp_path):
         # forged estimates for a satellite only this publisher speaks for, so their order holds
         estimate = telemetry.key("sat-e", "estimate")
         forged = dict(good[0]["estimate"], satellite="sat-e")
-        until(lambda: (raw.put(estimate, telemetry.encode(dict(forged, sequence=5)))
+        until(lambda: (put(estimate, telemetry.encode(dict(forged, sequence=5)))
                        or "sat-e" in diagnose.pipeline.satellites), 10, "forged stream seen")
         base = diagnose.pipeline.samples
-        raw.put(estimate, b"{}")
-        raw.put(estimate, telemetry.encode(dict(forged, sequence=5)))  # duplicate
-        raw.put(estimate, telemetry.encode(dict(forged, sequence=4)))  # older than the newest
-        raw.put(estimate, telemetry.encode(dict(forged, sequence=2**40)))  # far ahead
-        raw.put(estimate, telemetry.encode(dict(forged, satellite="sat-b", sequence=9)))
-        raw.put(estimate, telemetry.encode(dict(forged, sequence=6)))  # and it still works
+        put(estimate, b"{}")
+        put(estimate, telemetry.encode(dict(forged, sequence=5)))  # duplicate
+        put(estimate, telemetry.encode(dict(forged, sequence=4)))  # older than the newest
+        put(estimate, telemetry.encode(dict(forged, sequence=2**40)))  # far ahead
+        put(estimate, telemetry.encode(dict(forged, satellite="sat-b", sequence=9)))
+        put(estimate, telemetry.encode(dict(forged, sequence=6)))  # and it still works
         until(lambda: diagnose.pipeline.samples == base + 1, 10, "good forged estimate taken")
         until(lambda: diag_bus.idle())
         # the diagnosis reads the sensors too (for latency): their bad ones, and the bad estimate
