@@ -579,7 +579,8 @@ def _evaluate(args) -> int:
 
     try:
         summary = evaluate(args.model, args.dataset, seeds=args.seeds, baseline=args.baseline,
-                           orbit_period_s=args.orbit_period_s, quiet=args.quiet)
+                           orbit_period_s=args.orbit_period_s, quiet=args.quiet,
+                           closed_loop_recovery=args.recovery if args.closed_loop else None)
     except (PassError, EvaluateError, BundleError) as exc:
         print(f"fdir evaluate: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
@@ -782,6 +783,11 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--orbit-period-s", type=_POSITIVE_FLOAT,
                       help="orbital period for the false alerts per 30 orbits (default: each "
                            "anomaly-free pass's scenario file)")
+    node.add_argument("--closed-loop", action="store_true",
+                      help="also fly every pass again with the bundle in the loop (and the "
+                           "baseline, with --baseline): attitude_error_deg")
+    node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
+                      help="the estimator's recovery mode in the closed-loop runs")
     node.add_argument("--summary-json", type=_output_file,
                       help="also write the figures (printed as JSON) to this file")
     node.add_argument("--quiet", action="store_true", help="no progress bar")

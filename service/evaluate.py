@@ -22,8 +22,11 @@ The figures (models/scoring.py defines the event-wise ones):
   (false alarms and TNR over every pass, as ESA-ADB's label selection) and the delays.
 With `baseline`, the same figures under `innovation_chi2` for models/baseline.py's chi-square
 test on the passes' EKF innovations, its isolated sensor as the one implicated (the sensor the
-service would exclude). Closed-loop figures (the bundle flying in the loop) are another
-block beside these, computed from simulations rather than from the recorded passes.
+service would exclude). With `closed_loop`, `attitude_error_deg` (the thesis's estimation
+metric): every pass flown again in process (service/loop.py, the processes' own code) from
+its scenario, seed and epoch with the bundle in the loop (`with_model`), and with the χ²
+baseline (`innovation_chi2`, with `baseline`), beside the recorded pass, which was flown
+without FDIR (`without_fdir`): mean, p95 and max over every step of the passes, and per pass.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -236,8 +240,63 @@ def _timed(block: dict, samples: int, elapsed_s: float) -> dict:
             "samples_per_second": samples / elapsed_s if elapsed_s > 0 else None, **block}
 
 
+def _error_deg(q_truth: np.ndarray, q_estimate: np.ndarray) -> np.ndarray:
+    """Attitude estimation error per step: the angle of the rotation between the true and
+    the estimated attitude, as records.attitude_error_deg computes it."""
+    dot = np.abs(np.einsum("ij,ij->i", q_truth, q_estimate))
+    return np.degrees(2.0 * np.arccos(np.minimum(1.0, dot)))
+
+
+def _error_stats(errors: np.ndarray) -> dict:
+    return {"mean": float(errors.mean()), "p95": float(np.percentile(errors, 95)),
+            "max": float(errors.max())}
+
+
+def _pass_scenario(p: Pass):
+    """The scenario the pass was flown from: its file, with the pass's seed and epoch."""
+    from fdir.simulator.scenario import ScenarioError, load
+
+    try:
+        scenario = load(p.scenario)
+    except (OSError, ScenarioError) as exc:
+        raise EvaluateError(f"cannot fly pass {p.file} again: scenario {p.scenario!r} "
+                            f"({' '.join(str(exc).split())})") from None
+    scenario.run.seed = p.seed
+    scenario.epoch = datetime.fromisoformat(p.epoch.replace("Z", "+00:00"))
+    return scenario
+
+
+def closed_loop(model_dir, passes, recovery: str = "reset", baseline: bool = False,
+                progress=None) -> dict:
+    """`attitude_error_deg` of the module docstring."""
+    from .loop import fly
+
+    flown = {"with_model": [], "without_fdir": []}
+    if baseline:
+        flown["innovation_chi2"] = []
+    per_pass = []
+    for p in passes:
+        scenario = _pass_scenario(p)
+        duration_s = len(p) * scenario.run.step_s
+        errors = {"without_fdir": _error_deg(p.truth_quaternion, p.estimate_quaternion)}
+        errors["with_model"] = fly(scenario, str(model_dir), recovery,
+                                   duration_s=duration_s).records.attitude_error_deg()
+        if baseline:
+            errors["innovation_chi2"] = fly(scenario, "innovation-chi2", recovery,
+                                            duration_s=duration_s).records.attitude_error_deg()
+        for name, e in errors.items():
+            flown[name].append(e)
+        per_pass.append({"file": p.file, **{name: _error_stats(e) for name, e in errors.items()}})
+        if progress is not None:
+            progress(1)
+    out = {name: _error_stats(np.concatenate(e)) for name, e in flown.items()}
+    out.update({"recovery": recovery, "passes": per_pass})
+    return out
+
+
 def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
-             orbit_period_s: float | None = None, quiet: bool = False) -> dict:
+             orbit_period_s: float | None = None, quiet: bool = False,
+             closed_loop_recovery: str | None = None) -> dict:
     """The summary (module docstring) of the bundle at `model_dir` on the passes of
     `dataset_dir` (those of `seeds` when given)."""
     dataset_dir = Path(dataset_dir)
@@ -282,4 +341,9 @@ def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
     if baseline:
         summary["innovation_chi2"] = _timed(score(passes, baseline_outputs, periods), samples,
                                             sum(o.elapsed_s for o in baseline_outputs))
+    if closed_loop_recovery is not None:
+        with tqdm(total=len(passes), unit="pass", desc="closed loop",
+                  disable=True if quiet else None, leave=False) as bar:
+            summary["attitude_error_deg"] = closed_loop(model_dir, passes, closed_loop_recovery,
+                                                        baseline, progress=bar.update)
     return summary

@@ -115,3 +115,21 @@ def test_simulate_and_diagnose_take_a_bundle_on_the_command_line(trained, tmp_pa
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1 and "Traceback" not in done.stderr, \
             done.stderr
+
+
+def test_evaluate_closed_loop_flies_each_pass_again_with_the_bundle(trained):
+    from fdir.service.evaluate import evaluate
+
+    root, data, entries, card = trained
+    summary = evaluate(root / "bundle", data, seeds=[2], baseline=True, quiet=True,
+                       closed_loop_recovery="reset")
+    loop = summary["attitude_error_deg"]
+    held_out = [e for e in entries if e["seed"] == 2]
+    assert [p["file"] for p in loop["passes"]] == [e["file"] for e in held_out]
+    for flown, entry in zip(loop["passes"], held_out):
+        # the recorded pass was flown without FDIR: the dataset's own figure, computed apart
+        assert abs(flown["without_fdir"]["mean"] - entry["attitude_error_deg"]["mean"]) < 1e-9
+        for name in ("with_model", "innovation_chi2"):
+            assert 0.0 <= flown[name]["mean"] <= flown[name]["max"] < 180.0
+    assert loop["recovery"] == "reset"
+    assert set(loop) >= {"with_model", "without_fdir", "innovation_chi2"}
