@@ -117,6 +117,9 @@ def check_isolator(model, X, sensors, kinds, feature_names=None):
         implicated, kind = model.predict_one(X[i])
         assert implicated == tuple(s for s, on in zip(SENSORS, predicted[i]) if on)
         assert kind == predicted_kinds[i]
+        one_scores, one_implicated, one_kind = model.assess_one(X[i])
+        assert np.array_equal(one_scores, scores[i]), "assess_one scores as score does"
+        assert (one_implicated, one_kind) == (implicated, kind), "... and names as predict_one"
 
     twin = type(model)(**model.get_params()).fit(X, sensors, kinds, feature_names=feature_names)
     assert twin.version == model.version, "same parameters and data must give the same version"
@@ -132,4 +135,9 @@ def check_isolator(model, X, sensors, kinds, feature_names=None):
     assert np.array_equal(again_kinds, predicted_kinds), "... and name the same kinds"
     np.testing.assert_allclose(loaded.score(X), scores, rtol=_SCORE_TOLERANCE,
                                atol=_SCORE_TOLERANCE)
+    loaded_scores = loaded.score(X)
+    for i in rows:  # the served path: one run of each exported output
+        one_scores, one_implicated, one_kind = loaded.assess_one(X[i])
+        assert np.array_equal(one_scores, loaded_scores[i])
+        assert (one_implicated, one_kind) == loaded.predict_one(X[i])
     return model

@@ -56,25 +56,29 @@ class _Output:
             p = self.estimator.predict_proba(X)
         return np.round(p.astype(float), PROBABILITY_DECIMALS)
 
-    def labels(self, X) -> np.ndarray:
+    def assess(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """(labels, positive_score) from one run of the model: the labels as `labels` gives
+        them, and for a binary output the probability (or decision function) of class 1."""
         if self.constant is not None:
-            return np.full(len(X), self.constant, dtype=np.int64)
+            return (np.full(len(X), self.constant, dtype=np.int64),
+                    np.full(len(X), float(self.constant)))
         if not self.decision:
-            return np.asarray(self.classes, np.int64)[self._probabilities(X).argmax(axis=1)]
+            p = self._probabilities(X)
+            labels = np.asarray(self.classes, np.int64)[p.argmax(axis=1)]
+            return labels, p[:, 1]
         if self.session is not None:
-            return self.session.run(X)["label"].reshape(-1).astype(np.int64)
-        return self.estimator.predict(X).astype(np.int64)
+            out = self.session.run(X)
+            # a binary SVC without probabilities exports its decision function as [f, -f]
+            return (out["label"].reshape(-1).astype(np.int64),
+                    out["probabilities"][:, 0].astype(float))
+        return self.estimator.predict(X).astype(np.int64), self.estimator.decision_function(X)
+
+    def labels(self, X) -> np.ndarray:
+        return self.assess(X)[0]
 
     def positive_score(self, X) -> np.ndarray:
         """Binary outputs: the probability (or decision function) of class 1."""
-        if self.constant is not None:
-            return np.full(len(X), float(self.constant))
-        if not self.decision:
-            return self._probabilities(X)[:, 1]
-        if self.session is not None:
-            # a binary SVC without probabilities exports its decision function as [f, -f]
-            return self.session.run(X)["probabilities"][:, 0].astype(float)
-        return self.estimator.decision_function(X)
+        return self.assess(X)[1]
 
 
 class _Isolator(Model):
@@ -129,6 +133,15 @@ class _Isolator(Model):
     def predict_one(self, row) -> tuple[tuple, str]:
         sensors, kinds = self.predict(np.asarray(row, float)[None, :])
         return tuple(s for s, on in zip(SENSORS, sensors[0]) if on), str(kinds[0])
+
+    def assess_one(self, row) -> tuple[np.ndarray, tuple, str]:
+        """One row's per-sensor scores (as `score`), implicated sensors and kind (as
+        `predict_one`), each output's model run once."""
+        X = np.asarray(row, float)[None, :]
+        assessed = [o.assess(X) for o in self.sensor_outputs_]
+        implicated = tuple(s for s, (labels, _) in zip(SENSORS, assessed) if labels[0])
+        kind = self.kinds_[int(self.kind_output_.labels(X)[0])]
+        return np.array([score[0] for _, score in assessed]), implicated, str(kind)
 
     def export(self) -> tuple[dict, dict]:
         """(JSON-able state, files {name: bytes}) with one ONNX file per classifier."""

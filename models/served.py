@@ -14,8 +14,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from fdir.telemetry import SENSORS
 
 from .baseline import Decision
@@ -62,9 +60,8 @@ class ServedBundle:
         if not verdict.anomalous:
             return Decision(statistic={s: 0.0 for s in tested}, failing=set(), isolated=None,
                             threshold=THRESHOLD)
-        probability = dict(zip(SENSORS, np.atleast_2d(
-            self.bundle.isolator.score(row[None, :]))[0]))
-        implicated, _ = self.bundle.isolator.predict_one(row)
+        scores, implicated, _ = self.bundle.isolator.assess_one(row)
+        probability = dict(zip(SENSORS, scores))
         implicated = [s for s in (*implicated, *verdict.implicated) if s in tested]
         statistic = {s: float(probability[s]) for s in tested}
         for s in implicated:  # the detector's own isolation (the χ² wrapper) counts too

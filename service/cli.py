@@ -551,19 +551,12 @@ def _zenoh_arguments(parser) -> None:
 
 
 def _train(args) -> int:
-    from fdir.models.bundle import BundleError
-
-    from .passes import PassError
-    from .train import TrainError, train
+    from .train import train
 
     started = time.perf_counter()
-    try:
-        card = train(args.dataset, args.detector, args.isolator, args.out,
-                     features=[f.strip() for f in args.features.split(",") if f.strip()],
-                     validation_seeds=args.validation_seeds, quiet=args.quiet)
-    except (PassError, TrainError, BundleError) as exc:
-        print(f"fdir train: {exc}", file=sys.stderr)
-        return 2
+    card = train(args.dataset, args.detector, args.isolator, args.out,
+                 features=[f.strip() for f in args.features.split(",") if f.strip()],
+                 validation_seeds=args.validation_seeds, quiet=args.quiet)
     figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
                         for k, v in card["validation"]["detector"].items() if k != "samples")
     print(f"{card['name']} {card['version']} written to {args.out} in "
@@ -572,18 +565,11 @@ def _train(args) -> int:
 
 
 def _evaluate(args) -> int:
-    from fdir.models.bundle import BundleError
+    from .evaluate import evaluate
 
-    from .evaluate import EvaluateError, evaluate
-    from .passes import PassError
-
-    try:
-        summary = evaluate(args.model, args.dataset, seeds=args.seeds, baseline=args.baseline,
-                           orbit_period_s=args.orbit_period_s, quiet=args.quiet,
-                           closed_loop_recovery=args.recovery if args.closed_loop else None)
-    except (PassError, EvaluateError, BundleError) as exc:
-        print(f"fdir evaluate: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
+    summary = evaluate(args.model, args.dataset, seeds=args.seeds, baseline=args.baseline,
+                       orbit_period_s=args.orbit_period_s, quiet=args.quiet,
+                       closed_loop_recovery=args.recovery if args.closed_loop else None)
     text = json.dumps(summary, indent=2)
     print(text)
     if args.summary_json:
@@ -803,11 +789,13 @@ def _imported(*names: tuple[str, str]) -> tuple[type[BaseException], ...]:
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     """Bad input or a refused resource (exit 2): the CLI's own, the file system's, a bad
-    scenario or MCAP file, a Zenoh endpoint that cannot be used."""
+    scenario, MCAP file, dataset or model bundle, a Zenoh endpoint that cannot be used,
+    training or evaluation input that cannot be used."""
     return (UsageError, OSError) + _imported(
         ("fdir.simulator.scenario", "ScenarioError"), ("fdir.service.mcap_io", "McapError"),
         ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"),
-        ("fdir.models.bundle", "BundleError"))
+        ("fdir.models.bundle", "BundleError"), ("fdir.service.passes", "PassError"),
+        ("fdir.service.train", "TrainError"), ("fdir.service.evaluate", "EvaluateError"))
 
 
 def main(argv: list[str] | None = None) -> int:

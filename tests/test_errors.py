@@ -7,7 +7,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -16,27 +15,12 @@ from pathlib import Path
 import httpx
 import pytest
 
+from cli_helpers import FDIR, fdir, one_line_error
+
 from fdir import telemetry
 from fdir.service.mcap_io import McapRecorder, scan
 
-FDIR = str(Path(sys.executable).parent / "fdir")
 EXAMPLES = Path(__file__).parent.parent / "examples" / "scenarios"
-
-
-def _fdir(*args, timeout=120, **kwargs):
-    return subprocess.run([FDIR, *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, **kwargs)
-
-
-def _one_line_error(done, *words):
-    """Exit 2, exactly one line on stderr, naming every one of `words`, and no traceback."""
-    lines = done.stderr.strip().splitlines()
-    assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
-    assert len(lines) == 1, done.stderr
-    assert "Traceback" not in done.stderr
-    for word in words:
-        assert str(word) in lines[0], (word, lines[0])
-    return lines[0]
 
 
 def _valid_mcap(path: Path, messages: int = 200) -> Path:
@@ -64,7 +48,7 @@ def bad_mcaps(tmp_path_factory):
 @pytest.mark.parametrize("command", [("diagnose", "--from"), ("replay",)])
 def test_a_bad_mcap_file_is_one_line(bad_mcaps, kind, command):
     path = bad_mcaps[kind]
-    line = _one_line_error(_fdir(*command, path), path.name)
+    line = one_line_error(fdir(*command, path), path.name)
     # replay checks the file before it opens a session, so it never logs its start
     assert "started" not in line
 
@@ -79,7 +63,7 @@ def test_a_bad_scenario_is_one_line(tmp_path, command, problem):
         path.write_text("[run\n")
     elif problem == "field":
         path.write_text("[run]\norbitz = 1\n")
-    _one_line_error(_fdir(command, "--scenario", path), expected, path.name)
+    one_line_error(fdir(command, "--scenario", path), expected, path.name)
 
 
 @pytest.mark.parametrize("args", [
@@ -90,25 +74,25 @@ def test_a_bad_scenario_is_one_line(tmp_path, command, problem):
     ("satellite", "--orbits", "0"), ("simulate", "--orbits", "nan"),
 ], ids=lambda a: " ".join(a))
 def test_a_run_length_not_above_zero_is_refused(args):
-    _one_line_error(_fdir(*args), args[-2], "not > 0")
+    one_line_error(fdir(*args), args[-2], "not > 0")
 
 
 @pytest.mark.parametrize("option", ["--seeds", "--jobs"])
 def test_an_empty_or_idle_dataset_is_refused(tmp_path, option):
     out = tmp_path / "d"
-    done = _fdir("dataset", "--scenarios", EXAMPLES / "dropout.toml", "--out", out, option, 0)
-    _one_line_error(done, option, "not > 0")
+    done = fdir("dataset", "--scenarios", EXAMPLES / "dropout.toml", "--out", out, option, 0)
+    one_line_error(done, option, "not > 0")
     assert not out.exists()
 
 
 def test_a_dataset_without_scenarios_is_refused(tmp_path):
-    _one_line_error(_fdir("dataset", "--scenarios", "--out", tmp_path / "d"), "--scenarios")
+    one_line_error(fdir("dataset", "--scenarios", "--out", tmp_path / "d"), "--scenarios")
 
 
 def test_a_scenario_whose_own_run_length_is_negative_is_refused(tmp_path):
     path = tmp_path / "negative.toml"
     path.write_text("[run]\norbits = -1\n")
-    _one_line_error(_fdir("simulate", "--scenario", path), path.name, "run length")
+    one_line_error(fdir("simulate", "--scenario", path), path.name, "run length")
 
 
 @pytest.mark.parametrize("args", [
@@ -118,12 +102,12 @@ def test_a_scenario_whose_own_run_length_is_negative_is_refused(tmp_path):
 def test_an_output_file_in_a_folder_that_does_not_exist_is_refused_before_the_run(tmp_path,
                                                                                    args):
     missing = tmp_path / "no-such-folder"
-    _one_line_error(_fdir(*args, missing / "out"), args[-1], f"folder {missing} does not exist")
+    one_line_error(fdir(*args, missing / "out"), args[-1], f"folder {missing} does not exist")
 
 
 @pytest.mark.parametrize("port", ["99999", "-1", "http"])
 def test_a_port_out_of_range_is_refused_at_parse_time(port):
-    _one_line_error(_fdir("api", f"--port={port}"), "--port", port)
+    one_line_error(fdir("api", f"--port={port}"), "--port", port)
 
 
 @contextmanager
@@ -139,14 +123,14 @@ def test_a_port_in_use_is_one_line(tmp_path):
     db = tmp_path / "a.db"
     db.touch()
     with _taken_port() as port:
-        _one_line_error(_fdir("api", "--db", db, "--port", port), f"127.0.0.1:{port}",
+        one_line_error(fdir("api", "--db", db, "--port", port), f"127.0.0.1:{port}",
                         "--port")
 
 
 @pytest.mark.parametrize("command", [("diagnose",), ("api", "--port", "0")])
 def test_a_store_that_does_not_exist_is_refused_unless_created(tmp_path, command):
     db = tmp_path / "typo.db"
-    _one_line_error(_fdir(*command, "--db", db), db.name, "--create-db")
+    one_line_error(fdir(*command, "--db", db), db.name, "--create-db")
     assert not db.exists()
 
 
@@ -156,8 +140,8 @@ def test_a_zenoh_config_file_that_cannot_be_used_is_refused(tmp_path, command, p
     config = tmp_path / "client.json5"
     if problem == "json5":
         config.write_text("{ mode: ")
-    _one_line_error(_fdir(*command, "--db", tmp_path / "a.db", "--zenoh-config", config)
-                    if command[0] == "diagnose" else _fdir(*command, "--zenoh-config", config),
+    one_line_error(fdir(*command, "--db", tmp_path / "a.db", "--zenoh-config", config)
+                    if command[0] == "diagnose" else fdir(*command, "--zenoh-config", config),
                     "cannot load Zenoh config", config.name)
 
 

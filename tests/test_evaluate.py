@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from cli_helpers import fdir, one_line_error
 
 from fdir.models import bundle
 from fdir.models.scoring import (EventCounts, alarm_onsets, correct_isolation, delay_summary,
@@ -252,12 +253,7 @@ def test_fdir_evaluate_command(dataset, tree_bundle, tmp_path):
     assert "innovation_chi2" not in written
 
     def fails(*args):
-        run = subprocess.run([sys.executable, "-m", "fdir.service.cli", "evaluate", *args],
-                             capture_output=True, text=True, timeout=300)
-        assert run.returncode == 2, run.stderr
-        lines = run.stderr.strip().splitlines()
-        assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
-        return lines[0]
+        return one_line_error(fdir("evaluate", *args, timeout=300))
 
     assert "no model card" in fails("--model", str(tmp_path), "--dataset", str(dataset))
     assert "no index.json" in fails("--model", str(tree_bundle), "--dataset", str(tmp_path))

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from cli_helpers import fdir, one_line_error
 
 from fdir.models import bundle
 from fdir.models.baseline import InnovationChiSquare
@@ -320,12 +321,7 @@ def test_fdir_train_command(dataset, tmp_path):
     assert bundle.load(out).detector.threshold_ == 2.0
 
     def fails(*args):
-        run = subprocess.run([sys.executable, "-m", "fdir.service.cli", "train", *args],
-                             capture_output=True, text=True, timeout=300)
-        assert run.returncode == 2, run.stderr
-        lines = run.stderr.strip().splitlines()
-        assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
-        return lines[0]
+        return one_line_error(fdir("train", *args, timeout=300))
 
     common = ["--isolator", "decision-tree", "--out", str(tmp_path / "x")]
     assert "no index.json" in fails("--dataset", str(tmp_path / "none"), "--detector", "svm",

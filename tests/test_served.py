@@ -8,32 +8,25 @@ import sys
 from collections import Counter
 
 import pytest
+from cli_helpers import one_line_error
 
 from fdir.models.served import ServedBundle
-from fdir.service.dataset import plan, run_pass
 from fdir.service.join import StepJoin
 from fdir.service.loop import fly
 from fdir.service.mcap_io import read_messages
 from fdir.service.pipeline import DiagnosisPipeline
 from fdir.service.train import train
 from fdir.simulator.scenario import load
-from test_models import ORBITS, SCENARIOS
+from test_models import ORBITS, dataset  # noqa: F401 (a fixture, shared)
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    root = tmp_path_factory.mktemp("served")
-    paths = []
-    for name, text in SCENARIOS.items():
-        paths.append(root / f"{name}.toml")
-        paths[-1].write_text(text)
-    data = root / "data"
-    data.mkdir()
-    entries = [run_pass(p, str(data)) for p in plan([str(p) for p in paths], 2, ORBITS)]
-    (data / "index.json").write_text(json.dumps({"format": "fdir-dataset/1", "passes": entries}))
-    card = train(data, "decision-tree", "decision-tree", root / "bundle",
+def trained(dataset):
+    root = dataset.parent  # beside the scenario files the passes were flown from
+    entries = json.loads((dataset / "index.json").read_text())["passes"]
+    card = train(dataset, "decision-tree", "decision-tree", root / "bundle",
                  features=["nis", "regression"], quiet=True)
-    return root, data, entries, card
+    return root, dataset, entries, card
 
 
 def _diagnose(pipeline, messages):
@@ -111,10 +104,8 @@ def test_simulate_and_diagnose_take_a_bundle_on_the_command_line(trained, tmp_pa
     assert json.loads(done.stdout)["alerts_opened"] >= 1
     for bad in (["simulate", "--fdir", str(tmp_path)],
                 ["diagnose", "--from", str(data / entry["file"]), "--model", str(tmp_path)]):
-        done = subprocess.run([*cli, *bad], capture_output=True, text=True, timeout=120)
-        lines = done.stderr.strip().splitlines()
-        assert done.returncode == 2 and len(lines) == 1 and "Traceback" not in done.stderr, \
-            done.stderr
+        one_line_error(subprocess.run([*cli, *bad], capture_output=True, text=True,
+                                      timeout=120))
 
 
 def test_evaluate_closed_loop_flies_each_pass_again_with_the_bundle(trained):
