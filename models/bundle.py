@@ -7,7 +7,8 @@ the LOF reference, the regression's A, B, c), `detector.onnx` for a scikit-learn
 `isolator.<output>.onnx` per isolator classifier. The card says what the bundle is: name and
 version, the detector and isolator with their hyper-parameters and exported state, the
 feature specification, the training data, library versions, validation metrics, creation
-time and, for every file, its size, sha256 and declared shapes (the ONNX input width, each
+time, the decision rule (`decision.persistence`: alarm on k anomalous verdicts of the last
+n, models/served.py) and, for every file, its size, sha256 and declared shapes (the ONNX input width, each
 array's shape). `load` checks all of it against the files and refuses a mismatch with a
 `BundleError` naming the file; the loaded detector and isolator predict through onnxruntime
 (isotree for the extended forest).
@@ -67,13 +68,16 @@ def library_versions() -> dict:
     return versions
 
 
-def bundle_version(features: FittedFeatures, detector, isolator) -> str:
+def bundle_version(features: FittedFeatures, detector, isolator,
+                   decision: dict | None = None) -> str:
     params, arrays = features.to_arrays()
     h = hashlib.sha256(canonical_json(params).encode())
     for key in sorted(arrays):
         h.update(key.encode())
         h.update(np.ascontiguousarray(arrays[key]).tobytes())
     h.update(f"{detector.name}/{detector.version}|{isolator.name}/{isolator.version}".encode())
+    if decision:
+        h.update(canonical_json(decision).encode())
     return h.hexdigest()[:12]
 
 
@@ -100,7 +104,7 @@ def _clear(out_dir: Path):
 
 
 def save(out_dir, features: FittedFeatures, detector, isolator, training: dict,
-         validation: dict) -> dict:
+         validation: dict, decision: dict | None = None) -> dict:
     """Write the bundle folder; returns the card."""
     out_dir = Path(out_dir)
     if detector.feature_names_ != features.names or isolator.feature_names_ != features.names:
@@ -123,11 +127,12 @@ def save(out_dir, features: FittedFeatures, detector, isolator, training: dict,
     card = {
         "format": FORMAT,
         "name": f"{detector.name}+{isolator.name}",
-        "version": bundle_version(features, detector, isolator),
+        "version": bundle_version(features, detector, isolator, decision),
         "created_utc": datetime.now(timezone.utc).isoformat().replace("+00:00", "Z"),
         "features": features.spec.to_json(),
         "detector": {"name": detector.name, "version": detector.version, **detector_state},
         "isolator": {"name": isolator.name, "version": isolator.version, **isolator_state},
+        "decision": decision or {},
         "training": training,
         "validation": validation,
         "libraries": library_versions(),
@@ -214,4 +219,13 @@ def load(path) -> Bundle:
         if model.version != card[label]["version"]:
             raise BundleError(f"{path / CARD}: the {label} loads as version {model.version}, "
                               f"the card says {card[label]['version']}")
+    persistence = card.get("decision", {}).get("persistence", [1, 1])
+    if not (isinstance(persistence, list) and len(persistence) == 2
+            and all(isinstance(v, int) for v in persistence) and 1 <= persistence[0] <= persistence[1]):
+        raise BundleError(f"{path / CARD}: decision.persistence {persistence!r} is not [k, n] "
+                          f"with 1 <= k <= n")
+    if bundle_version(features, detector, isolator, card.get("decision")) != card["version"]:
+        raise BundleError(f"{path / CARD}: the bundle loads as version "
+                          f"{bundle_version(features, detector, isolator, card.get('decision'))}"
+                          f", the card says {card['version']}")
     return Bundle(path=path, card=card, features=features, detector=detector, isolator=isolator)

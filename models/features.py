@@ -13,6 +13,10 @@ Feature groups (thesis chapter 6 and the EKF's own consistency test):
 * `nis`: each sensor's EKF NIS (models/nis.py), 0 without a reading and capped at `NIS_CAP`
   (a covariance that is not positive definite has an infinite NIS), with `has_<sensor>`, 1
   where the sensor has a reading;
+* `window`: each sensor's EKF innovations over the last steps (models/innovation_window.py):
+  the mean NIS over `window_nis` steps and the mean-innovation χ² statistic over
+  `window_bias` steps (`window_nis_<sensor>`, `window_bias_<sensor>`), which show a small
+  lasting bias that the one-step NIS hides in its noise;
 * `raw`: the measurements themselves (magnetometer in tesla, unit vectors, wheel speeds).
 
 Feature parameters (the LOF reference, A and B of the regression) are fitted on the
@@ -31,11 +35,12 @@ import numpy as np
 
 from fdir.telemetry import SENSORS
 
+from .innovation_window import InnovationWindow
 from .lof import RollingLOF
 from .nis import SensorNIS
 from .regression_innovation import RegressionInnovation, control_torque_nm
 
-GROUPS = ("lof", "regression", "nis", "raw")
+GROUPS = ("lof", "regression", "nis", "window", "raw")
 NIS_CAP = 1e6
 _LOF_SENSORS = ("magnetometer", "sun_sensor", "horizon_sensor")
 _REGRESSION_BLOCKS = ("magnetometer", "sun_sensor", "horizon_sensor", "wheels")
@@ -53,6 +58,8 @@ class FeatureSpec:
     lof_max_reference: int = 4000
     regression_gain: float = 0.001
     regression_window: int = 30
+    window_nis: int = 10
+    window_bias: int = 60
 
     def __post_init__(self):
         unknown = [f for f in self.features if f not in GROUPS]
@@ -71,9 +78,14 @@ class FeatureSpec:
             names += ["regression_savma"] + [f"regression_e_{b}" for b in _REGRESSION_BLOCKS]
         if "nis" in self.features:
             names += [f"nis_{s}" for s in SENSORS] + [f"has_{s}" for s in SENSORS]
+        if "window" in self.features:
+            names += [f"window_nis_{s}" for s in SENSORS] + [f"window_bias_{s}" for s in SENSORS]
         if "raw" in self.features:
             names += [f"{field}_{axis}" for field in _RAW for axis in "xyz"]
         return names
+
+    def innovation_window(self) -> InnovationWindow:
+        return InnovationWindow(nis_window=self.window_nis, bias_window=self.window_bias)
 
     def to_json(self) -> dict:
         out = asdict(self)
@@ -176,6 +188,9 @@ class FittedFeatures:
             nis, _ = SensorNIS().transform(p.residual, p.covariance, p.innovation_valid,
                                            p.applied)
             columns.append(_nis_columns(nis))
+        if "window" in self.spec.features:
+            columns.append(np.hstack(self.spec.innovation_window().transform(
+                p.residual, p.covariance, p.innovation_valid)))
         if "raw" in self.spec.features:
             columns.append(np.hstack([getattr(p, name) for name in _RAW]))
         return np.hstack(columns)
@@ -225,12 +240,14 @@ class FeatureStream:
     def __init__(self, fitted: FittedFeatures):
         self.fitted = fitted
         self._nis = SensorNIS()
+        self._window = fitted.spec.innovation_window()
         # private copies, so that streams of several satellites do not share state
         params, arrays = fitted.to_arrays()
         self._features = FittedFeatures.from_arrays(params, arrays)
         self.reset()
 
     def reset(self):
+        self._window.reset()
         for model in (self._features.lof, self._features.regression):
             if model is not None:
                 model.reset()
@@ -262,9 +279,26 @@ class FeatureStream:
         if "nis" in spec.features:
             nis, _ = self._nis.update(estimate)
             row += list(_nis_columns(nis[None])[0])
+        if "window" in spec.features:
+            mean_nis, bias = self._window.update(*_innovation_arrays(estimate))
+            row += [*mean_nis, *bias]
         if "raw" in spec.features:
             row += [*magnetometer, *sun, *horizon, *wheel_speed]
         return np.asarray(row, dtype=float)
+
+
+def _innovation_arrays(estimate: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(residual (4, 3), covariance (4, 3, 3), valid (4,)) of one estimate message, as
+    service.passes.Pass holds them: NaN for a sensor the message leaves out."""
+    residual = np.full((len(SENSORS), 3), np.nan)
+    covariance = np.full((len(SENSORS), 3, 3), np.nan)
+    valid = np.zeros(len(SENSORS), dtype=bool)
+    for j, sensor in enumerate(SENSORS):
+        entry = estimate["innovations"].get(sensor)
+        if entry is not None:
+            residual[j], covariance[j], valid[j] = entry["residual"], entry["covariance"], \
+                entry["valid"]
+    return residual, covariance, valid
 
 
 def targets(pass_or_passes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

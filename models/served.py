@@ -4,14 +4,19 @@ that step), it computes the bundle's features (FeatureStream), its detector's ve
 when the detector alarms, its isolator's sensors; and returns a `baseline.Decision`, as the
 χ² baseline does, so that alerts, exclusion commands and recovery are the same code.
 
-The Decision's statistic of a sensor is the isolator's probability that the sensor is at
-fault while the detector alarms, and 0 while it does not; the threshold is ½. An alert opens
+The bundle alarms when its detector's verdict has been anomalous on at least k of the last n
+steps (the card's `decision.persistence`, [k, n]; [1, 1] alarms on every anomalous verdict),
+so that a lone outlying sample of a nominal pass does not raise an alert, at the price of
+k - 1 steps of delay on an anomaly the detector sees at once. The Decision's statistic of a
+sensor is the isolator's probability that the sensor is at fault while the bundle alarms,
+and 0 while it does not; the threshold is ½. An alert opens
 for every sensor the isolator implicates (several at once if it says so) and closes after the
 alert policy's calm steps below ¼. Sensors without a reading at this step are not tested.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from pathlib import Path
 
 from fdir.telemetry import SENSORS
@@ -21,6 +26,13 @@ from .bundle import Bundle, load
 
 THRESHOLD = 0.5
 NEEDS = ("sensors", "actuators", "estimate")
+DEFAULT_PERSISTENCE = (1, 1)
+
+
+def persistence(card: dict) -> tuple[int, int]:
+    """(k, n) of a bundle's card: alarm on k anomalous verdicts of the last n."""
+    k, n = card.get("decision", {}).get("persistence", DEFAULT_PERSISTENCE)
+    return int(k), int(n)
 
 
 def is_bundle(path) -> bool:
@@ -39,6 +51,9 @@ class ServedBundle:
         self.bundle = bundle
         self.stream = bundle.features.stream()
         self.model_version = f"{bundle.name}@{bundle.version}"
+        self.k, n = persistence(bundle.card)
+        self._recent = deque(maxlen=n)
+        self.verdict = None  # the detector's verdict of the last step
         bundle.detector.reset()
 
     @classmethod
@@ -54,10 +69,11 @@ class ServedBundle:
     def update(self, step: dict) -> Decision:
         estimate = step["estimate"]
         row = self.stream.update(step["sensors"], step["actuators"], estimate)
-        verdict = self.bundle.detector.step(row)
+        verdict = self.verdict = self.bundle.detector.step(row)
+        self._recent.append(verdict.anomalous)
         tested = [s for s in SENSORS
                   if s in estimate["innovations"] and estimate["innovations"][s]["valid"]]
-        if not verdict.anomalous:
+        if sum(self._recent) < self.k:
             return Decision(statistic={s: 0.0 for s in tested}, failing=set(), isolated=None,
                             threshold=THRESHOLD)
         scores, implicated, _ = self.bundle.isolator.assess_one(row)

@@ -207,7 +207,8 @@ def _dataset(args) -> int:
     with logging_redirect_tqdm(), tqdm(total=total, unit="pass", desc="dataset",
                                        disable=args.quiet) as bar:
         index = build_dataset(args.scenarios, args.seeds, args.out, jobs=args.jobs,
-                              orbits=args.orbits, progress=lambda entry: bar.update(1))
+                              orbits=args.orbits, fdir=args.fdir, recovery=args.recovery,
+                              progress=lambda entry: bar.update(1))
     print(f"{len(index['passes'])} passes in {args.out} (index: {Path(args.out) / 'index.json'})")
     return 0
 
@@ -482,6 +483,17 @@ _POSITIVE_INT = _number(int)
 _NON_NEGATIVE_FLOAT = _number(float, zero=True)
 
 
+def _persistence(text: str) -> tuple[int, int]:
+    """An argparse type: K/N with 1 <= K <= N."""
+    try:
+        k, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not K/N (e.g. 3/5)") from None
+    if not 1 <= k <= n:
+        raise argparse.ArgumentTypeError(f"{text}: K/N needs 1 <= K <= N")
+    return k, n
+
+
 def _output_file(text: str) -> str:
     """An argparse type: a file to write, in a folder that exists (refused before a long run
     rather than after it)."""
@@ -556,7 +568,8 @@ def _train(args) -> int:
     started = time.perf_counter()
     card = train(args.dataset, args.detector, args.isolator, args.out,
                  features=[f.strip() for f in args.features.split(",") if f.strip()],
-                 validation_seeds=args.validation_seeds, quiet=args.quiet)
+                 validation_seeds=args.validation_seeds, persistence=args.persistence,
+                 seeds=args.seeds, quiet=args.quiet)
     figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
                         for k, v in card["validation"]["detector"].items() if k != "samples")
     print(f"{card['name']} {card['version']} written to {args.out} in "
@@ -627,6 +640,11 @@ def build_parser() -> argparse.ArgumentParser:
                       help="passes run in parallel (>= 1)")
     data.add_argument("--orbits", type=_POSITIVE_FLOAT,
                       help="run length of every pass in orbits (> 0); default: each scenario's")
+    data.add_argument("--fdir", choices=("oracle",),
+                      help="fly every pass with perfect detection and isolation in the loop "
+                           "(training data where the estimate stays healthy); default: no FDIR")
+    data.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
+                      help="the oracle's recovery")
     data.add_argument("--quiet", action="store_true", help="no progress bar")
     data.set_defaults(handler=_dataset)
 
@@ -751,9 +769,15 @@ def build_parser() -> argparse.ArgumentParser:
                       "isolation-forest, extended-isolation-forest, lof or innovation-chi2")
     node.add_argument("--isolator", required=True, help="decision-tree, random-forest or svm")
     node.add_argument("--features", default="lof,regression,nis",
-                      help="comma-separated feature groups: lof, regression, nis, raw")
+                      help="comma-separated feature groups: lof, regression, nis, window, raw")
     node.add_argument("--validation-seeds", type=int, nargs="+",
                       help="seeds held out for validation (default: the largest)")
+    node.add_argument("--seeds", type=int, nargs="+",
+                      help="use the passes of these seeds only (default: every pass), so that "
+                           "others stay held out for `fdir evaluate`")
+    node.add_argument("--persistence", type=_persistence, default=(3, 5), metavar="K/N",
+                      help="the bundle alarms once its detector has found K of the last N "
+                           "samples anomalous")
     node.add_argument("--out", required=True, help="bundle directory to write")
     node.add_argument("--quiet", action="store_true", help="no progress bar")
     node.set_defaults(handler=_train)

@@ -1,6 +1,13 @@
 """Labelled datasets: many simulated passes (scenarios x seeds, epochs spread over the year so
 that the reflection geometry, the eclipse season and the moon vary), one MCAP file per pass
-and an index (index.json) of what each pass holds."""
+and an index (index.json) of what each pass holds.
+
+A pass is flown without FDIR by default. With `fdir="oracle"` it is flown in process with
+perfect detection and isolation in the loop (service/loop.py), so that the estimate stays
+where a working diagnosis keeps it: without it, an anomaly that makes the estimate diverge
+leaves every sensor's innovation huge long after the anomaly ends, and a model trained on
+those steps learns that large innovations are nominal. The index records how each pass was
+flown (`fdir`, `recovery`)."""
 
 from __future__ import annotations
 
@@ -34,16 +41,19 @@ class PassPlan:
     epoch_offset_s: float
     orbits: float | None
     file: str
+    fdir: str | None = None
+    recovery: str = "reset"
 
 
-def plan(scenarios: list[str], seeds: int, orbits: float | None = None) -> list[PassPlan]:
+def plan(scenarios: list[str], seeds: int, orbits: float | None = None, fdir: str | None = None,
+         recovery: str = "reset") -> list[PassPlan]:
     """Every scenario with seeds 1..N; pass i of P starts i/P of a year after its scenario's
     epoch (whole seconds)."""
     combos = [(s, seed) for s in scenarios for seed in range(1, seeds + 1)]
     total = len(combos)
     return [PassPlan(index=i, scenario=str(s), seed=seed,
                      epoch_offset_s=float(round(i / total * YEAR_DAYS * 86400.0)),
-                     orbits=orbits, file=f"pass-{i:04d}.mcap")
+                     orbits=orbits, file=f"pass-{i:04d}.mcap", fdir=fdir, recovery=recovery)
             for i, (s, seed) in enumerate(combos)]
 
 
@@ -52,8 +62,13 @@ def run_pass(p: PassPlan, out_dir: str) -> dict:
     scenario = load(p.scenario)
     scenario.run.seed = p.seed
     scenario.epoch = scenario.epoch + timedelta(seconds=p.epoch_offset_s)
-    sim = Simulation(scenario, duration_s=scenario.duration_s(orbits=p.orbits))
-    records = sim.run()
+    duration_s = scenario.duration_s(orbits=p.orbits)
+    if p.fdir is None:
+        records = Simulation(scenario, duration_s=duration_s).run()
+    else:
+        from .loop import fly
+
+        records = fly(scenario, p.fdir, p.recovery, duration_s=duration_s).records
     messages = write_run(Path(out_dir) / p.file, records, scenario.satellite_id, scenario.epoch,
                          p.seed)
     summary = records.summary()
@@ -64,6 +79,8 @@ def run_pass(p: PassPlan, out_dir: str) -> dict:
         "seed": p.seed,
         "epoch": scenario.epoch.isoformat().replace("+00:00", "Z"),
         "steps": len(records),
+        "fdir": p.fdir,
+        "recovery": p.recovery if p.fdir is not None else None,
         "messages": messages,
         "eclipse_fraction": float(records.eclipse.mean()),
         "anomalies": [{"kind": lab.kind, "affects": lab.affects,
@@ -89,7 +106,8 @@ def _worker_ignores_sigint():
 
 
 def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: int = 1,
-                  orbits: float | None = None,
+                  orbits: float | None = None, fdir: str | None = None,
+                  recovery: str = "reset",
                   progress: Callable[[dict], None] | None = None) -> dict:
     """Run every planned pass (in `jobs` processes) and write index.json; returns the index.
     Warns of every anomaly that never struck in its pass."""
@@ -100,7 +118,9 @@ def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: i
         load(path)  # refuse a bad scenario before any pass starts
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    passes = plan(scenarios, seeds, orbits)
+    if fdir not in (None, "oracle"):
+        raise ValueError(f"a dataset is flown without FDIR or with the oracle, not {fdir!r}")
+    passes = plan(scenarios, seeds, orbits, fdir, recovery)
     entries = []
 
     def done(entry):

@@ -1,16 +1,19 @@
 """Offline evaluation of a model bundle on dataset passes (`fdir evaluate`).
 
 The dataset is read once (service/passes.py). Each pass is streamed sample by sample through
-the loaded bundle as the diagnosis service runs it: the feature stream fed the step's
-sensors, actuators and estimate messages, the detector's `step` on the feature row, and the
-isolator on the same row; the bundle's alarm is the detector's decision and the sensors it
-implicates are the isolator's. The messages are rebuilt from the pass's arrays, which hold
-every field the diagnosis reads (`step_messages`), one step at a time. `samples_per_second`
-times the models alone (features, detector, isolator), not the reading or the rebuilding.
+the loaded bundle as the diagnosis service serves it (models/served.py: the feature stream fed
+the step's sensors, actuators and estimate messages, the detector's verdict, its persistence
+rule, the isolator) and the service's alert machine (service/alerts.py): a step is alarmed
+while some alert is open, and the sensors it implicates are those with an open alert, which
+is what the operator sees and what the estimator is told to exclude. The messages are rebuilt
+from the pass's arrays, which hold every field the diagnosis reads (`step_messages`), one
+step at a time. `samples_per_second` times the models and the alert machine, not the
+reading or the rebuilding.
 
 The figures (models/scoring.py defines the event-wise ones):
 * `sample`: accuracy, precision and recall of the per-step alarms against "some anomaly is
-  active" (the thesis's prediction accuracy);
+  active" (the thesis's prediction accuracy); `verdicts` the same of the detector's own
+  per-sample decisions, before persistence and alerts;
 * `event`: ESA-ADB's corrected event-wise precision, recall and F0.5; `isolation_f05` the
   channel-aware one (`isolation` holds its parts);
 * `detection_delay_s`: median and p95 over detected events of the first alarm's time inside
@@ -21,8 +24,7 @@ The figures (models/scoring.py defines the event-wise ones):
   steps against the anomaly-free ones), the event figures with that kind's runs as the events
   (false alarms and TNR over every pass, as ESA-ADB's label selection) and the delays.
 With `baseline`, the same figures under `innovation_chi2` for models/baseline.py's chi-square
-test on the passes' EKF innovations, its isolated sensor as the one implicated (the sensor the
-service would exclude). With `closed_loop`, `attitude_error_deg` (the thesis's estimation
+test on the passes' EKF innovations through the same alert machine. With `closed_loop`, `attitude_error_deg` (the thesis's estimation
 metric): every pass flown again in process (service/loop.py, the processes' own code) from
 its scenario, seed and epoch with the bundle in the loop (`with_model`), and with the χ²
 baseline (`innovation_chi2`, with `baseline`), beside the recorded pass, which was flown
@@ -42,11 +44,13 @@ from tqdm import tqdm
 
 from fdir.models import bundle as bundles
 from fdir.models.baseline import InnovationChiSquare
+from fdir.models.served import ServedBundle
 from fdir.models.scoring import (alarm_onsets, correct_isolation, delay_summary,
                                  detection_delays_s, event_counts, event_scores,
                                  per_30_orbits, EventCounts)
 from fdir.telemetry import SENSORS
 
+from .alerts import AlertMachine, AlertPolicy
 from .passes import Pass, read_dataset
 from .train import sample_metrics
 
@@ -88,13 +92,19 @@ def step_messages(p: Pass, i: int) -> tuple[dict, dict, dict]:
 
 
 class Outputs:
-    """One pass's diagnosis: score (T,), alarms (T,) bool, implicated (T, 4) bool (SENSORS
-    order), and the seconds the models took."""
+    """One pass's diagnosis, per step: `alarms` (T,) bool, some alert open after the step, as
+    the service shows it to the operator; `implicated` (T, 4) bool (SENSORS order), the sensors
+    with an open alert; `verdicts` (T,) bool, the detector's own per-sample decision; `score`
+    (T,) the detector's score (the baseline's: its largest statistic over its threshold);
+    `isolated` (T, 4) bool, the sensors the step's decision implicates; and the seconds the
+    models took."""
 
     def __init__(self, n: int):
         self.score = np.zeros(n)
         self.alarms = np.zeros(n, dtype=bool)
+        self.verdicts = np.zeros(n, dtype=bool)
         self.implicated = np.zeros((n, len(SENSORS)), dtype=bool)
+        self.isolated = np.zeros((n, len(SENSORS)), dtype=bool)
         self.elapsed_s = 0.0
 
 
@@ -107,56 +117,59 @@ def _progress(progress, i: int):
         progress(_PROGRESS_STEPS)
 
 
-def stream_bundle(loaded: bundles.Bundle, p: Pass, messages=None, progress=None) -> Outputs:
-    """The bundle over one pass, one step at a time (features start afresh with the pass);
-    `messages` (default: `step_messages`) yields each step's (sensors, actuators, estimate),
-    `progress(n)` is told of every n steps done."""
+def _stream(detector, p: Pass, messages, progress, verdict) -> Outputs:
+    """A pipeline detector (its `update` gets what the pipeline gives it: the joined step, or
+    the estimate alone) and an alert machine over one pass; `verdict(decision)` is the
+    step's (score, detector's alarm)."""
     out = Outputs(len(p))
-    features, detector, isolator = loaded.features.stream(), loaded.detector, loaded.isolator
-    detector.reset()
+    machine = AlertMachine(detector.model_version, lambda sensor: sensor, AlertPolicy())
+    joined = tuple(getattr(detector, "needs", ("estimate",))) != ("estimate",)
     clock = time.perf_counter
     for i, (sensors, actuators, estimate) in enumerate(_steps(p, messages)):
         started = clock()
-        row = features.update(sensors, actuators, estimate)
-        verdict = detector.step(row)
-        implicated, _ = isolator.predict_one(row)
+        decision = detector.update({"sensors": sensors, "actuators": actuators,
+                                    "estimate": estimate} if joined else estimate)
+        machine.step(decision)
         out.elapsed_s += clock() - started
-        out.score[i], out.alarms[i] = verdict.score, verdict.anomalous
-        out.implicated[i] = [s in implicated for s in SENSORS]
+        out.score[i], out.verdicts[i] = verdict(decision)
+        out.alarms[i] = bool(machine.open)
+        out.implicated[i] = [s in machine.open for s in SENSORS]
+        out.isolated[i] = [s in (decision.implicated or (decision.isolated,)) for s in SENSORS]
         _progress(progress, i)
     return out
 
 
+def stream_bundle(loaded: bundles.Bundle, p: Pass, messages=None, progress=None) -> Outputs:
+    """The bundle over one pass as the service serves it (models/served.py, one step at a
+    time, features afresh with the pass) with the service's alert machine; `messages`
+    (default: `step_messages`) yields each step's (sensors, actuators, estimate),
+    `progress(n)` is told of every n steps done."""
+    served = ServedBundle(loaded)
+    return _stream(served, p, messages, progress,
+                   lambda decision: (served.verdict.score, served.verdict.anomalous))
+
+
 def batch_bundle(loaded: bundles.Bundle, p: Pass) -> Outputs:
-    """The bundle over one pass through its feature table (the training path)."""
+    """The bundle's detector and isolator over one pass's feature table (the training path):
+    `verdicts`, `score` and, for every step, `isolated`; no alert machine."""
     out = Outputs(len(p))
     started = time.perf_counter()
     X, _ = loaded.features.table(p)
     loaded.detector.reset()
     out.score = loaded.detector.score(X)
     loaded.detector.reset()
-    out.alarms = loaded.detector.predict(X)
-    out.implicated, _ = loaded.isolator.predict(X)
+    out.verdicts = loaded.detector.predict(X)
+    out.isolated, _ = loaded.isolator.predict(X)
     out.elapsed_s = time.perf_counter() - started
     return out
 
 
 def stream_baseline(p: Pass, messages=None, progress=None) -> Outputs:
-    """models/baseline.py's test over one pass's estimate messages; the isolated sensor is
-    the one implicated (arguments as `stream_bundle`'s)."""
-    out = Outputs(len(p))
-    test = InnovationChiSquare()
-    clock = time.perf_counter
-    for i, (_, _, estimate) in enumerate(_steps(p, messages)):
-        started = clock()
-        decision = test.update(estimate)
-        out.elapsed_s += clock() - started
-        out.score[i] = max(decision.statistic.values(), default=0.0) / decision.threshold
-        out.alarms[i] = bool(decision.failing)
-        if decision.isolated is not None:
-            out.implicated[i, SENSORS.index(decision.isolated)] = True
-        _progress(progress, i)
-    return out
+    """models/baseline.py's test over one pass's estimate messages with the service's alert
+    machine (arguments as `stream_bundle`'s)."""
+    return _stream(InnovationChiSquare(), p, messages, progress,
+                   lambda decision: (max(decision.statistic.values(), default=0.0)
+                                     / decision.threshold, bool(decision.failing)))
 
 
 def _duration_s(p: Pass) -> float:
@@ -196,6 +209,8 @@ def score(passes, outputs, periods_s: dict) -> dict:
     isolation = event_scores(counts, isolation=True)
     summary = {
         "sample": sample_metrics(truth, alarms),
+        "verdicts": sample_metrics(truth, np.concatenate([o.verdicts for o in outputs])
+                                   if outputs else np.zeros(0, bool)),
         "event": event_scores(counts),
         "isolation_f05": isolation["f05"],
         "isolation": isolation,
@@ -278,7 +293,11 @@ def closed_loop(model_dir, passes, recovery: str = "reset", baseline: bool = Fal
     for p in passes:
         scenario = _pass_scenario(p)
         duration_s = len(p) * scenario.run.step_s
-        errors = {"without_fdir": _error_deg(p.truth_quaternion, p.estimate_quaternion)}
+        if p.fdir is None:
+            errors = {"without_fdir": _error_deg(p.truth_quaternion, p.estimate_quaternion)}
+        else:  # the recorded estimate had FDIR in the loop
+            errors = {"without_fdir": fly(scenario, None, duration_s=duration_s)
+                      .records.attitude_error_deg()}
         errors["with_model"] = fly(scenario, str(model_dir), recovery,
                                    duration_s=duration_s).records.attitude_error_deg()
         if baseline:

@@ -65,6 +65,7 @@ class Pass:
     eclipse: np.ndarray  # (T,) bool
     labels: list = field(default_factory=list)  # [(kind, affects tuple)], the index's order
     label_active: np.ndarray = None  # (T, len(labels)) bool, from the truth channel
+    fdir: str | None = None  # the detector in the loop when the pass was flown (the index's)
 
     def __len__(self) -> int:
         return self.t_s.shape[0]
@@ -191,7 +192,7 @@ def read_pass(path: str | Path, entry: dict | None = None) -> Pass:
         estimate_quaternion=stack(estimates, "quaternion"),
         truth_quaternion=stack(truths, "quaternion"),
         eclipse=np.array([m["eclipse"] for m in truths], dtype=bool),
-        labels=labels, label_active=active)
+        labels=labels, label_active=active, fdir=entry.get("fdir"))
 
 
 def _matches(entry: dict, scenarios) -> bool:

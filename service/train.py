@@ -113,8 +113,10 @@ def validate(features: FittedFeatures, detector, isolator, passes) -> dict:
 def train(dataset_dir, detector: str, isolator: str, out_dir,
           features=("lof", "regression", "nis"), validation_seeds=None,
           detector_params: dict | None = None, isolator_params: dict | None = None,
-          quiet: bool = False) -> dict:
-    """Fit features, detector and isolator on a dataset and write a bundle; returns its card."""
+          persistence: tuple[int, int] = (1, 1), seeds=None, quiet: bool = False) -> dict:
+    """Fit features, detector and isolator on a dataset (its passes of `seeds`, default all)
+    and write a bundle that alarms on `persistence` = (k, n): k anomalous verdicts of the
+    last n; returns its card."""
     if detector not in DETECTORS:
         raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
     if isolator not in ISOLATORS:
@@ -125,6 +127,9 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         isolator_model = ISOLATORS[isolator](**(isolator_params or {}))
     except (TypeError, ValueError) as exc:
         raise TrainError(str(exc)) from None
+    k, n = persistence
+    if not 1 <= k <= n:
+        raise TrainError(f"persistence {k}/{n}: give k/n with 1 <= k <= n")
     if detector == "innovation-chi2" and "nis" not in spec.features:
         # known before the passes are read: refused at once, in one line
         raise TrainError("the innovation-chi2 detector needs the nis features: add nis to "
@@ -144,7 +149,9 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
             bar.update(1)
 
         stage("read")
-        passes = read_dataset(dataset_dir)
+        passes = read_dataset(dataset_dir, seeds=seeds)
+        if not passes:
+            raise TrainError(f"{dataset_dir}: no pass with seeds {sorted(seeds)}")
         index_sha256 = hashlib.sha256((dataset_dir / "index.json").read_bytes()).hexdigest()
         training, validation, left_out = split(passes, validation_seeds)
         done("read")
@@ -182,6 +189,6 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
             "training": _describe(training), "validation": _describe(validation),
             "left_out": [p.file for p in left_out], "nominal_samples": fitted.nominal_samples,
             "timings_s": {k: round(v, 3) for k, v in timings.items()},
-        }, validation=metrics)
+        }, validation=metrics, decision={"persistence": [k, n]})
         done("export")
     return card

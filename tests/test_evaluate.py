@@ -192,15 +192,29 @@ def test_the_stream_equals_the_batch_table_of_the_same_bundle(detector, isolator
         threshold = loaded.detector.threshold_
         clear = np.abs(batch.score - threshold) > 1e-4
         assert clear.mean() > 0.95
-        assert np.array_equal(streamed.alarms[clear], batch.alarms[clear])
-        assert np.array_equal(streamed.implicated, batch.implicated)
-    assert batch_bundle(loaded, passes[1]).alarms.any()
+        assert np.array_equal(streamed.verdicts[clear], batch.verdicts[clear])
+        # persistence 1/1: the served bundle isolates at every anomalous verdict, among the
+        # sensors with a reading, what the isolator says over the table
+        both = streamed.verdicts & batch.verdicts
+        tested = p.innovation_valid[both]
+        assert np.array_equal(streamed.isolated[both], batch.isolated[both] & tested)
+        assert not streamed.isolated[~streamed.verdicts].any()
+        # an alert opens at the first verdict that blames a sensor, is open at every such step
+        # and blames the sensors isolated (it stays open the alert policy's calm steps after)
+        blamed = streamed.isolated.any(axis=1)
+        if blamed.any():
+            first = np.flatnonzero(blamed)[0]
+            assert not streamed.alarms[:first].any() and streamed.alarms[first]
+        assert (streamed.alarms | ~blamed).all()
+        assert (streamed.implicated | ~streamed.isolated).all()
+        assert not (streamed.implicated & ~streamed.alarms[:, None]).any()
+    assert batch_bundle(loaded, passes[1]).verdicts.any()
 
 
 def test_evaluate_a_chi_square_bundle_equals_the_baseline_block(dataset, passes, tmp_path):
-    """A bundle whose detector is the chi-square test on the NIS columns alarms where the
-    baseline does, so their sample and event-wise detection figures are the same; the
-    baseline block comes from the estimate messages through models/baseline.py."""
+    """A bundle whose detector is the chi-square test on the NIS columns decides where the
+    baseline does, so their per-sample verdicts are the same; the baseline block comes from
+    the estimate messages through models/baseline.py."""
     out = tmp_path / "chi2"
     train(dataset, "innovation-chi2", "decision-tree", out, features=["nis"], quiet=True)
     summary = evaluate(out, dataset, seeds=[2], baseline=True, quiet=True)
@@ -209,10 +223,10 @@ def test_evaluate_a_chi_square_bundle_equals_the_baseline_block(dataset, passes,
     assert summary["samples"] == chi2["samples"] == sum(len(p) for p in held_out)
     assert summary["dataset"]["passes"] == 3 and summary["dataset"]["passes_seen_in_training"] == []
     assert summary["samples_per_second"] > 0 and chi2["samples_per_second"] > 0
-    assert summary["sample"] == chi2["sample"]
-    assert summary["event"] == chi2["event"]
-    assert summary["detection_delay_s"] == chi2["detection_delay_s"]
-    assert summary["false_alerts"] == chi2["false_alerts"]
+    # the same per-sample verdicts; the alerts differ in when they close (the baseline's
+    # statistic is the NIS, the bundle's the isolator's probability)
+    assert summary["verdicts"] == chi2["verdicts"]
+    assert summary["false_alerts"]["passes"] == chi2["false_alerts"]["passes"]
     assert set(summary["by_kind"]) == {"bias", "noise"}
     for kind in ("bias", "noise"):
         assert summary["by_kind"][kind]["event"] == chi2["by_kind"][kind]["event"]

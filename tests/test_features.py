@@ -315,3 +315,73 @@ def test_nis_streaming_from_messages_equals_batch_from_the_reader(dataset, passe
     decision = InnovationChiSquare().update(estimates[int(reflection.sequence[2000])])
     for sensor, value in decision.statistic.items():
         assert value == nis[2000, SENSORS.index(sensor)]
+
+
+# --- windowed innovation tests ----------------------------------------------------------------
+
+def test_innovation_window_streaming_from_messages_equals_batch_and_a_direct_sum(dataset,
+                                                                                  passes):
+    from fdir.models.features import _innovation_arrays
+    from fdir.models.innovation_window import CAP, InnovationWindow
+
+    reflection = passes[0]
+    estimates = messages_by_step(dataset / reflection.file)["estimate"]
+    window = InnovationWindow(nis_window=7, bias_window=25)
+    streamed = [window.update(*_innovation_arrays(estimates[int(k)]))
+                for k in reflection.sequence]
+    stream_nis = np.array([s[0] for s in streamed])
+    stream_bias = np.array([s[1] for s in streamed])
+    batch_nis, batch_bias = window.transform(reflection.residual, reflection.covariance,
+                                             reflection.innovation_valid)
+    np.testing.assert_allclose(stream_nis, batch_nis, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(stream_bias, batch_bias, rtol=1e-9, atol=1e-9)
+    # a direct computation at some steps: sums over the valid readings of the window, solved
+    nis, _ = SensorNIS().transform(reflection.residual, reflection.covariance,
+                                   reflection.innovation_valid, reflection.applied)
+    valid = reflection.innovation_valid
+    checked = 0
+    for t in (3, 400, 1500, 2500, len(reflection) - 1):
+        for j in range(len(SENSORS)):
+            rows = np.arange(max(0, t - 24), t + 1)
+            rows = rows[valid[rows, j]]
+            short = np.arange(max(0, t - 6), t + 1)
+            short = short[valid[short, j]]
+            if not len(rows):
+                assert batch_bias[t, j] == 0.0
+                continue
+            e = reflection.residual[rows, j].sum(axis=0)
+            S = reflection.covariance[rows, j].sum(axis=0)
+            expected = min(e @ np.linalg.solve(S, e), CAP)
+            assert batch_bias[t, j] == pytest.approx(expected, rel=1e-9)
+            expected_nis = min(np.mean(nis[short, j]), CAP) if len(short) else 0.0
+            assert batch_nis[t, j] == pytest.approx(expected_nis, rel=1e-9, abs=1e-12)
+            checked += 1
+    assert checked >= 10
+    # nominal: the mean NIS is of the order of the readings' degrees of freedom, and the
+    # mean-innovation statistic of a χ² with 3 (mean 3), both far below the reflection's
+    nominal = passes[2]
+    nominal_nis, nominal_bias = window.transform(nominal.residual, nominal.covariance,
+                                                 nominal.innovation_valid)
+    magnetometer = nominal.innovation_valid[:, MAGNETOMETER]
+    assert 0.5 < np.median(nominal_nis[magnetometer, MAGNETOMETER]) < 4.0
+    assert 0.3 < np.median(nominal_bias[magnetometer, MAGNETOMETER]) < 6.0
+    struck = reflection.active("sun_reflection")
+    assert np.median(batch_nis[struck, SUN]) > 100 * np.median(nominal_nis[:, SUN][
+        nominal.innovation_valid[:, SUN]])
+
+
+def test_innovation_window_caps_a_covariance_that_is_not_positive_definite():
+    from fdir.models.innovation_window import CAP, InnovationWindow
+
+    window = InnovationWindow(nis_window=2, bias_window=2)
+    residual = np.zeros((len(SENSORS), 3))
+    residual[0] = [1e-3, 0.0, 0.0]
+    covariance = np.broadcast_to(np.eye(3) * 1e-6, (len(SENSORS), 3, 3)).copy()
+    covariance[1] = -np.eye(3)
+    valid = np.array([True, True, False, False])
+    mean_nis, bias = window.update(residual, covariance, valid)
+    assert mean_nis[0] == pytest.approx(1.0) and bias[0] == pytest.approx(1.0)
+    assert mean_nis[1] == CAP and bias[1] == CAP
+    assert mean_nis[2] == 0.0 and bias[2] == 0.0
+    with pytest.raises(ValueError, match="at least one step"):
+        InnovationWindow(nis_window=0)

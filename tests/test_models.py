@@ -100,7 +100,8 @@ def test_feature_spec_names_and_json():
 
 
 def test_feature_stream_equals_the_table_and_parameters_round_trip(dataset, passes, tmp_path):
-    spec = FeatureSpec(features=("lof", "regression", "nis", "raw"), lof_k=10, lof_window=40)
+    spec = FeatureSpec(features=("lof", "regression", "nis", "window", "raw"), lof_k=10,
+                       lof_window=40, window_nis=5, window_bias=20)
     training, _, _ = split(passes)
     features = FittedFeatures.fit(spec, training)
     bias = passes[1]  # a validation pass
@@ -110,7 +111,7 @@ def test_feature_stream_equals_the_table_and_parameters_round_trip(dataset, pass
     stream = features.stream()
     streamed = np.array([stream.update(raw["sensors"][k], raw["actuators"][k],
                                        raw["estimate"][k]) for k in map(int, bias.sequence)])
-    assert np.abs(streamed - X).max() < 1e-9
+    np.testing.assert_allclose(streamed, X, rtol=1e-9, atol=1e-9)
     stream.reset()
     k = int(bias.sequence[0])
     assert np.abs(stream.update(raw["sensors"][k], raw["actuators"][k], raw["estimate"][k])
