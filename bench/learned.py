@@ -1,11 +1,19 @@
 """Every detector (with one isolator, or each of --isolators) against the χ² baseline on the
-same held-out passes: a dataset is flown (or reused), each pair trained on the seeds below
-the largest and evaluated on the largest (`fdir train`'s split by seed and epoch), and one
-table printed: event-wise F0.5 (ESA-ADB corrected), channel-aware isolation F0.5, median
-detection delay, false alerts per 30 anomaly-free orbits, streaming samples/s.
+same held-out passes, as the service would run them (served bundle, persistence rule, alert
+machine).
 
-    python bench/learned.py [--scenarios S.toml ...] [--seeds 3] [--orbits 1] [--jobs 2]
-                            [--detectors ...] [--isolators decision-tree] [--features nis,regression]
+Two datasets are flown (or reused): the anomaly scenarios with seeds 1..S, flown with the
+oracle in the loop (`fdir dataset --fdir oracle`: the estimate stays healthy, as a working
+diagnosis keeps it), and one long anomaly-free pass with a seed no other pass has, for the
+false alerts per 30 orbits. Each pair is trained on seeds 1..S-1 (validation S-1, `fdir
+train`'s split by seed and epoch) and evaluated on seed S and on the long nominal pass. One
+table: event-wise F0.5 (ESA-ADB corrected), channel-aware isolation F0.5, median detection
+delay, recall of the panel dipole and of the 3° magnetometer bias, false alerts per 30
+anomaly-free orbits, streaming samples/s, training seconds.
+
+    python bench/learned.py [--seeds 6] [--orbits 1] [--nominal-orbits 30] [--jobs 2]
+                            [--detectors ...] [--isolators decision-tree]
+                            [--features nis,window] [--persistence 3/5]
 """
 
 from __future__ import annotations
@@ -22,39 +30,64 @@ from fdir.service.evaluate import evaluate
 from fdir.service.train import train
 
 ROOT = Path(__file__).resolve().parent.parent
-SCENARIOS = ["sun_reflection", "panel_dipole", "magnetometer_bias", "bias", "noise", "nominal"]
+SCENARIOS = ["sun_reflection", "panel_dipole", "moon_in_horizon_fov", "magnetometer_bias_3deg",
+             "bias", "noise", "stuck", "nominal"]
+NOMINAL_SEED = 1000  # no pass of the anomaly dataset has it
 
 
-def _figures(block: dict) -> list:
+def _scenario(name: str) -> str:
+    return str(ROOT / "examples" / "scenarios" / f"{name}.toml")
+
+
+def _fly(out: Path, scenarios, seeds: int, orbits: float, jobs: int, **options) -> Path:
+    if not (out / "index.json").exists():
+        started = time.perf_counter()
+        build_dataset(scenarios, seeds, out, jobs=jobs, orbits=orbits, **options)
+        print(f"dataset {out.name}: {len(scenarios)} scenarios x {seeds} seeds x {orbits:g} "
+              f"orbits in {time.perf_counter() - started:.0f} s", file=sys.stderr)
+    return out
+
+
+def _kind_recall(block: dict, scenario_kind: str) -> str:
+    kind = block["by_kind"].get(scenario_kind)
+    recall = kind["event"]["recall"] if kind else None
+    return "-" if recall is None else f"{recall:.2f}"
+
+
+def _figures(held_out: dict, nominal: dict) -> list:
     def f(v, digits=3):
         return "-" if v is None else f"{v:.{digits}f}"
-    return [f(block["event"]["f05"]), f(block["isolation_f05"]),
-            f(block["detection_delay_s"]["median"], 1), f(block["false_alerts_per_30_orbits"], 1),
-            f(block["samples_per_second"], 0)]
+    return [f(held_out["event"]["f05"]), f(held_out["isolation_f05"]),
+            f(held_out["detection_delay_s"]["median"], 1),
+            _kind_recall(held_out, "panel_dipole"), _kind_recall(held_out, "bias"),
+            f(nominal["false_alerts_per_30_orbits"], 1),
+            f(nominal["samples_per_second"], 0)]
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenarios", nargs="+",
-                        default=[str(ROOT / "examples" / "scenarios" / f"{s}.toml")
-                                 for s in SCENARIOS])
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--scenarios", nargs="+", default=[_scenario(s) for s in SCENARIOS])
+    parser.add_argument("--seeds", type=int, default=6)
     parser.add_argument("--orbits", type=float, default=1.0)
+    parser.add_argument("--nominal-orbits", type=float, default=30.0)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--detectors", nargs="+", default=sorted(DETECTORS))
     parser.add_argument("--isolators", nargs="+", default=["decision-tree"])
-    parser.add_argument("--features", default="nis,regression")
+    parser.add_argument("--features", default="nis,window")
+    parser.add_argument("--persistence", default="3/5")
+    parser.add_argument("--detector-params", default="{}",
+                        help="JSON hyper-parameters given to every detector that takes them")
     parser.add_argument("--out", default="/tmp/fdir-bench-learned")
     args = parser.parse_args(argv)
     out = Path(args.out)
-    data = out / f"data-{args.seeds}x{args.orbits:g}"
-    if not (data / "index.json").exists():
-        started = time.perf_counter()
-        build_dataset(args.scenarios, args.seeds, data, jobs=args.jobs, orbits=args.orbits)
-        print(f"dataset: {len(args.scenarios)} scenarios x {args.seeds} seeds x "
-              f"{args.orbits:g} orbits in {time.perf_counter() - started:.0f} s", file=sys.stderr)
+    data = _fly(out / f"oracle-{args.seeds}x{args.orbits:g}", args.scenarios, args.seeds,
+                args.orbits, args.jobs, fdir="oracle")
+    nominal = _fly(out / f"nominal-{args.nominal_orbits:g}", [_scenario("nominal")], 1,
+                   args.nominal_orbits, 1, first_seed=NOMINAL_SEED)
     features = [f for f in args.features.split(",") if f]
-    held_out = [args.seeds]
+    persistence = tuple(int(v) for v in args.persistence.split("/"))
+    extra = json.loads(args.detector_params)
+    held_out, training_seeds = [args.seeds], list(range(1, args.seeds))
     rows, baseline = [], None
     for detector in args.detectors:
         for isolator in args.isolators:
@@ -62,19 +95,32 @@ def main(argv=None):
             started = time.perf_counter()
             # the LOF detector thresholds the LOF feature itself
             wanted = features + (["lof"] if detector == "lof" and "lof" not in features else [])
-            train(data, detector, isolator, bundle, features=wanted, quiet=True)
+            accepted = {k: v for k, v in extra.items()
+                        if k in DETECTORS[detector]().get_params()}
+            train(data, detector, isolator, bundle, features=wanted, seeds=training_seeds,
+                  persistence=persistence, detector_params=accepted or None, quiet=True)
             trained_s = time.perf_counter() - started
             summary = evaluate(bundle, data, seeds=held_out, baseline=baseline is None,
                                quiet=True)
-            baseline = baseline or summary.get("innovation_chi2")
-            rows.append([detector, isolator, *_figures(summary), f"{trained_s:.1f}"])
-            (out / f"{detector}+{isolator}.json").write_text(json.dumps(summary, indent=2) + "\n")
+            quiet = evaluate(bundle, nominal, baseline=baseline is None, quiet=True)
+            if baseline is None:
+                baseline = (summary["innovation_chi2"], quiet["innovation_chi2"])
+            rows.append([detector, isolator, *_figures(summary, quiet), f"{trained_s:.1f}"])
+            (out / f"{detector}+{isolator}.json").write_text(
+                json.dumps({"held_out": summary, "nominal": quiet}, indent=2) + "\n")
     header = ["detector", "isolator", "event F0.5", "isolation F0.5", "delay s (median)",
-              "false alerts / 30 orbits", "samples/s", "training s"]
-    rows.append(["innovation-chi2 (baseline, service)", "-", *_figures(baseline), "-"])
-    samples = sum(p["steps"] for p in json.loads((data / "index.json").read_text())["passes"]
-                  if p["seed"] in held_out)
-    print(f"held-out seed {args.seeds}: {samples} samples; features {args.features}")
+              "dipole recall", "bias recall", "false alerts / 30 orbits", "samples/s",
+              "training s"]
+    rows.append(["innovation-chi2 (the service's baseline)", "-", *_figures(*baseline), "-"])
+    index = json.loads((data / "index.json").read_text())["passes"]
+    samples = sum(p["steps"] for p in index if p["seed"] in held_out)
+    quiet_samples = sum(p["steps"] for p in json.loads((nominal / "index.json").read_text())
+                        ["passes"])
+    print(f"trained on seeds {training_seeds[0]}-{training_seeds[-1]} (validation "
+          f"{training_seeds[-1]}), held out: seed {args.seeds}, {samples} samples of "
+          f"{len(args.scenarios)} scenarios, and {args.nominal_orbits:g} anomaly-free orbits "
+          f"({quiet_samples} samples, seed {NOMINAL_SEED}); features {args.features}, "
+          f"persistence {args.persistence}, detector parameters {extra or 'default'}")
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     for row in rows:

@@ -202,12 +202,13 @@ def _simulate(args) -> int:
 def _dataset(args) -> int:
     from .dataset import build_dataset, plan
 
-    total = len(plan(args.scenarios, args.seeds))
+    total = len(plan(args.scenarios, args.seeds, first_seed=args.first_seed))
     # the passes' warnings print above the bar instead of through it
     with logging_redirect_tqdm(), tqdm(total=total, unit="pass", desc="dataset",
                                        disable=args.quiet) as bar:
         index = build_dataset(args.scenarios, args.seeds, args.out, jobs=args.jobs,
                               orbits=args.orbits, fdir=args.fdir, recovery=args.recovery,
+                              first_seed=args.first_seed,
                               progress=lambda entry: bar.update(1))
     print(f"{len(index['passes'])} passes in {args.out} (index: {Path(args.out) / 'index.json'})")
     return 0
@@ -634,7 +635,9 @@ def build_parser() -> argparse.ArgumentParser:
     data = command("dataset", "simulate many labelled passes to MCAP files")
     data.add_argument("--scenarios", nargs="+", required=True, help="scenario TOML files")
     data.add_argument("--seeds", type=_POSITIVE_INT, default=1,
-                      help="seeds 1..N per scenario (>= 1)")
+                      help="N seeds per scenario (>= 1), from --first-seed on")
+    data.add_argument("--first-seed", type=_POSITIVE_INT, default=1,
+                      help="the first seed, so that datasets flown apart share no seed")
     data.add_argument("--out", required=True, help="output directory")
     data.add_argument("--jobs", type=_POSITIVE_INT, default=1,
                       help="passes run in parallel (>= 1)")

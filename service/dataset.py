@@ -46,10 +46,10 @@ class PassPlan:
 
 
 def plan(scenarios: list[str], seeds: int, orbits: float | None = None, fdir: str | None = None,
-         recovery: str = "reset") -> list[PassPlan]:
-    """Every scenario with seeds 1..N; pass i of P starts i/P of a year after its scenario's
-    epoch (whole seconds)."""
-    combos = [(s, seed) for s in scenarios for seed in range(1, seeds + 1)]
+         recovery: str = "reset", first_seed: int = 1) -> list[PassPlan]:
+    """Every scenario with seeds first_seed .. first_seed + N - 1; pass i of P starts i/P of a
+    year after its scenario's epoch (whole seconds)."""
+    combos = [(s, seed) for s in scenarios for seed in range(first_seed, first_seed + seeds)]
     total = len(combos)
     return [PassPlan(index=i, scenario=str(s), seed=seed,
                      epoch_offset_s=float(round(i / total * YEAR_DAYS * 86400.0)),
@@ -107,7 +107,7 @@ def _worker_ignores_sigint():
 
 def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: int = 1,
                   orbits: float | None = None, fdir: str | None = None,
-                  recovery: str = "reset",
+                  recovery: str = "reset", first_seed: int = 1,
                   progress: Callable[[dict], None] | None = None) -> dict:
     """Run every planned pass (in `jobs` processes) and write index.json; returns the index.
     Warns of every anomaly that never struck in its pass."""
@@ -120,7 +120,7 @@ def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: i
     out_dir.mkdir(parents=True, exist_ok=True)
     if fdir not in (None, "oracle"):
         raise ValueError(f"a dataset is flown without FDIR or with the oracle, not {fdir!r}")
-    passes = plan(scenarios, seeds, orbits, fdir, recovery)
+    passes = plan(scenarios, seeds, orbits, fdir, recovery, first_seed)
     entries = []
 
     def done(entry):
