@@ -1,5 +1,7 @@
 """MCAP files: one channel per telemetry key, JSON messages, each channel's JSON Schema
-registered as its schema (encoding "jsonschema"), so Foxglove opens the files as they are."""
+registered as its schema (encoding "jsonschema"), chunks compressed with zstd, so Foxglove
+opens the files as they are. Any MCAP file reads the same whatever its chunks' compression
+(none, lz4 or zstd): the reader decompresses them."""
 
 from __future__ import annotations
 
@@ -7,12 +9,17 @@ from datetime import datetime
 from pathlib import Path
 from typing import Callable, Iterator
 
+import numpy as np
 from mcap.reader import make_reader
-from mcap.writer import Writer
+from mcap.writer import CompressionType, Writer
 
 from fdir import telemetry
 
-from .messages import step_messages
+from .mcap_writer import ChunkWriter
+from .messages import block_payloads
+
+CHUNK_STEPS = 1024
+"""Steps a chunk of a batch run holds: four messages each, about 3 MB before compression."""
 
 
 class McapError(ValueError):
@@ -26,7 +33,7 @@ class McapRecorder:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self._stream = open(self.path, "wb")
-        self._writer = Writer(self._stream)
+        self._writer = Writer(self._stream, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="fdir")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -60,21 +67,29 @@ class McapRecorder:
 
 def write_run(path: str | Path, records, satellite: str, epoch: datetime, seed: int = 0,
               progress: Callable[[int], None] | None = None) -> int:
-    """Write every step of a batch run's records; returns the number of messages written."""
+    """Write every step of a batch run's records, the four messages of a step in the order of
+    telemetry.KINDS, CHUNK_STEPS steps a chunk; returns the number of messages written.
+    `progress` is called with the number of steps each chunk added."""
     epoch_ns = int(epoch.timestamp() * 1e9)
-    count = 0
-    with McapRecorder(path) as recorder:
-        topics = {kind: telemetry.key(satellite, kind) for kind in telemetry.KINDS}
-        for i in range(len(records)):
-            messages = step_messages(records, i, satellite, epoch, seed)
-            log_ns = epoch_ns + int(round(messages["sensors"]["t_s"] * 1e9))
-            for kind, message in messages.items():
-                recorder.write(topics[kind], kind, telemetry.encode(message), log_ns,
-                               message["sequence"])
-                count += 1
+    kinds = len(telemetry.KINDS)
+    with open(path, "wb") as stream, ChunkWriter(stream) as writer:
+        channels = np.array([writer.channel(
+            telemetry.key(satellite, kind), "json",
+            writer.schema(telemetry.SCHEMAS[kind]["$id"], "jsonschema",
+                          telemetry.schema_bytes(kind))) for kind in telemetry.KINDS])
+        for start in range(0, len(records), CHUNK_STEPS):
+            stop = min(start + CHUNK_STEPS, len(records))
+            by_kind = block_payloads(records, start, stop, satellite, epoch, seed)
+            payloads: list = [None] * ((stop - start) * kinds)
+            for j, kind in enumerate(telemetry.KINDS):
+                payloads[j::kinds] = by_kind[kind]
+            k = records.first_step + np.arange(start, stop, dtype=np.int64)
+            log_ns = epoch_ns + np.rint(k * records.step_s * 1e9).astype(np.int64)
+            writer.add_chunk(np.tile(channels, stop - start), np.repeat(k, kinds),
+                             np.repeat(log_ns, kinds), payloads)
             if progress is not None:
-                progress(1)
-    return count
+                progress(stop - start)
+    return len(records) * kinds
 
 
 def read_messages(path: str | Path) -> Iterator[tuple[str, str, bytes, int]]:

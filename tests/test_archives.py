@@ -1,0 +1,162 @@
+"""Archives of batch runs (write_run): the bulk writer's file holds the same messages, byte for
+byte, in the same order and with the same times and sequences, as the per-message path
+(step_messages, telemetry.encode, the mcap library's Writer) it replaced; every message
+decodes through the wire codec; the chunks are zstd-compressed; files in the old layout, and
+uncompressed ones, still read, replay and diagnose offline the same."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+from datetime import timedelta
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from fdir import telemetry
+from fdir.service.mcap_io import CHUNK_STEPS, read_messages, write_run
+from fdir.service.messages import step_messages
+from fdir.service.passes import read_pass
+from fdir.simulator.scenario import load
+from fdir.simulator.simulation import Simulation
+
+EXAMPLES = Path(__file__).parent.parent / "examples" / "scenarios"
+FDIR = str(Path(sys.executable).parent / "fdir")
+
+
+@pytest.fixture(scope="module")
+def run():
+    """A short run with five anomaly labels, whose records are then given exclusions, both
+    modes, and anomalies switching on and off, so that every branch of a message is written."""
+    scenario = load(EXAMPLES / "combined.toml")
+    records = Simulation(scenario, duration_s=CHUNK_STEPS + 300).run()
+    n = len(records)
+    excluded = np.zeros_like(records.excluded)
+    excluded[100:400, 2] = True
+    excluded[250:300, 0] = True
+    excluded[n - 5:] = True
+    mode = records.mode.copy()
+    mode[50:700] = 1 - mode[50:700]
+    active = records.anomaly_active.copy()
+    active[10:20] = True
+    active[30:900:7, records.labels[1].slot] = True
+    sample = records.sample.copy()
+    sample[200:260, 21] = 1.0  # a star tracker reading on these steps
+    sample[200:260, 15:21] = np.random.default_rng(1).normal(size=(60, 6))
+    return scenario, dataclasses.replace(records, excluded=excluded, mode=mode,
+                                         anomaly_active=active, sample=sample)
+
+
+def _per_message_file(path, records, satellite, epoch, seed, compression):
+    """The archive as it was written before the bulk writer, one message at a time."""
+    epoch_ns = int(epoch.timestamp() * 1e9)
+    with open(path, "wb") as stream:
+        writer = Writer(stream, compression=compression)
+        writer.start(profile="", library="fdir")
+        channels = {}
+        for kind in telemetry.KINDS:
+            schema = writer.register_schema(name=telemetry.SCHEMAS[kind]["$id"],
+                                            encoding="jsonschema",
+                                            data=telemetry.schema_bytes(kind))
+            channels[kind] = writer.register_channel(topic=telemetry.key(satellite, kind),
+                                                     message_encoding="json", schema_id=schema)
+        for i in range(len(records)):
+            messages = step_messages(records, i, satellite, epoch, seed)
+            log_ns = epoch_ns + int(round(messages["sensors"]["t_s"] * 1e9))
+            for kind, message in messages.items():
+                writer.add_message(channels[kind], log_time=log_ns,
+                                   data=telemetry.encode(message), publish_time=log_ns,
+                                   sequence=message["sequence"])
+        writer.finish()
+    return path
+
+
+def _everything(path):
+    """(topic, schema, encodings, sequence, log and publish time, payload) of every message
+    in file order, read with every CRC checked, and the file's chunk compressions."""
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        compressions = {c.compression for c in reader.get_summary().chunk_indexes}
+        messages = [(channel.topic, schema.name, schema.encoding, channel.message_encoding,
+                     message.sequence, message.log_time, message.publish_time, message.data)
+                    for schema, channel, message in reader.iter_messages(log_time_order=False)]
+        statistics = reader.get_summary().statistics
+    assert statistics.message_count == len(messages)
+    return messages, compressions
+
+
+@pytest.mark.parametrize("step_s, epoch_us", [(None, 0), (0.5, 250_000)])
+def test_the_bulk_writer_writes_what_the_per_message_path_wrote(run, tmp_path, step_s, epoch_us):
+    """Also with a step that is not a whole second from an epoch with microseconds, where the
+    message times are formatted one by one."""
+    scenario, records = run
+    if step_s is not None:
+        records = dataclasses.replace(records, step_s=step_s)
+    epoch = scenario.epoch + timedelta(microseconds=epoch_us)
+    steps = []
+    count = write_run(tmp_path / "new.mcap", records, scenario.satellite_id, epoch, 7,
+                      progress=steps.append)
+    assert count == 4 * len(records) and sum(steps) == len(records) and len(steps) == 2
+    old = _per_message_file(tmp_path / "old.mcap", records, scenario.satellite_id, epoch, 7,
+                            CompressionType.ZSTD)
+    new_messages, compressions = _everything(tmp_path / "new.mcap")
+    old_messages, _ = _everything(old)
+    assert compressions == {"zstd"}
+    assert len(new_messages) == len(old_messages) == count
+    assert new_messages == old_messages
+    # and, from the new file alone, every message decodes through the wire codec to the
+    # step's message as step_messages builds it, floats to the last bit
+    kinds = {telemetry.SCHEMAS[k]["$id"]: k for k in telemetry.KINDS}
+    for n, (_, schema, _, _, _, _, _, payload) in enumerate(new_messages):
+        kind = kinds[schema]
+        expected = step_messages(records, n // 4, scenario.satellite_id, epoch, 7)[kind]
+        decoded = telemetry.decode(kind, payload)
+        assert decoded == expected
+        assert json.dumps(decoded).encode() == json.dumps(expected).encode()  # -0.0 is not 0.0
+
+
+def test_a_non_finite_number_is_refused_as_the_per_message_path_refused_it(run, tmp_path):
+    scenario, records = run
+    x = records.x.copy()
+    x[CHUNK_STEPS + 7, 4] = np.nan
+    broken = dataclasses.replace(records, x=x)
+    for write in (write_run, lambda *a: _per_message_file(*a, CompressionType.ZSTD)):
+        with pytest.raises(ValueError):
+            write(tmp_path / "broken.mcap", broken, scenario.satellite_id, scenario.epoch, 7)
+
+
+def test_an_uncompressed_archive_reads_replays_and_diagnoses_as_the_new_one(run, tmp_path):
+    scenario, records = run
+    short = dataclasses.replace(records, **{f.name: getattr(records, f.name)[:300]
+                                            for f in dataclasses.fields(records)
+                                            if isinstance(getattr(records, f.name), np.ndarray)})
+    (tmp_path / "new").mkdir()
+    (tmp_path / "old").mkdir()
+    new = tmp_path / "new" / "pass.mcap"  # the same name: a pass names its file
+    write_run(new, short, scenario.satellite_id, scenario.epoch, 7)
+    old = _per_message_file(tmp_path / "old" / "pass.mcap", short, scenario.satellite_id,
+                            scenario.epoch, 7, CompressionType.NONE)
+    assert _everything(old)[1] == {""}
+    assert list(read_messages(old)) == list(read_messages(new))
+    old_pass, new_pass = read_pass(old), read_pass(new)
+    assert len(new_pass) == 300
+    for field in dataclasses.fields(new_pass):
+        a, b = getattr(new_pass, field.name), getattr(old_pass, field.name)
+        assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b, field.name
+    summaries = []
+    for path in (old, new):
+        out = path.with_suffix(".json")
+        done = subprocess.run([FDIR, "diagnose", "--from", path, "--summary-json", out],
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        summary = json.loads(out.read_text())
+        del summary["wall_seconds"]
+        summaries.append(summary)
+        done = subprocess.run([FDIR, "replay", path, "--speed", "max", "--delay-s", "0"],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        assert "1200 messages replayed" in done.stdout
+    assert summaries[0] == summaries[1] and summaries[0]["samples"] == 300
