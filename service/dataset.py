@@ -31,6 +31,7 @@ from .mcap_io import write_run
 YEAR_DAYS = 365.25
 
 log = logging.getLogger("fdir.dataset")
+_SERVICES = ("satellite", "estimator", "diagnose")
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,16 @@ def run_pass(p: PassPlan, out_dir: str) -> dict:
     else:
         from .loop import fly
 
-        records = fly(scenario, p.fdir, p.recovery, duration_s=duration_s).records
+        # the in-process services' lifecycle lines (alive, gone) are noise in a dataset run
+        quiet = [logging.getLogger(f"fdir.{name}") for name in _SERVICES]
+        levels = [logger.level for logger in quiet]
+        for logger in quiet:
+            logger.setLevel(logging.WARNING)
+        try:
+            records = fly(scenario, p.fdir, p.recovery, duration_s=duration_s).records
+        finally:
+            for logger, level in zip(quiet, levels):
+                logger.setLevel(level)
     messages = write_run(Path(out_dir) / p.file, records, scenario.satellite_id, scenario.epoch,
                          p.seed)
     summary = records.summary()

@@ -24,11 +24,19 @@ The figures (models/scoring.py defines the event-wise ones):
   steps against the anomaly-free ones), the event figures with that kind's runs as the events
   (false alarms and TNR over every pass, as ESA-ADB's label selection) and the delays.
 With `baseline`, the same figures under `innovation_chi2` for models/baseline.py's chi-square
-test on the passes' EKF innovations through the same alert machine. With `closed_loop`, `attitude_error_deg` (the thesis's estimation
-metric): every pass flown again in process (service/loop.py, the processes' own code) from
-its scenario, seed and epoch with the bundle in the loop (`with_model`), and with the χ²
-baseline (`innovation_chi2`, with `baseline`), beside the recorded pass, which was flown
-without FDIR (`without_fdir`): mean, p95 and max over every step of the passes, and per pass.
+test on the passes' EKF innovations through the same alert machine.
+
+With `closed_loop`, every pass is flown again in process (service/loop.py, the processes' own
+code) from its scenario, seed and epoch with the bundle in the loop (`with_model`), and with
+the χ² baseline (`innovation_chi2`, with `baseline`):
+* `attitude_error_deg` (the thesis's estimation metric): mean, p95 and max over every step of
+  the passes, and per pass, beside the passes without FDIR (`without_fdir`: the recorded
+  estimate, or for a pass recorded with FDIR in the loop, flown again without);
+* `in_loop`: the figures above of the alerts each diagnosis raised while it was in the loop,
+  against the truth of that flight. This is the honest score on passes recorded with the
+  oracle in the loop (`fdir dataset --fdir oracle`), whose innovations show the oracle's
+  exclusions, which no real diagnosis has before it detects; and of any detector as it is
+  deployed, its own exclusions shaping the innovations it sees next.
 """
 
 from __future__ import annotations
@@ -51,7 +59,7 @@ from fdir.models.scoring import (alarm_onsets, correct_isolation, delay_summary,
 from fdir.telemetry import SENSORS
 
 from .alerts import AlertMachine, AlertPolicy
-from .passes import Pass, read_dataset
+from .passes import Pass, read_dataset, read_pass
 from .train import sample_metrics
 
 log = logging.getLogger(__name__)
@@ -255,13 +263,6 @@ def _timed(block: dict, samples: int, elapsed_s: float) -> dict:
             "samples_per_second": samples / elapsed_s if elapsed_s > 0 else None, **block}
 
 
-def _error_deg(q_truth: np.ndarray, q_estimate: np.ndarray) -> np.ndarray:
-    """Attitude estimation error per step: the angle of the rotation between the true and
-    the estimated attitude, as records.attitude_error_deg computes it."""
-    dot = np.abs(np.einsum("ij,ij->i", q_truth, q_estimate))
-    return np.degrees(2.0 * np.arccos(np.minimum(1.0, dot)))
-
-
 def _error_stats(errors: np.ndarray) -> dict:
     return {"mean": float(errors.mean()), "p95": float(np.percentile(errors, 95)),
             "max": float(errors.max())}
@@ -281,36 +282,85 @@ def _pass_scenario(p: Pass):
     return scenario
 
 
+def alert_outputs(p: Pass, events) -> Outputs:
+    """Outputs of a pass from the alert events a diagnosis emitted while it was flown: a step
+    is alarmed while a sensor alert is open (from the step that opened it to the step before
+    the one that closed it), and implicates the sensors with one open."""
+    out = Outputs(len(p))
+    row = {int(sequence): i for i, sequence in enumerate(p.sequence)}
+    opened: dict[str, int] = {}
+    for event in events:
+        if event.get("kind", "sensor") != "sensor" or event["sensor"] not in SENSORS:
+            continue
+        i = row[int(event["source"]["sequence"])]
+        sensor = event["sensor"]
+        if event["event"] in ("opened", "resumed"):
+            opened.setdefault(sensor, i)
+        elif event["event"] == "closed" and sensor in opened:
+            out.implicated[opened.pop(sensor):i, SENSORS.index(sensor)] = True
+    for sensor, i in opened.items():
+        out.implicated[i:, SENSORS.index(sensor)] = True
+    out.alarms = out.implicated.any(axis=1)
+    out.verdicts = out.alarms.copy()
+    return out
+
+
+def _flown_pass(result, scenario, p: Pass, detector: str, folder: Path) -> Pass:
+    """A pass flown in process, through the dataset's own writer and reader, so that its rows
+    and labels are built as a recorded pass's are."""
+    from .mcap_io import write_run
+
+    path = folder / f"{Path(p.file).stem}-{detector.replace('/', '_')}.mcap"
+    write_run(path, result.records, scenario.satellite_id, scenario.epoch, p.seed)
+    entry = {"scenario": p.scenario, "seed": p.seed, "epoch": p.epoch, "fdir": detector,
+             "anomalies": [{"kind": kind, "affects": list(affects)}
+                           for kind, affects in p.labels]}
+    flown = read_pass(path, entry)
+    path.unlink()
+    return flown
+
+
 def closed_loop(model_dir, passes, recovery: str = "reset", baseline: bool = False,
-                progress=None) -> dict:
-    """`attitude_error_deg` of the module docstring."""
+                periods_s: dict | None = None, progress=None) -> dict:
+    """`attitude_error_deg` and `in_loop` of the module docstring."""
+    import tempfile
+
     from .loop import fly
 
     flown = {"with_model": [], "without_fdir": []}
+    diagnosed = {"with_model": ([], [])}
     if baseline:
         flown["innovation_chi2"] = []
+        diagnosed["innovation_chi2"] = ([], [])
+    detectors = {"with_model": str(model_dir), "innovation_chi2": "innovation-chi2"}
     per_pass = []
-    for p in passes:
-        scenario = _pass_scenario(p)
-        duration_s = len(p) * scenario.run.step_s
-        if p.fdir is None:
-            errors = {"without_fdir": _error_deg(p.truth_quaternion, p.estimate_quaternion)}
-        else:  # the recorded estimate had FDIR in the loop
-            errors = {"without_fdir": fly(scenario, None, duration_s=duration_s)
-                      .records.attitude_error_deg()}
-        errors["with_model"] = fly(scenario, str(model_dir), recovery,
-                                   duration_s=duration_s).records.attitude_error_deg()
-        if baseline:
-            errors["innovation_chi2"] = fly(scenario, "innovation-chi2", recovery,
-                                            duration_s=duration_s).records.attitude_error_deg()
-        for name, e in errors.items():
-            flown[name].append(e)
-        per_pass.append({"file": p.file, **{name: _error_stats(e) for name, e in errors.items()}})
-        if progress is not None:
-            progress(1)
+    with tempfile.TemporaryDirectory(prefix="fdir-evaluate-") as folder:
+        for p in passes:
+            scenario = _pass_scenario(p)
+            duration_s = len(p) * scenario.run.step_s
+            if p.fdir is None:
+                errors = {"without_fdir": p.attitude_error_deg()}
+            else:  # the recorded estimate had FDIR in the loop
+                errors = {"without_fdir": fly(scenario, None, duration_s=duration_s)
+                          .records.attitude_error_deg()}
+            for name, (flown_passes, outputs) in diagnosed.items():
+                result = fly(scenario, detectors[name], recovery, duration_s=duration_s)
+                errors[name] = result.records.attitude_error_deg()
+                flown_pass = _flown_pass(result, scenario, p, name, Path(folder))
+                flown_passes.append(flown_pass)
+                outputs.append(alert_outputs(flown_pass, result.events))
+            for name, e in errors.items():
+                flown[name].append(e)
+            per_pass.append({"file": p.file,
+                             **{name: _error_stats(e) for name, e in errors.items()}})
+            if progress is not None:
+                progress(1)
     out = {name: _error_stats(np.concatenate(e)) for name, e in flown.items()}
     out.update({"recovery": recovery, "passes": per_pass})
-    return out
+    periods_s = periods_s or {}
+    in_loop = {name: score(flown_passes, outputs, periods_s)
+               for name, (flown_passes, outputs) in diagnosed.items()}
+    return {"attitude_error_deg": out, "in_loop": in_loop}
 
 
 def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
@@ -363,6 +413,6 @@ def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
     if closed_loop_recovery is not None:
         with tqdm(total=len(passes), unit="pass", desc="closed loop",
                   disable=True if quiet else None, leave=False) as bar:
-            summary["attitude_error_deg"] = closed_loop(model_dir, passes, closed_loop_recovery,
-                                                        baseline, progress=bar.update)
+            summary.update(closed_loop(model_dir, passes, closed_loop_recovery, baseline,
+                                       periods, progress=bar.update))
     return summary

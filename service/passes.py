@@ -70,6 +70,12 @@ class Pass:
     def __len__(self) -> int:
         return self.t_s.shape[0]
 
+    def attitude_error_deg(self) -> np.ndarray:
+        """(T,) the angle of the rotation between the true and the estimated attitude, as
+        Records.attitude_error_deg computes it."""
+        dot = np.abs(np.einsum("ij,ij->i", self.truth_quaternion, self.estimate_quaternion))
+        return np.degrees(2.0 * np.arccos(np.minimum(1.0, dot)))
+
     @property
     def anomalous(self) -> np.ndarray:
         """(T,) bool: some anomaly is active."""

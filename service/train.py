@@ -113,10 +113,14 @@ def validate(features: FittedFeatures, detector, isolator, passes) -> dict:
 def train(dataset_dir, detector: str, isolator: str, out_dir,
           features=("lof", "regression", "nis"), validation_seeds=None,
           detector_params: dict | None = None, isolator_params: dict | None = None,
-          persistence: tuple[int, int] = (1, 1), seeds=None, quiet: bool = False) -> dict:
+          persistence: tuple[int, int] = (1, 1), seeds=None,
+          max_error_deg: float | None = None, quiet: bool = False) -> dict:
     """Fit features, detector and isolator on a dataset (its passes of `seeds`, default all)
     and write a bundle that alarms on `persistence` = (k, n): k anomalous verdicts of the
-    last n; returns its card."""
+    last n; returns its card. With `max_error_deg`, the detector and the isolator learn from
+    the steps whose estimate is within that angle of the truth only: once an anomaly has made
+    the estimate diverge (a pass flown without FDIR), every innovation is large, the anomaly
+    active or not, and those steps describe a lost filter rather than the anomaly."""
     if detector not in DETECTORS:
         raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
     if isolator not in ISOLATORS:
@@ -163,6 +167,14 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
             raise TrainError(f"cannot fit the features on the training passes: {exc}") from None
         X, names = fitted.table(training)
         y, sensors, kinds = targets(training)
+        if max_error_deg is not None:
+            kept = np.concatenate([p.attitude_error_deg() <= max_error_deg for p in training])
+            if not kept.any():
+                raise TrainError(f"no training step has its estimate within "
+                                 f"{max_error_deg:g} deg of the truth")
+            X, y, sensors, kinds = X[kept], y[kept], sensors[kept], kinds[kept]
+            log.info("train: %d of %d steps within %g deg", kept.sum(), kept.size,
+                     max_error_deg)
         done("features")
 
         stage("detector")
@@ -188,6 +200,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
                       "validation_seeds": sorted({p.seed for p in validation})},
             "training": _describe(training), "validation": _describe(validation),
             "left_out": [p.file for p in left_out], "nominal_samples": fitted.nominal_samples,
+            "max_error_deg": max_error_deg, "samples_fitted": int(len(y)),
             "timings_s": {k: round(v, 3) for k, v in timings.items()},
         }, validation=metrics, decision={"persistence": [k, n]})
         done("export")

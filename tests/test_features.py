@@ -385,3 +385,31 @@ def test_innovation_window_caps_a_covariance_that_is_not_positive_definite():
     assert mean_nis[2] == 0.0 and bias[2] == 0.0
     with pytest.raises(ValueError, match="at least one step"):
         InnovationWindow(nis_window=0)
+
+
+def test_a_dataset_pass_flown_with_the_oracle_keeps_the_estimate_and_says_so(dataset, passes,
+                                                                              tmp_path):
+    """The reflection pass of the fixture again, with perfect detection and isolation in the
+    loop: the sun sensor is out of the filter while the reflection strikes, the estimate stays
+    within a degree where without FDIR it diverges, and the index and the reader say how the
+    pass was flown."""
+    entry = run_pass(PassPlan(index=0, scenario=str(EXAMPLES / "sun_reflection.toml"), seed=1,
+                              epoch_offset_s=0.0, orbits=ORBITS, file="oracle.mcap",
+                              fdir="oracle", recovery="reset"), str(tmp_path))
+    assert (entry["fdir"], entry["recovery"]) == ("oracle", "reset")
+    flown = read_pass(tmp_path / "oracle.mcap", entry)
+    without = passes[0]
+    assert without.fdir is None and flown.fdir == "oracle"
+    # the reflection strikes where the attitude lets it: less often on a sun-pointing one
+    struck = flown.active("sun_reflection")
+    assert 5 <= struck.sum() < without.active("sun_reflection").sum()
+    # an exclusion takes effect at the step after the one that decided it
+    onsets = np.flatnonzero(np.diff(np.concatenate([[False], struck])).astype(bool) & struck)
+    after_onset = struck.copy()
+    after_onset[onsets] = False
+    assert flown.excluded[after_onset, SUN].all()
+    assert not flown.excluded[~struck, MAGNETOMETER].any()
+    # (both start 10 degrees off, as the scenario says)
+    assert entry["attitude_error_deg"]["mean"] < 0.5
+    assert json.loads((dataset / "index.json").read_text())["passes"][0]["attitude_error_deg"][
+        "mean"] > 5.0

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from collections import Counter
 
+import numpy as np
 import pytest
 from cli_helpers import one_line_error
 
@@ -17,6 +18,7 @@ from fdir.service.mcap_io import read_messages
 from fdir.service.pipeline import DiagnosisPipeline
 from fdir.service.train import train
 from fdir.simulator.scenario import load
+from fdir.telemetry import SENSORS
 from test_models import ORBITS, dataset  # noqa: F401 (a fixture, shared)
 
 
@@ -124,3 +126,37 @@ def test_evaluate_closed_loop_flies_each_pass_again_with_the_bundle(trained):
             assert 0.0 <= flown[name]["mean"] <= flown[name]["max"] < 180.0
     assert loop["recovery"] == "reset"
     assert set(loop) >= {"with_model", "without_fdir", "innovation_chi2"}
+    # the alerts each raised in the loop, scored against the truth of that flight
+    in_loop = summary["in_loop"]
+    assert set(in_loop) == {"with_model", "innovation_chi2"}
+    for block in in_loop.values():
+        assert block["sample"]["samples"] == sum(e["steps"] for e in held_out)
+        assert {"event", "isolation_f05", "detection_delay_s", "false_alerts_per_30_orbits",
+                "by_kind"} <= set(block)
+    # the held-out bias is an 8 degree one, which the baseline sees in the loop too
+    assert in_loop["innovation_chi2"]["by_kind"]["bias"]["event"]["recall"] == 1.0
+
+
+def test_alert_outputs_follow_the_opened_and_closed_events():
+    from fdir.service.evaluate import alert_outputs
+
+    class Flown:  # the two fields alert_outputs reads of a pass
+        sequence = np.arange(100, 110)
+
+        def __len__(self):
+            return 10
+
+    def event(kind, sensor, sequence, alert_kind="sensor"):
+        return {"event": kind, "sensor": sensor, "kind": alert_kind,
+                "source": {"session": "s", "sequence": sequence}}
+
+    events = [event("opened", "sun_sensor", 102), event("updated", "sun_sensor", 103),
+              event("opened", "magnetometer", 104), event("closed", "sun_sensor", 106),
+              event("opened", "telemetry", 107, "telemetry_gap"),
+              event("opened", "horizon_sensor", 108)]
+    out = alert_outputs(Flown(), events)
+    sun, mag, hor = (SENSORS.index(s) for s in ("sun_sensor", "magnetometer", "horizon_sensor"))
+    assert np.flatnonzero(out.implicated[:, sun]).tolist() == [2, 3, 4, 5]
+    assert np.flatnonzero(out.implicated[:, mag]).tolist() == [4, 5, 6, 7, 8, 9]
+    assert np.flatnonzero(out.implicated[:, hor]).tolist() == [8, 9]
+    assert out.alarms.tolist() == [False, False] + [True] * 8
