@@ -1,19 +1,23 @@
 """Every detector (with one isolator, or each of --isolators) against the χ² baseline on the
-same held-out passes, as the service would run them (served bundle, persistence rule, alert
-machine).
+same held-out passes, each diagnosis in the loop as the service runs it (served bundle,
+persistence rule, alert machine, exclusions, the estimator's recovery).
 
-Two datasets are flown (or reused): the anomaly scenarios with seeds 1..S, flown with the
-oracle in the loop (`fdir dataset --fdir oracle`: the estimate stays healthy, as a working
-diagnosis keeps it), and one long anomaly-free pass with a seed no other pass has, for the
-false alerts per 30 orbits. Each pair is trained on seeds 1..S-1 (validation S-1, `fdir
-train`'s split by seed and epoch) and evaluated on seed S and on the long nominal pass. One
-table: event-wise F0.5 (ESA-ADB corrected), channel-aware isolation F0.5, median detection
-delay, recall of the panel dipole and of the 3° magnetometer bias, false alerts per 30
-anomaly-free orbits, streaming samples/s, training seconds.
+Datasets flown (or reused): the anomaly scenarios with seeds 1..S, flown with the oracle in
+the loop (`fdir dataset --fdir oracle`: the estimate stays healthy, as a working diagnosis
+keeps it) and without FDIR, and one long anomaly-free pass with a seed no other pass has.
+Each pair is trained on seeds 1..S-1 of the --train dataset (validation S-1, `fdir train`'s
+split by seed and epoch). Held out: seed S of every scenario, each pass flown again with the
+diagnosis in the loop (`fdir evaluate --closed-loop`, its `in_loop` figures: recorded
+innovations would carry the recording's exclusions), and the long nominal pass, scored as
+recorded (anomaly-free and without FDIR, it holds nothing a diagnosis would have changed but
+its own false exclusions). One table: event-wise F0.5 (ESA-ADB corrected), channel-aware
+isolation F0.5, median detection delay, recall of the panel dipole and of the biases,
+false alerts per 30 anomaly-free orbits, mean attitude error in the loop, streaming
+samples/s, training seconds.
 
     python bench/learned.py [--seeds 6] [--orbits 1] [--nominal-orbits 30] [--jobs 2]
-                            [--detectors ...] [--isolators decision-tree]
-                            [--features nis,window] [--persistence 3/5]
+                            [--detectors ...] [--isolators decision-tree] [--train oracle]
+                            [--features nis,window] [--persistence 3/5] [--max-error-deg X]
 """
 
 from __future__ import annotations
@@ -54,13 +58,13 @@ def _kind_recall(block: dict, scenario_kind: str) -> str:
     return "-" if recall is None else f"{recall:.2f}"
 
 
-def _figures(held_out: dict, nominal: dict) -> list:
+def _figures(held_out: dict, error: dict, nominal: dict) -> list:
     def f(v, digits=3):
         return "-" if v is None else f"{v:.{digits}f}"
     return [f(held_out["event"]["f05"]), f(held_out["isolation_f05"]),
             f(held_out["detection_delay_s"]["median"], 1),
             _kind_recall(held_out, "panel_dipole"), _kind_recall(held_out, "bias"),
-            f(nominal["false_alerts_per_30_orbits"], 1),
+            f(nominal["false_alerts_per_30_orbits"], 1), f(error["mean"], 2),
             f(nominal["samples_per_second"], 0)]
 
 
@@ -77,11 +81,17 @@ def main(argv=None):
     parser.add_argument("--persistence", default="3/5")
     parser.add_argument("--detector-params", default="{}",
                         help="JSON hyper-parameters given to every detector that takes them")
+    parser.add_argument("--train", choices=("oracle", "free"), default="oracle",
+                        help="train on the dataset flown with the oracle or without FDIR")
+    parser.add_argument("--max-error-deg", type=float,
+                        help="learn from the steps whose estimate is within this of the truth")
     parser.add_argument("--out", default="/tmp/fdir-bench-learned")
     args = parser.parse_args(argv)
     out = Path(args.out)
     data = _fly(out / f"oracle-{args.seeds}x{args.orbits:g}", args.scenarios, args.seeds,
                 args.orbits, args.jobs, fdir="oracle")
+    free = _fly(out / f"free-{args.seeds}x{args.orbits:g}", args.scenarios, args.seeds,
+                args.orbits, args.jobs)
     nominal = _fly(out / f"nominal-{args.nominal_orbits:g}", [_scenario("nominal")], 1,
                    args.nominal_orbits, 1, first_seed=NOMINAL_SEED)
     features = [f for f in args.features.split(",") if f]
@@ -91,27 +101,34 @@ def main(argv=None):
     rows, baseline = [], None
     for detector in args.detectors:
         for isolator in args.isolators:
-            bundle = out / f"{detector}+{isolator}"
+            bundle = out / f"{detector}+{isolator}-{args.train}"
             started = time.perf_counter()
             # the LOF detector thresholds the LOF feature itself
             wanted = features + (["lof"] if detector == "lof" and "lof" not in features else [])
             accepted = {k: v for k, v in extra.items()
                         if k in DETECTORS[detector]().get_params()}
-            train(data, detector, isolator, bundle, features=wanted, seeds=training_seeds,
-                  persistence=persistence, detector_params=accepted or None, quiet=True)
+            train(data if args.train == "oracle" else free, detector, isolator, bundle,
+                  features=wanted, seeds=training_seeds, persistence=persistence,
+                  detector_params=accepted or None, max_error_deg=args.max_error_deg,
+                  quiet=True)
             trained_s = time.perf_counter() - started
             summary = evaluate(bundle, data, seeds=held_out, baseline=baseline is None,
-                               quiet=True)
+                               quiet=True, closed_loop_recovery="reset")
             quiet = evaluate(bundle, nominal, baseline=baseline is None, quiet=True)
             if baseline is None:
-                baseline = (summary["innovation_chi2"], quiet["innovation_chi2"])
-            rows.append([detector, isolator, *_figures(summary, quiet), f"{trained_s:.1f}"])
-            (out / f"{detector}+{isolator}.json").write_text(
+                baseline = (summary["in_loop"]["innovation_chi2"],
+                            summary["attitude_error_deg"]["innovation_chi2"],
+                            quiet["innovation_chi2"])
+            rows.append([detector, isolator, *_figures(summary["in_loop"]["with_model"],
+                                                       summary["attitude_error_deg"]["with_model"],
+                                                       quiet), f"{trained_s:.1f}"])
+            (out / f"{bundle.name}.json").write_text(
                 json.dumps({"held_out": summary, "nominal": quiet}, indent=2) + "\n")
     header = ["detector", "isolator", "event F0.5", "isolation F0.5", "delay s (median)",
-              "dipole recall", "bias recall", "false alerts / 30 orbits", "samples/s",
-              "training s"]
+              "dipole recall", "bias recall", "false alerts / 30 orbits",
+              "error deg (mean)", "samples/s", "training s"]
     rows.append(["innovation-chi2 (the service's baseline)", "-", *_figures(*baseline), "-"])
+    without = summary["attitude_error_deg"]["without_fdir"]["mean"]
     index = json.loads((data / "index.json").read_text())["passes"]
     samples = sum(p["steps"] for p in index if p["seed"] in held_out)
     quiet_samples = sum(p["steps"] for p in json.loads((nominal / "index.json").read_text())
@@ -120,7 +137,9 @@ def main(argv=None):
           f"{training_seeds[-1]}), held out: seed {args.seeds}, {samples} samples of "
           f"{len(args.scenarios)} scenarios, and {args.nominal_orbits:g} anomaly-free orbits "
           f"({quiet_samples} samples, seed {NOMINAL_SEED}); features {args.features}, "
-          f"persistence {args.persistence}, detector parameters {extra or 'default'}")
+          f"persistence {args.persistence}, detector parameters {extra or 'default'}, trained "
+          f"on the {args.train} dataset, max error {args.max_error_deg or '-'} deg; mean "
+          f"attitude error of the held-out passes without FDIR {without:.2f} deg")
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     for row in rows:

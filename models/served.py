@@ -66,6 +66,19 @@ class ServedBundle:
             return lambda: cls(first)
         return lambda: cls(load(path))
 
+    def adopt(self, previous) -> bool:
+        """Take over the rolling state of the satellite's previous detector (a hot swap):
+        the feature stream's windows when both bundles compute the same features (the same
+        specification and fitted parameters), and the persistence rule's recent verdicts.
+        Returns whether the features carried over; if not, they start afresh here."""
+        if not isinstance(previous, ServedBundle):
+            return False
+        if previous.bundle.features.to_json() != self.bundle.features.to_json():
+            return False
+        self.stream = previous.stream
+        self._recent.extend(previous._recent)
+        return True
+
     def update(self, step: dict) -> Decision:
         estimate = step["estimate"]
         row = self.stream.update(step["sensors"], step["actuators"], estimate)

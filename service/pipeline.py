@@ -71,6 +71,30 @@ class DiagnosisPipeline:
         self.needs = tuple(getattr(probe, "needs", ("estimate",)))
         self.joined = self.needs != ("estimate",)
 
+    def swap(self, detector_factory: Callable) -> dict:
+        """Serve another model from the next message on (a hot swap, between two samples:
+        the caller holds the lock the messages are fed under). Each satellite's detector is
+        replaced by a new one that adopts the old one's rolling state where it can (its
+        `adopt`); alerts, exclusions and stream guards stay. Returns what happened:
+        versions, and the satellites whose features carried over or started afresh. A model
+        that needs other messages than the current one is refused (ValueError)."""
+        probe = detector_factory()
+        needs = tuple(getattr(probe, "needs", ("estimate",)))
+        if needs != self.needs:
+            raise ValueError(f"{probe.model_version} needs {', '.join(needs)}; the model "
+                             f"served needs {', '.join(self.needs)}")
+        report = {"from": self.model_version, "to": probe.model_version,
+                  "carried": [], "rebuilt": []}
+        for name, sat in self.satellites.items():
+            detector = detector_factory()
+            adopted = getattr(detector, "adopt", lambda previous: False)(sat.detector)
+            report["carried" if adopted else "rebuilt"].append(name)
+            sat.detector = detector
+            sat.machine.detector_name = detector.model_version
+        self.detector_factory = detector_factory
+        self.model_version = probe.model_version
+        return report
+
     def _satellite(self, satellite: str) -> _Satellite:
         sat = self.satellites.get(satellite)
         if sat is None:

@@ -160,3 +160,64 @@ def test_alert_outputs_follow_the_opened_and_closed_events():
     assert np.flatnonzero(out.implicated[:, mag]).tolist() == [4, 5, 6, 7, 8, 9]
     assert np.flatnonzero(out.implicated[:, hor]).tolist() == [8, 9]
     assert out.alarms.tolist() == [False, False] + [True] * 8
+
+
+def _decisions(pipeline, messages):
+    """(sequence, the detector's verdict score, the sensors it implicates) of every step."""
+    out = []
+    for topic, payload in messages:
+        result = pipeline.feed_bytes(topic, payload)
+        if result.diagnosed is not None:
+            sat = next(iter(pipeline.satellites.values()))
+            out.append((result.diagnosed["source"]["sequence"], sat.detector.verdict.score,
+                        sat.detector.verdict.anomalous))
+    return out
+
+
+def test_a_hot_swap_between_two_samples_drops_none_and_carries_the_features(trained, tmp_path):
+    """A pass fed through one pipeline whose model is swapped mid-pass, and back: every
+    sample is decided once; with the same features the rolling state carries over, so from
+    the persistence window on after each swap the decisions are those of a pipeline that
+    served that model from the start (a rollback gives the old version's decisions back
+    exactly); alert events name the version being served."""
+    root, data, entries, card = trained
+    other = root / "forest"
+    train(data, "random-forest", "decision-tree", other, features=["nis", "regression"],
+          persistence=(2, 3), detector_params={"n_estimators": 10}, quiet=True)
+    entry = next(e for e in entries if "mag_bias" in e["scenario"])
+    messages = [(topic, payload) for topic, _, payload, _ in read_messages(data / entry["file"])
+                if topic.rsplit("/", 1)[-1] in ("sensors", "actuators", "estimate")]
+    tree, forest = ServedBundle.factory(root / "bundle"), ServedBundle.factory(other)
+    alone = {"tree": _decisions(DiagnosisPipeline(tree), messages),
+             "forest": _decisions(DiagnosisPipeline(forest), messages)}
+    swapped = DiagnosisPipeline(tree)
+    third = len(messages) // 3
+    before = _decisions(swapped, messages[:third])
+    report = swapped.swap(forest)
+    assert report["to"].startswith("random-forest+decision-tree@")
+    assert report["carried"] == [entry["satellite"]] and report["rebuilt"] == []
+    middle = _decisions(swapped, messages[third:2 * third])
+    assert swapped.satellites[entry["satellite"]].machine.detector_name == report["to"]
+    back = swapped.swap(tree)
+    assert back["from"] == report["to"] and back["to"] == report["from"]
+    after = _decisions(swapped, messages[2 * third:])
+    sequences = [d[0] for d in before + middle + after]
+    assert sequences == [d[0] for d in alone["tree"]]  # each sample once, none dropped
+    assert swapped.samples == len(sequences) and dict(swapped.dropped) == {}
+    n = len(before)
+    assert before == alone["tree"][:n]
+    settled = 3  # the forest's persistence window
+    assert middle[settled:] == alone["forest"][n + settled:n + len(middle)]
+    assert middle[settled:] != alone["tree"][n + settled:n + len(middle)]  # models differ
+    assert after[settled:] == alone["tree"][n + len(middle) + settled:]
+    # a model with other features starts them afresh, and says so
+    nis_only = root / "nis-only"
+    train(data, "decision-tree", "decision-tree", nis_only, features=["nis"], quiet=True)
+    rebuilt = swapped.swap(ServedBundle.factory(nis_only))
+    assert rebuilt["rebuilt"] == [entry["satellite"]] and rebuilt["carried"] == []
+    # the χ² detector takes the estimates alone: a pipeline of bundles refuses it
+    from fdir.models import DETECTORS
+
+    with pytest.raises(ValueError, match="needs estimate"):
+        swapped.swap(DETECTORS["innovation-chi2"])
+    assert swapped.model_version == rebuilt["to"]
