@@ -39,17 +39,24 @@ class TruthLabels:
 
 class TruthOracle:
     """Statistic ORACLE_STATISTIC for every sensor with a reading that an active anomaly
-    affects, 0 for the others; threshold 1; isolates the most precise affected sensor."""
+    affects, 0 for the others; threshold 1; isolates the most precise affected sensor.
+
+    With `delay_steps` d, a sensor fails only from its (d + 1)-th affected reading in a row:
+    perfect isolation with a detection delay, so that a training pass shows an anomaly's
+    onset while the sensor is still in the filter, as a real diagnosis first sees it."""
 
     name = "oracle"
     threshold = 1.0
 
-    def __init__(self, labels: TruthLabels):
+    def __init__(self, labels: TruthLabels, delay_steps: int = 0):
         self.labels = labels
+        self.delay_steps = delay_steps
+        self._affected_run = {sensor: 0 for sensor in SENSORS}
 
     @property
     def model_version(self) -> str:
-        return "oracle/1(truth labels, in-process only)"
+        delay = f", {self.delay_steps} steps late" if self.delay_steps else ""
+        return f"oracle/1(truth labels{delay}, in-process only)"
 
     def update(self, estimate: dict) -> Decision:
         affected = self.labels.of(estimate["source"])
@@ -58,7 +65,9 @@ class TruthOracle:
             entry = estimate["innovations"].get(sensor)
             if entry is None or not entry["valid"]:
                 continue
-            hit = sensor in affected
+            run = self._affected_run[sensor] = \
+                self._affected_run[sensor] + 1 if sensor in affected else 0
+            hit = run > self.delay_steps
             statistic[sensor] = ORACLE_STATISTIC if hit else 0.0
             if hit:
                 failing.add(sensor)

@@ -209,6 +209,7 @@ def _dataset(args) -> int:
         index = build_dataset(args.scenarios, args.seeds, args.out, jobs=args.jobs,
                               orbits=args.orbits, fdir=args.fdir, recovery=args.recovery,
                               first_seed=args.first_seed,
+                              oracle_delay_steps=args.oracle_delay_steps,
                               progress=lambda entry: bar.update(1))
     print(f"{len(index['passes'])} passes in {args.out} (index: {Path(args.out) / 'index.json'})")
     return 0
@@ -482,6 +483,7 @@ def _number(kind, zero: bool = False):
 _POSITIVE_FLOAT = _number(float)
 _POSITIVE_INT = _number(int)
 _NON_NEGATIVE_FLOAT = _number(float, zero=True)
+_NON_NEGATIVE_INT = _number(int, zero=True)
 
 
 def _persistence(text: str) -> tuple[int, int]:
@@ -648,6 +650,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "(training data where the estimate stays healthy); default: no FDIR")
     data.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
                       help="the oracle's recovery")
+    data.add_argument("--oracle-delay-steps", type=_NON_NEGATIVE_INT, default=0,
+                      help="the oracle detects this many steps late, so that the passes show "
+                           "each anomaly's onset with the sensor still in the filter")
     data.add_argument("--quiet", action="store_true", help="no progress bar")
     data.set_defaults(handler=_dataset)
 

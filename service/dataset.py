@@ -3,7 +3,9 @@ that the reflection geometry, the eclipse season and the moon vary), one MCAP fi
 and an index (index.json) of what each pass holds.
 
 A pass is flown without FDIR by default. With `fdir="oracle"` it is flown in process with
-perfect detection and isolation in the loop (service/loop.py), so that the estimate stays
+perfect detection and isolation in the loop (service/loop.py; `oracle_delay_steps` late, so
+that the passes also show each anomaly's onset with the sensor still in the filter, as a real
+diagnosis first sees it), so that the estimate stays
 where a working diagnosis keeps it: without it, an anomaly that makes the estimate diverge
 leaves every sensor's innovation huge long after the anomaly ends, and a model trained on
 those steps learns that large innovations are nominal. The index records how each pass was
@@ -44,17 +46,20 @@ class PassPlan:
     file: str
     fdir: str | None = None
     recovery: str = "reset"
+    oracle_delay_steps: int = 0
 
 
 def plan(scenarios: list[str], seeds: int, orbits: float | None = None, fdir: str | None = None,
-         recovery: str = "reset", first_seed: int = 1) -> list[PassPlan]:
+         recovery: str = "reset", first_seed: int = 1,
+         oracle_delay_steps: int = 0) -> list[PassPlan]:
     """Every scenario with seeds first_seed .. first_seed + N - 1; pass i of P starts i/P of a
     year after its scenario's epoch (whole seconds)."""
     combos = [(s, seed) for s in scenarios for seed in range(first_seed, first_seed + seeds)]
     total = len(combos)
     return [PassPlan(index=i, scenario=str(s), seed=seed,
                      epoch_offset_s=float(round(i / total * YEAR_DAYS * 86400.0)),
-                     orbits=orbits, file=f"pass-{i:04d}.mcap", fdir=fdir, recovery=recovery)
+                     orbits=orbits, file=f"pass-{i:04d}.mcap", fdir=fdir, recovery=recovery,
+                     oracle_delay_steps=oracle_delay_steps)
             for i, (s, seed) in enumerate(combos)]
 
 
@@ -75,7 +80,8 @@ def run_pass(p: PassPlan, out_dir: str) -> dict:
         for logger in quiet:
             logger.setLevel(logging.WARNING)
         try:
-            records = fly(scenario, p.fdir, p.recovery, duration_s=duration_s).records
+            records = fly(scenario, p.fdir, p.recovery, duration_s=duration_s,
+                          oracle_delay_steps=p.oracle_delay_steps).records
         finally:
             for logger, level in zip(quiet, levels):
                 logger.setLevel(level)
@@ -91,6 +97,7 @@ def run_pass(p: PassPlan, out_dir: str) -> dict:
         "steps": len(records),
         "fdir": p.fdir,
         "recovery": p.recovery if p.fdir is not None else None,
+        "oracle_delay_steps": p.oracle_delay_steps if p.fdir is not None else None,
         "messages": messages,
         "eclipse_fraction": float(records.eclipse.mean()),
         "anomalies": [{"kind": lab.kind, "affects": lab.affects,
@@ -117,7 +124,7 @@ def _worker_ignores_sigint():
 
 def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: int = 1,
                   orbits: float | None = None, fdir: str | None = None,
-                  recovery: str = "reset", first_seed: int = 1,
+                  recovery: str = "reset", first_seed: int = 1, oracle_delay_steps: int = 0,
                   progress: Callable[[dict], None] | None = None) -> dict:
     """Run every planned pass (in `jobs` processes) and write index.json; returns the index.
     Warns of every anomaly that never struck in its pass."""
@@ -130,7 +137,7 @@ def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: i
     out_dir.mkdir(parents=True, exist_ok=True)
     if fdir not in (None, "oracle"):
         raise ValueError(f"a dataset is flown without FDIR or with the oracle, not {fdir!r}")
-    passes = plan(scenarios, seeds, orbits, fdir, recovery, first_seed)
+    passes = plan(scenarios, seeds, orbits, fdir, recovery, first_seed, oracle_delay_steps)
     entries = []
 
     def done(entry):

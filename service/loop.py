@@ -77,9 +77,10 @@ def _recorder(records: Records):
 
 def fly(scenario: Scenario, detector: str | None = "innovation-chi2", recovery: str = "ignore",
         duration_s: float | None = None, buffer_steps: int = 30,
-        progress: Callable[[int, int], None] | None = None) -> LoopResult:
+        progress: Callable[[int, int], None] | None = None,
+        oracle_delay_steps: int = 0) -> LoopResult:
     """One satellite's pass with FDIR in the loop (detector None: without FDIR, through the
-    same services)."""
+    same services); the oracle detects `oracle_delay_steps` late."""
     if detector is not None and detector not in DETECTOR_CHOICES and not is_bundle(detector):
         raise ValueError(f"detector must be one of {', '.join(DETECTOR_CHOICES)}, or a "
                          f"bundle folder (written by fdir train)")
@@ -90,7 +91,7 @@ def fly(scenario: Scenario, detector: str | None = "innovation-chi2", recovery: 
         if detector == ORACLE:
             labels = TruthLabels()
             bus.subscribe(telemetry.key(satellite_id, "truth"), lambda k, m: labels.observe(m))
-            factory = lambda: TruthOracle(labels)  # noqa: E731
+            factory = lambda: TruthOracle(labels, oracle_delay_steps)  # noqa: E731
         elif detector in DETECTORS:
             factory = DETECTORS[detector]
         else:

@@ -413,3 +413,23 @@ def test_a_dataset_pass_flown_with_the_oracle_keeps_the_estimate_and_says_so(dat
     assert entry["attitude_error_deg"]["mean"] < 0.5
     assert json.loads((dataset / "index.json").read_text())["passes"][0]["attitude_error_deg"][
         "mean"] > 5.0
+
+
+def test_a_late_oracle_fails_a_sensor_from_its_delayed_reading_on():
+    from fdir.models.oracle import TruthLabels, TruthOracle
+
+    labels = TruthLabels()
+    oracle = TruthOracle(labels, delay_steps=2)
+    affected = [0, 1, 1, 1, 1, 0, 1, 1, 1]
+    failing = []
+    for k, hit in enumerate(affected):
+        labels.observe({"session": "s", "sequence": k, "anomalies": [
+            {"kind": "bias", "affects": ["magnetometer"]}] if hit else []})
+        estimate = {"source": {"session": "s", "sequence": k},
+                    "innovations": {"magnetometer": {"valid": True},
+                                    "sun_sensor": {"valid": True}}}
+        failing.append(oracle.update(estimate).failing == {"magnetometer"})
+    # the third affected reading in a row on; the run starts again after a clear step
+    assert failing == [False, False, False, True, True, False, False, False, True]
+    assert "2 steps late" in oracle.model_version
+    assert "late" not in TruthOracle(labels).model_version

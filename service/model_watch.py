@@ -1,0 +1,101 @@
+"""Hot swap for a running diagnosis: watch what a resolver names as the model to serve (the
+registry's `production` alias) and, when it changes, load and warm the new bundle off the
+sample path, then swap it in between two samples (DiagnosisPipeline.swap, under the service's
+lock). The resolver is asked every `interval_s` and whenever `poke` is called (the
+announcement on `fdir/@v1/models/changed`), so a missed announcement costs one interval.
+
+A bundle that fails to load, or that the pipeline refuses, is logged and counted, and the
+model served keeps running; the watcher tries again only when the resolver names another
+version. Each swap is recorded (`swaps`: from, to, the satellites whose features carried over
+or started afresh, and the milliseconds from noticing the move to serving the new model).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from fdir.models.bundle import BundleError
+from fdir.models.served import ServedBundle
+
+log = logging.getLogger("fdir.diagnose")
+
+
+def warm(factory) -> None:
+    """Run the bundle's models once on a zero row, so that the first sample after the swap
+    does not pay for onnxruntime's first-run set-up."""
+    served = factory()
+    width = len(served.bundle.features.names)
+    served.bundle.detector.score(np.zeros((1, width)))
+    served.bundle.isolator.predict(np.zeros((1, width)))
+
+
+class ModelWatcher:
+    def __init__(self, service, resolve: Callable[[], tuple[str, Path] | None],
+                 served: str | None = None, interval_s: float = 2.0):
+        self.service = service
+        self.resolve = resolve
+        self.served = served  # the label (name@version) of the model served now
+        self.interval_s = interval_s
+        self.swaps: list[dict] = []
+        self.failures: list[dict] = []
+        self._refused: str | None = None
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="model-watch", daemon=True)
+
+    def start(self) -> "ModelWatcher":
+        self._thread.start()
+        return self
+
+    def poke(self, *_):
+        """Look now (an alias moved)."""
+        self._wake.set()
+
+    def check(self) -> dict | None:
+        """Ask the resolver once; swap if it names another model. Returns the swap's record."""
+        noticed = time.perf_counter()
+        target = self.resolve()
+        if target is None:
+            return None
+        label, path = target
+        if label == self.served or label == self._refused:
+            return None
+        try:
+            factory = ServedBundle.factory(path)
+            warm(factory)
+            with self.service.lock:
+                report = self.service.pipeline.swap(factory)
+        except (BundleError, ValueError, OSError) as exc:
+            self._refused = label
+            reason = " ".join(str(exc).split())
+            self.failures.append({"label": label, "reason": reason})
+            log.error("model %s not served (%s); %s keeps running", label, reason, self.served)
+            return None
+        report.update({"label": label, "swap_ms": (time.perf_counter() - noticed) * 1e3})
+        self.swaps.append(report)
+        self.served, self._refused = label, None
+        log.warning("model swapped: %s -> %s in %.1f ms (features carried for %d satellite(s), "
+                    "started afresh for %d)", report["from"], report["to"], report["swap_ms"],
+                    len(report["carried"]), len(report["rebuilt"]))
+        return report
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                self.check()
+            except Exception:  # the sample path must outlive a broken resolver
+                log.exception("model watch: the check failed; the model served keeps running")
+            self._wake.wait(self.interval_s)
+            self._wake.clear()
+
+    def close(self):
+        self._stop.set()
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
