@@ -22,6 +22,8 @@ aside).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
@@ -45,6 +47,23 @@ def _inverse_quadratic(v: np.ndarray, S: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         q = np.einsum("...i,...ij,...j->...", v, adj, v) / det
     return np.where(good & np.isfinite(q), np.minimum(np.maximum(q, 0.0), CAP), CAP)
+
+
+def _quadratic_one(v, S) -> float:
+    """`_inverse_quadratic` of one 3-vector and 3 x 3 matrix given as lists, in Python floats:
+    the streaming path's form, where numpy's per-call cost on 3 x 3 arrays is most of the
+    time."""
+    a, d, f = S[0][0], S[1][1], S[2][2]
+    b, c, e = (S[0][1] + S[1][0]) / 2, (S[0][2] + S[2][0]) / 2, (S[1][2] + S[2][1]) / 2
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * C
+    if not (a > 0 and F > 0 and det > 0 and math.isfinite(det)):
+        return CAP
+    x, y, z = v
+    q = (x * (A * x + B * y + C * z) + y * (B * x + D * y + E * z)
+         + z * (C * x + E * y + F * z)) / det
+    return min(max(q, 0.0), CAP) if math.isfinite(q) else CAP
 
 
 def _mean_nis(n, nis_sum) -> np.ndarray:
@@ -93,6 +112,7 @@ class InnovationWindow:
 
     @staticmethod
     def _inputs(residual, covariance, valid):
+        """The batch form's arrays: readings zeroed where not valid, and their NIS."""
         valid = np.asarray(valid, bool)
         e = np.where(valid[..., None], np.nan_to_num(np.asarray(residual, float)), 0.0)
         S = np.where(valid[..., None, None], np.nan_to_num(np.asarray(covariance, float)), 0.0)
@@ -103,13 +123,25 @@ class InnovationWindow:
     def update(self, residual, covariance, valid) -> tuple[np.ndarray, np.ndarray]:
         """(mean NIS (4,), mean-innovation statistic (4,)) after one step's residuals (4, 3),
         covariances (4, 3, 3) and valid flags (4,)."""
-        e, S, nis, n = self._inputs(residual, covariance, valid)
+        residual, covariance = np.asarray(residual, float), np.asarray(covariance, float)
         i, j = self._k % self.nis_window, self._k % self.bias_window
-        self._nis[i], self._nis_n[i] = nis, n
-        self._e[j], self._S[j], self._e_n[j] = e, S, n
+        rows = (self._nis[i], self._nis_n[i], self._e[j], self._S[j], self._e_n[j])
+        for row in rows:
+            row[:] = 0.0
+        for m in range(len(SENSORS)):
+            if valid[m]:
+                e, S = residual[m], covariance[m]
+                self._e[j, m], self._S[j, m] = e, S
+                self._nis[i, m] = _quadratic_one(e.tolist(), S.tolist())
+                self._nis_n[i, m] = self._e_n[j, m] = 1.0
         self._k += 1
-        return (_mean_nis(self._nis_n.sum(0), self._nis.sum(0)),
-                _mean_innovation(self._e_n.sum(0), self._e.sum(0), self._S.sum(0)))
+        n_nis, nis_sum = self._nis_n.sum(0).tolist(), self._nis.sum(0).tolist()
+        n_e, e_sum, S_sum = self._e_n.sum(0).tolist(), self._e.sum(0).tolist(), \
+            self._S.sum(0).tolist()
+        return (np.array([min(nis_sum[m] / n_nis[m], CAP) if n_nis[m] > 0 else 0.0
+                          for m in range(len(SENSORS))]),
+                np.array([_quadratic_one(e_sum[m], S_sum[m]) if n_e[m] > 0 else 0.0
+                          for m in range(len(SENSORS))]))
 
     def transform(self, residual, covariance, valid) -> tuple[np.ndarray, np.ndarray]:
         """(mean NIS (T, 4), mean-innovation statistic (T, 4)) over a pass: residuals
