@@ -3,7 +3,9 @@ process (writer) and the API (reader, plus acknowledgements). A file written by 
 version gains the newer columns when opened (PRAGMA user_version numbers the schema).
 
 Besides alerts and commands the store holds each process's latest health snapshot (the
-`health` table, one row a component) and the diagnosis counters. Closing checkpoints the
+`health` table, one row a component), the diagnosis counters, and the model registry's index
+(service/registry.py: `model_versions`, `model_aliases`, `alias_moves`; versions and alias
+moves are never updated nor deleted, triggers refuse it). Closing checkpoints the
 write-ahead log into the main file, so a closed `alerts.db` copied alone is complete."""
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import logging
 import sqlite3
 import threading
 import time
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -34,6 +37,25 @@ CREATE TABLE IF NOT EXISTS commands (
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
 CREATE TABLE IF NOT EXISTS health (
     component TEXT PRIMARY KEY, payload TEXT NOT NULL, updated_at REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS model_versions (
+    name TEXT NOT NULL, version INTEGER NOT NULL, bundle TEXT NOT NULL,
+    card_sha256 TEXT NOT NULL, files TEXT NOT NULL, bytes INTEGER NOT NULL,
+    registered_at TEXT NOT NULL, registered_by TEXT NOT NULL, PRIMARY KEY (name, version));
+CREATE TABLE IF NOT EXISTS model_aliases (
+    name TEXT NOT NULL, alias TEXT NOT NULL, version INTEGER NOT NULL,
+    move_id INTEGER NOT NULL, PRIMARY KEY (name, alias));
+CREATE TABLE IF NOT EXISTS alias_moves (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, name TEXT NOT NULL, alias TEXT NOT NULL,
+    from_version INTEGER, to_version INTEGER, moved_by TEXT NOT NULL, moved_at TEXT NOT NULL,
+    reason TEXT NOT NULL);
+CREATE TRIGGER IF NOT EXISTS model_versions_not_updated BEFORE UPDATE ON model_versions
+    BEGIN SELECT RAISE(ABORT, 'model versions are immutable'); END;
+CREATE TRIGGER IF NOT EXISTS model_versions_not_deleted BEFORE DELETE ON model_versions
+    BEGIN SELECT RAISE(ABORT, 'model versions are immutable'); END;
+CREATE TRIGGER IF NOT EXISTS alias_moves_not_updated BEFORE UPDATE ON alias_moves
+    BEGIN SELECT RAISE(ABORT, 'the alias history is append-only'); END;
+CREATE TRIGGER IF NOT EXISTS alias_moves_not_deleted BEFORE DELETE ON alias_moves
+    BEGIN SELECT RAISE(ABORT, 'the alias history is append-only'); END;
 """
 # Columns added since the first release of the store, added in place to an older file.
 COLUMNS_ADDED = {
@@ -43,7 +65,7 @@ COLUMNS_ADDED = {
     "commands": [("expires_at", "TEXT"), ("source_sequence", "INTEGER"),
                  ("attempts", "INTEGER NOT NULL DEFAULT 0"), ("replied_at", "TEXT")],
 }
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4  # 4: the model registry's tables
 REPLY_STATUSES = ("ack", "refused", "no_reply")
 BUSY_TIMEOUT_S = 10.0
 
@@ -95,6 +117,25 @@ class AlertStore:
             except sqlite3.Error as e:
                 log.warning("store %s: checkpoint on close failed: %s", self.path, e)
             self._db.close()
+
+    @contextmanager
+    def transaction(self):
+        """The connection inside one write transaction, committed at the end and rolled back
+        on an exception. BEGIN IMMEDIATE takes the write lock at once, so that what is read
+        in it cannot be changed by another process before it is written."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                self._db.rollback()
+                raise
+            self._db.commit()
+
+    def query(self, sql: str, args=()) -> list[sqlite3.Row]:
+        """The rows of one read-only statement."""
+        with self._lock:
+            return self._db.execute(sql, args).fetchall()
 
     def record_event(self, event: dict):
         """One alert event. An alert row is created once, by its `opened` event, and never
