@@ -1,17 +1,22 @@
 """FastAPI app: health, alert history (filtered, paginated), one alert with its events and
-commands, acknowledgement, Prometheus metrics. It holds no diagnosis logic: it reads and
-annotates the store the diagnosis process writes.
+commands, acknowledgement, Prometheus metrics, and the model registry (`/models`, see
+`fdir.api.registry`). It holds no diagnosis logic: it reads and annotates the store the
+diagnosis process writes.
 
-`create_app(db_path, token=None, token_file=None, create=False, stale_after_s=5.0)`:
+`create_app(db_path, token=None, token_file=None, create=False, stale_after_s=5.0,
+registry_root=None, max_bundle_bytes=64 MiB)`:
 
 - the store at `db_path` must exist unless `create` (a mistyped path is refused with
   `fdir.service.store.StoreMissing`, a FileNotFoundError);
-- mutating endpoints (`POST /alerts/{id}/ack`) need `Authorization: Bearer <token>`, the token
-  being `token`, else $FDIR_API_TOKEN, else the content of `token_file` (default
-  `<db_path>.token`), created with a random token and mode 0600 on the first start, its path
-  logged (see `fdir.api.auth`; an empty token raises `fdir.api.auth.TokenError`, a
-  ValueError). There is no cookie authentication, hence no CSRF, and bodies that are not JSON
-  (form posts) are refused with 415;
+- the registry's files are under `registry_root`, by default `<db stem>.models/` beside the
+  store, its index in the store;
+- mutating endpoints (`POST /alerts/{id}/ack`, the registry's POST, PUT and DELETE) need
+  `Authorization: Bearer <token>`, the token being `token`, else $FDIR_API_TOKEN, else the
+  content of `token_file` (default `<db_path>.token`), created with a random token and mode
+  0600 on the first start, its path logged (see `fdir.api.auth`; an empty token raises
+  `fdir.api.auth.TokenError`, a ValueError). There is no cookie authentication, hence no
+  CSRF, and bodies that are not JSON (form posts), or for an upload not an archive type, are
+  refused with 415;
 - `/health` answers 200 when the store is readable and writable and the diagnosis process's
   snapshot in the store is younger than `stale_after_s` and reports no problem, else 503 with
   the problems (see `fdir.api.health`);
@@ -34,10 +39,12 @@ from fastapi_offline import FastAPIOffline
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field
 
+from fdir.service.registry import MAX_BUNDLE_BYTES, Registry, default_root
 from fdir.service.store import AlertStore
 from fdir.telemetry import ALERT_KINDS, SEVERITIES
 
 from . import health as health_check
+from . import registry as registry_routes
 from .auth import bearer_check, json_body_only, resolve_token
 from .metrics import RequestCounting, registry_for
 
@@ -69,7 +76,8 @@ def _errors(*codes: int) -> dict:
 
 def create_app(db_path: str | Path, token: str | None = None,
                token_file: str | Path | None = None, create: bool = False,
-               stale_after_s: float = 5.0) -> FastAPI:
+               stale_after_s: float = 5.0, registry_root: str | Path | None = None,
+               max_bundle_bytes: int = MAX_BUNDLE_BYTES) -> FastAPI:
     store = AlertStore(db_path, create=create)
     try:
         token = resolve_token(db_path, token, token_file)
@@ -77,6 +85,8 @@ def create_app(db_path: str | Path, token: str | None = None,
         store.close()
         raise
     registry, requests_counter = registry_for(store)
+    models = Registry(default_root(db_path) if registry_root is None else registry_root, store,
+                      max_bundle_bytes=max_bundle_bytes)
 
     @asynccontextmanager
     async def lifespan(_app):
@@ -89,7 +99,7 @@ def create_app(db_path: str | Path, token: str | None = None,
                          swagger_ui_parameters={"validatorUrl": None})
     app.add_middleware(RequestCounting, counter=requests_counter)
     require_token = bearer_check(token)
-    log.info("api over the store %s", store.path)
+    log.info("api over the store %s, model registry %s", store.path, models.root)
 
     @app.get("/health", response_model=health_check.Health,
              responses={503: {"model": health_check.Health,
@@ -136,4 +146,5 @@ def create_app(db_path: str | Path, token: str | None = None,
     def metrics():
         return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
 
+    registry_routes.add_routes(app, models, require_token)
     return app
