@@ -45,8 +45,8 @@ def _flat(members: list[tuple[tuple[str, ...], bool]]) -> list[str]:
     """File names of (path parts, is a folder) members: the bundle is flat, or wholly in one
     top folder."""
     files = [parts for parts, folder in members if not folder]
-    if not all(files):
-        raise RegistryError("bad_archive", "a file member without a name")
+    if not files or not all(files):
+        raise RegistryError("bad_archive", "the archive holds no file, or one without a name")
     tops = {parts[0] for parts in files}
     strip = 1 if files and len(tops) == 1 and all(len(p) == 2 for p in files) else 0
     for parts, folder in members:

@@ -805,6 +805,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="also write the figures (printed as JSON) to this file")
     node.add_argument("--quiet", action="store_true", help="no progress bar")
     node.set_defaults(handler=_evaluate)
+
+    from .models_cli import add_parser as add_models
+
+    add_models(command, _Formatter)
     return parser
 
 
@@ -817,12 +821,13 @@ def _imported(*names: tuple[str, str]) -> tuple[type[BaseException], ...]:
 def _user_errors() -> tuple[type[BaseException], ...]:
     """Bad input or a refused resource (exit 2): the CLI's own, the file system's, a bad
     scenario, MCAP file, dataset or model bundle, a Zenoh endpoint that cannot be used,
-    training or evaluation input that cannot be used."""
+    training or evaluation input that cannot be used, a refusal of the model registry."""
     return (UsageError, OSError) + _imported(
         ("fdir.simulator.scenario", "ScenarioError"), ("fdir.service.mcap_io", "McapError"),
         ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"),
         ("fdir.models.bundle", "BundleError"), ("fdir.service.passes", "PassError"),
-        ("fdir.service.train", "TrainError"), ("fdir.service.evaluate", "EvaluateError"))
+        ("fdir.service.train", "TrainError"), ("fdir.service.evaluate", "EvaluateError"),
+        ("fdir.models.vetting", "RegistryError"))
 
 
 def main(argv: list[str] | None = None) -> int:
