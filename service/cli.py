@@ -808,7 +808,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .models_cli import add_parser as add_models
 
-    add_models(command, _Formatter)
+    add_models(command, _Formatter, _POSITIVE_FLOAT)
     return parser
 
 

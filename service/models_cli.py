@@ -47,8 +47,9 @@ def _reference(versioned: bool | None):
     return parse
 
 
-def add_parser(command, formatter_class) -> None:
-    """The `models` command and its actions, under `command` (the CLI's subcommand maker)."""
+def add_parser(command, formatter_class, positive_float) -> None:
+    """The `models` command and its actions, under `command` (the CLI's subcommand maker);
+    `positive_float` parses a number > 0."""
     node = command("models", "the model registry: list, show, register, promote, rollback, "
                              "history")
     actions = node.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -68,7 +69,7 @@ def add_parser(command, formatter_class) -> None:
                        help="create the alert store if --db does not exist")
         p.add_argument("--token-file", help=f"with --api: file holding the API token "
                                             f"(${TOKEN_ENV} comes first, as in the API)")
-        p.add_argument("--timeout-s", type=float, default=120.0,
+        p.add_argument("--timeout-s", type=positive_float, default=120.0,
                        help="with --api: give up on an answer after this long")
         p.set_defaults(handler=run)
         return p
@@ -83,12 +84,14 @@ def add_parser(command, formatter_class) -> None:
     p.add_argument("--by", default=_user(), help="who registers it (recorded)")
     p = action("promote", "point an alias at a version")
     p.add_argument("reference", metavar="NAME@N", type=_reference(True))
-    p.add_argument("--alias", default="production", choices=("production", "shadow"))
+    p.add_argument("--alias", default="production", choices=("production", "shadow"),
+                   help="the alias to move")
     p.add_argument("--reason", required=True, help="why (recorded in the alias's history)")
     p.add_argument("--by", default=_user(), help="who moves it (recorded)")
     p = action("rollback", "point an alias back at the version its last move came from")
     p.add_argument("reference", metavar="NAME", type=_reference(False))
-    p.add_argument("--alias", default="production", choices=("production", "shadow"))
+    p.add_argument("--alias", default="production", choices=("production", "shadow"),
+                   help="the alias to move back")
     p.add_argument("--reason", default="rollback to the version before",
                    help="why (recorded in the alias's history)")
     p.add_argument("--by", default=_user(), help="who rolls back (recorded)")

@@ -27,6 +27,7 @@ from zenoh_helpers import until
 
 from fdir.api.app import create_app
 from fdir.api.auth import TOKEN_ENV, TokenError
+from fdir.service.bundle_archive import MEDIA_TYPES
 from fdir.service.store import AlertStore, StoreMissing
 
 TOKEN = "test-token-0123456789"
@@ -172,12 +173,29 @@ def test_every_error_status_is_declared_with_its_model(db):
                         ("/alerts/{alert_id}", "get"): {"200", "404", "422"},
                         ("/alerts/{alert_id}/ack", "post"): {"200", "400", "401", "404",
                                                              "415", "422"},
-                        ("/metrics", "get"): {"200"}}
+                        ("/metrics", "get"): {"200"},
+                        ("/models", "get"): {"200"},
+                        ("/models/{name}", "get"): {"200", "404", "422"},
+                        ("/models/{name}/versions/{version}", "get"): {"200", "404", "422"},
+                        ("/models/{name}/versions", "post"): {"201", "400", "401", "413",
+                                                              "415", "422"},
+                        ("/models/{name}/aliases/{alias}", "put"): {"200", "400", "401", "404",
+                                                                    "415", "422"},
+                        ("/models/{name}/aliases/{alias}/rollback", "post"): {
+                            "200", "400", "401", "404", "409", "415", "422"},
+                        ("/models/{name}/aliases/{alias}/history", "get"): {"200", "404",
+                                                                            "422"},
+                        ("/models/{name}/aliases/shadow", "delete"): {"200", "400", "401",
+                                                                      "404", "409", "422"}}
     ack = spec["paths"]["/alerts/{alert_id}/ack"]["post"]["responses"]
     for code in ("400", "401", "404", "415"):
         schema = ack[code]["content"]["application/json"]["schema"]
         assert schema == {"$ref": "#/components/schemas/Problem"}
     assert spec["components"]["schemas"]["Problem"]["required"] == ["detail"]
+    register = spec["paths"]["/models/{name}/versions"]["post"]["responses"]
+    for code in ("400", "401", "413", "415"):
+        schema = register[code]["content"]["application/json"]["schema"]
+        assert schema == {"$ref": "#/components/schemas/Refused"}
     assert spec["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
 
 
@@ -380,12 +398,19 @@ def test_schemathesis_finds_no_server_error_and_no_undeclared_status(db):
     store = AlertStore(db, create=False)
     store.write_health("diagnose", snapshot())
     store.close()
+    @schemathesis.serializer(*MEDIA_TYPES)
+    def archive_bytes(ctx, value):  # the bundle upload's body is sent as it is generated
+        return value if isinstance(value, bytes) else str(value).encode()
+
     with serving(create_app(db, token=TOKEN, stale_after_s=600.0)) as base:
         schema = schemathesis.openapi.from_url(f"{base}/openapi.json")
         operations = [result.ok() for result in schema.get_all_operations()]
         assert {op.label for op in operations} == {
             "GET /health", "GET /alerts", "GET /alerts/{alert_id}",
-            "POST /alerts/{alert_id}/ack", "GET /metrics"}
+            "POST /alerts/{alert_id}/ack", "GET /metrics", "GET /models", "GET /models/{name}",
+            "GET /models/{name}/versions/{version}", "POST /models/{name}/versions",
+            "PUT /models/{name}/aliases/{alias}", "POST /models/{name}/aliases/{alias}/rollback",
+            "GET /models/{name}/aliases/{alias}/history", "DELETE /models/{name}/aliases/shadow"}
         statuses = set()
         positive, negative = (schemathesis.GenerationMode.POSITIVE,
                               schemathesis.GenerationMode.NEGATIVE)
@@ -393,7 +418,7 @@ def test_schemathesis_finds_no_server_error_and_no_undeclared_status(db):
             runs = [(positive, {})]
             if any(len(params) for params in (op.path_parameters, op.query, op.body)):
                 runs.append((negative, {}))  # negative cases need an input to break
-            if len(op.path_parameters):
+            if "alert_id" in [p.name for p in op.path_parameters]:
                 # random ids are all unknown: also the ids of stored alerts
                 runs.append((positive, {"path_parameters": {"alert_id": "sat-2-2"}}))
             for mode, fixed in runs:
@@ -410,3 +435,6 @@ def test_schemathesis_finds_no_server_error_and_no_undeclared_status(db):
         assert {("POST /alerts/{alert_id}/ack", 200), ("POST /alerts/{alert_id}/ack", 404),
                 ("GET /alerts/{alert_id}", 200), ("GET /alerts/{alert_id}", 404)} <= statuses
         assert ("GET /alerts", 200) in statuses and ("GET /alerts", 422) in statuses
+        # the registry's code is reached, past the token and the parameters' checks
+        assert {("GET /models/{name}", 404), ("POST /models/{name}/versions", 400),
+                ("PUT /models/{name}/aliases/{alias}", 404), ("GET /models", 200)} <= statuses
