@@ -117,11 +117,11 @@ def add_routes(app: FastAPI, registry: Registry, require_token) -> None:
             if len(body) > archive_max_bytes:
                 return _refused(too_large)
 
-        def store():
+        def vet_and_store():
             files = unpack(bytes(body), media, registry.max_bundle_bytes)
             return registry.register_files(files, name, by)
 
-        return JSONResponse(await run_in_threadpool(store), status_code=201)
+        return JSONResponse(await run_in_threadpool(vet_and_store), status_code=201)
 
     @app.put("/models/{name}/aliases/{alias}", tags=["models"],
              responses=_responses(400, 401, 404, 415),

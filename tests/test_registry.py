@@ -6,6 +6,7 @@ bit; a version-3 store migrates; the /models endpoints through a real uvicorn se
 
 from __future__ import annotations
 
+import gzip
 import hashlib
 import io
 import json
@@ -37,12 +38,15 @@ from fdir.service.train import train
 
 @pytest.fixture(scope="module")
 def bundles(dataset, tmp_path_factory):
-    """Two bundles of different trees on the NIS features, and a table to predict on."""
+    """Two bundles of different trees on the NIS features, one of an extended isolation
+    forest (isotree's export), and a table to predict on."""
     root = tmp_path_factory.mktemp("bundles")
     train(dataset, "decision-tree", "decision-tree", root / "deep", features=["nis"],
           quiet=True)
     train(dataset, "decision-tree", "decision-tree", root / "shallow", features=["nis"],
           detector_params={"max_depth": 1}, quiet=True)
+    train(dataset, "extended-isolation-forest", "decision-tree", root / "forest",
+          features=["nis"], detector_params={"ntrees": 20}, quiet=True)
     passes = read_dataset(dataset)
     X, _ = bundle.load(root / "deep").features.table(passes[1])
     return root, X
@@ -133,6 +137,7 @@ def test_every_refused_bundle_leaves_the_registry_as_it_was(bundles, registry, t
                                     bytes(range(256)) * 8),
         "garbage as npz": tampered(deep, tmp_path / "gn", "features.npz", b"PK\x03\x04junk"),
         "garbage as JSON": tampered(deep, tmp_path / "gj", "features.json", b"\xff{not json"),
+        "garbage as isotree": tampered(deep, tmp_path / "gi", "detector.isotree", b"\0" * 64),
         "an unlisted file": tampered(deep, tmp_path / "u", "notes.json", b"{}"),
         "external data": tampered(deep, tmp_path / "x", "detector.onnx",
                                   nan_graph(width, external=True)),
@@ -151,6 +156,7 @@ def test_every_refused_bundle_leaves_the_registry_as_it_was(bundles, registry, t
     expected = {"pickle": "pickle", "pickle renamed .onnx": "pickle",
                 "pickle in an npz": "pickle", "garbage as ONNX": "not_onnx",
                 "garbage as npz": "not_npz", "garbage as JSON": "not_json",
+                "garbage as isotree": "not_isotree",
                 "an unlisted file": "unexpected_file", "external data": "external_data",
                 "a wrong feature specification": "bad_card",
                 "an unknown feature group": "bad_card", "NaN on the canary": "canary_nan",
@@ -186,11 +192,14 @@ def test_versions_are_numbered_immutable_and_their_files_stored_once(bundles, re
     third = registry.register(root / "deep", "nis-tree", "carol")
     assert [v["version"] for v in (first, second, third)] == [1, 2, 3]
     assert first["files"] == third["files"] and first["files"] != second["files"]
-    assert registry.register(root / "deep", "other", "alice")["version"] == 1
-    assert [m["name"] for m in registry.models()] == ["nis-tree", "other"]
+    forest = registry.register(root / "forest", "forest", "alice")
+    assert forest["version"] == 1 and "detector.isotree" in forest["files"]
+    assert registry.load("forest", 1).detector.name == "extended-isolation-forest"
+    assert [m["name"] for m in registry.models()] == ["forest", "nis-tree"]
     objects = [p for p in (registry.root / "objects").rglob("*") if p.is_file()]
     assert sorted(p.name for p in objects) == sorted(set(first["files"].values())
-                                                     | set(second["files"].values()))
+                                                     | set(second["files"].values())
+                                                     | set(forest["files"].values()))
     for path in objects:
         assert stat.S_IMODE(path.stat().st_mode) == 0o444
         assert hashlib.sha256(path.read_bytes()).hexdigest() == path.name
@@ -392,6 +401,9 @@ def test_the_models_api_over_a_real_server(bundles, tmp_path):
         zipped = httpx.post(upload, content=archive(root / "shallow", "zip"),
                             headers={**AUTH, "Content-Type": "application/zip"})
         assert zipped.status_code == 201 and zipped.json()["version"] == 2
+        gzipped = httpx.post(upload, content=gzip.compress(body),
+                             headers={**AUTH, "Content-Type": "application/gzip"})
+        assert gzipped.status_code == 201 and gzipped.json()["version"] == 3
 
         alias = f"{base}/models/nis-tree/aliases/production"
         move = {"version": 1, "reason": "validated", "by": "alice"}
@@ -422,11 +434,12 @@ def test_the_models_api_over_a_real_server(bundles, tmp_path):
         assert again.status_code == 409 and again.json()["reason"] == "not_set"
 
         listed = httpx.get(f"{base}/models").json()["items"]
-        assert listed == [{"name": "nis-tree", "versions": 2, "latest": 2,
+        assert listed == [{"name": "nis-tree", "versions": 3, "latest": 3,
                            "registered_since": created.json()["registered_at"],
                            "aliases": {"production": 1, "shadow": None}}]
         shown = httpx.get(f"{base}/models/nis-tree").json()
-        assert [v["version"] for v in shown["versions"]] == [1, 2]
+        assert [v["version"] for v in shown["versions"]] == [1, 2, 3]
+        assert shown["versions"][2]["files"] == shown["versions"][0]["files"]
         card = httpx.get(f"{base}/models/nis-tree/versions/1")
         assert card.json() == json.loads((root / "deep" / bundle.CARD).read_text())
         missing = httpx.get(f"{base}/models/nope")
