@@ -77,26 +77,28 @@ def add_parser(command, formatter_class, positive_float) -> None:
     action("list", "every model, its number of versions and its aliases (JSON)")
     p = action("show", "a model's versions and aliases, or with NAME@N that version's card "
                        "(JSON)")
-    p.add_argument("reference", metavar="NAME[@N]", type=_reference(None))
+    p.add_argument("reference", metavar="NAME[@N]", type=_reference(None),
+                   help="a model, or one of its versions")
     p = action("register", "vet a bundle folder and store it as the model's next version")
     p.add_argument("bundle", metavar="BUNDLE_DIR", help="a bundle folder written by fdir train")
     p.add_argument("--name", required=True, help="the model's name in the registry")
     p.add_argument("--by", default=_user(), help="who registers it (recorded)")
     p = action("promote", "point an alias at a version")
-    p.add_argument("reference", metavar="NAME@N", type=_reference(True))
+    p.add_argument("reference", metavar="NAME@N", type=_reference(True),
+                   help="the model and the version to point at")
     p.add_argument("--alias", default="production", choices=("production", "shadow"),
                    help="the alias to move")
     p.add_argument("--reason", required=True, help="why (recorded in the alias's history)")
     p.add_argument("--by", default=_user(), help="who moves it (recorded)")
     p = action("rollback", "point an alias back at the version its last move came from")
-    p.add_argument("reference", metavar="NAME", type=_reference(False))
+    p.add_argument("reference", metavar="NAME", type=_reference(False), help="the model")
     p.add_argument("--alias", default="production", choices=("production", "shadow"),
                    help="the alias to move back")
     p.add_argument("--reason", default="rollback to the version before",
                    help="why (recorded in the alias's history)")
     p.add_argument("--by", default=_user(), help="who rolls back (recorded)")
     p = action("history", "every move of a model's aliases, oldest first (JSON)")
-    p.add_argument("reference", metavar="NAME", type=_reference(False))
+    p.add_argument("reference", metavar="NAME", type=_reference(False), help="the model")
     p.add_argument("--alias", choices=("production", "shadow"),
                    help="this alias only (default: both)")
 

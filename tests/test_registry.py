@@ -15,6 +15,7 @@ import shutil
 import sqlite3
 import stat
 import tarfile
+import threading
 import zipfile
 
 import httpx
@@ -219,6 +220,33 @@ def test_versions_are_numbered_immutable_and_their_files_stored_once(bundles, re
     with pytest.raises(RegistryError) as unknown:
         registry.model("nope")
     assert unknown.value.reason == "unknown_model"
+
+
+def test_registrations_at_once_from_separate_connections_get_distinct_numbers(bundles,
+                                                                             tmp_path):
+    root, _ = bundles
+    db = tmp_path / "alerts.db"
+    AlertStore(db).close()
+    registries = [Registry.open(db) for _ in range(4)]
+    start = threading.Barrier(len(registries))
+    numbers = []
+
+    def register(registry, source):
+        start.wait(timeout=30)
+        numbers.append(registry.register(root / source, "nis-tree", "alice")["version"])
+
+    threads = [threading.Thread(target=register, args=(r, ("deep", "shallow")[i % 2]))
+               for i, r in enumerate(registries)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=60)
+    for registry in registries:
+        registry.close()
+    assert sorted(numbers) == [1, 2, 3, 4]
+    with Registry.open(db) as registry:
+        for n in numbers:
+            assert registry.load("nis-tree", n).card == registry.card("nis-tree", n)
 
 
 def test_every_load_checks_the_stored_files(bundles, registry):
