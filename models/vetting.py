@@ -10,7 +10,8 @@ takes it; `vet(files)` checks it all on the bytes given and raises a `RegistryEr
   must parse; `.isotree` must start with isotree's own header. A pickle (first byte 0x80, then
   its protocol byte) is refused as such whatever its name.
 * The card: `models.bundle.load` succeeds on a copy of the files (the sha256 and shapes of
-  every file, a feature specification the service computes, a known detector and isolator).
+  every file, a feature specification the service computes, a known detector and isolator,
+  graphs that onnxruntime takes).
 * Canary: zeros and one fixed random row of the feature width through the detector's `score`
   and `predict` and the isolator's `score` and `predict` must give finite outputs of the
   declared shapes.
@@ -209,5 +210,11 @@ def vet(files: dict[str, bytes], max_bytes: int = MAX_BUNDLE_BYTES) -> dict:
             text = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__} {exc}"
             raise RegistryError("bad_card", f"the card does not load: "
                                 f"{text.replace(tmp, 'bundle')}") from None
+        # onnxruntime refuses a graph the checker passes (a type mismatch) with exceptions
+        # of its own that derive from Exception alone
+        except Exception as exc:
+            raise RegistryError("load_failed", f"a model of the bundle does not load "
+                                f"({type(exc).__name__}: "
+                                f"{str(exc).replace(tmp, 'bundle')})") from None
         canary(loaded)
     return loaded.card

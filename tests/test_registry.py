@@ -96,20 +96,30 @@ def tampered(source, out, name: str, data: bytes | None = None, card=None):
     return out
 
 
-def nan_graph(width: int, external: bool = False) -> bytes:
-    """A detector graph whose probabilities are NaN whatever the input (X @ NaN), its weights
-    inside or, with `external`, in a file beside it."""
-    weights = helper.make_tensor("W", TensorProto.FLOAT, [width, 2],
-                                 np.full(width * 2, np.nan, np.float32).tobytes(), raw=True)
+def detector_graph(width: int, fill=np.nan, weights_type=TensorProto.FLOAT,
+                   external: bool = False, one_row: bool = False) -> bytes:
+    """A detector graph whose probabilities are X @ W, W filled with `fill` (NaN whatever the
+    input by default); with `external` W is kept in a file beside it, with integer weights
+    the ONNX checker passes the graph and onnxruntime refuses it, with `one_row` the rows are
+    summed into one whatever the number of inputs."""
+    values = np.full(width * 2, fill, np.float32) if weights_type == TensorProto.FLOAT \
+        else np.full(width * 2, fill, np.int64)
+    weights = helper.make_tensor("W", weights_type, [width, 2], values.tobytes(), raw=True)
     if external:
         onnx.external_data_helper.set_external_data(weights, location="weights.bin")
         weights.data_location = TensorProto.EXTERNAL
         weights.ClearField("raw_data")
+    nodes = [helper.make_node("MatMul", ["X", "W"], ["rows" if one_row else "probabilities"])]
+    initializers = [weights]
+    if one_row:
+        nodes.append(helper.make_node("ReduceSum", ["rows", "axes"], ["probabilities"],
+                                      keepdims=1))
+        initializers.append(helper.make_tensor("axes", TensorProto.INT64, [1], [0]))
     graph = helper.make_graph(
-        [helper.make_node("MatMul", ["X", "W"], ["probabilities"])], "nan",
+        nodes, "tampered",
         [helper.make_tensor_value_info("X", TensorProto.FLOAT, [None, width])],
         [helper.make_tensor_value_info("probabilities", TensorProto.FLOAT, [None, 2])],
-        initializer=[weights])
+        initializer=initializers)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     return model.SerializeToString()
@@ -141,14 +151,20 @@ def test_every_refused_bundle_leaves_the_registry_as_it_was(bundles, registry, t
         "garbage as isotree": tampered(deep, tmp_path / "gi", "detector.isotree", b"\0" * 64),
         "an unlisted file": tampered(deep, tmp_path / "u", "notes.json", b"{}"),
         "external data": tampered(deep, tmp_path / "x", "detector.onnx",
-                                  nan_graph(width, external=True)),
+                                  detector_graph(width, external=True)),
         "a wrong feature specification": tampered(
             deep, tmp_path / "f", "model.json",
             card=lambda c: c["features"].update(names=c["features"]["names"][::-1])),
         "an unknown feature group": tampered(
             deep, tmp_path / "fg", "model.json",
             card=lambda c: c["features"].update(features=["magic"])),
-        "NaN on the canary": tampered(deep, tmp_path / "n", "detector.onnx", nan_graph(width)),
+        "NaN on the canary": tampered(deep, tmp_path / "n", "detector.onnx",
+                                      detector_graph(width)),
+        "one row for two on the canary": tampered(deep, tmp_path / "r", "detector.onnx",
+                                                  detector_graph(width, 0.0, one_row=True)),
+        "a graph onnxruntime refuses": tampered(
+            deep, tmp_path / "t", "detector.onnx",
+            detector_graph(width, 1, weights_type=TensorProto.INT64)),
     }
     link = tampered(deep, tmp_path / "l", "model.json")
     (link / "features.json").unlink()
@@ -161,6 +177,8 @@ def test_every_refused_bundle_leaves_the_registry_as_it_was(bundles, registry, t
                 "an unlisted file": "unexpected_file", "external data": "external_data",
                 "a wrong feature specification": "bad_card",
                 "an unknown feature group": "bad_card", "NaN on the canary": "canary_nan",
+                "a graph onnxruntime refuses": "load_failed",
+                "one row for two on the canary": "canary_shape",
                 "a symbolic link": "not_regular"}
     for case, folder in cases.items():
         with pytest.raises(RegistryError) as refused:
