@@ -47,24 +47,26 @@ class ServedBundle:
     needs = NEEDS
     threshold = THRESHOLD
 
-    def __init__(self, bundle: Bundle):
+    def __init__(self, bundle: Bundle, label: str | None = None):
         self.bundle = bundle
         self.stream = bundle.features.stream()
-        self.model_version = f"{bundle.name}@{bundle.version}"
+        # a registered version names itself as registered (name@n), with its content version
+        self.model_version = f"{bundle.name}@{bundle.version}" if label is None else \
+            f"{label} ({bundle.name}@{bundle.version})"
         self.k, n = persistence(bundle.card)
         self._recent = deque(maxlen=n)
         self.verdict = None  # the detector's verdict of the last step
         bundle.detector.reset()
 
     @classmethod
-    def factory(cls, path):
+    def factory(cls, path, label: str | None = None):
         """A per-satellite factory: the bundle is read and checked once; a stateful
         detector (the χ² wrapper keeps per-stream tracks) is read again per satellite, so
-        satellites never share its state."""
+        satellites never share its state. `label` is its registered name (name@n)."""
         first = load(path)
         if not getattr(first.detector, "stateful", False):
-            return lambda: cls(first)
-        return lambda: cls(load(path))
+            return lambda: cls(first, label)
+        return lambda: cls(load(path), label)
 
     def adopt(self, previous) -> bool:
         """Take over the rolling state of the satellite's previous detector (a hot swap):

@@ -289,10 +289,15 @@ def _diagnose(args) -> int:
     from .pipeline import DiagnosisPipeline
 
     options = {"lease_s": args.lease_s}
+    if args.model is not None and args.serve_model is not None:
+        raise UsageError("give --model BUNDLE or --serve-model NAME, not both")
     if args.model is not None:
         from fdir.models.served import ServedBundle
 
         options["detector_factory"] = ServedBundle.factory(args.model)
+    if args.serve_model is not None and args.from_mcap:
+        raise UsageError("--serve-model serves the registry's production alias live; offline "
+                         "(--from), give the version's folder with --model")
     if args.from_mcap:
         from .mcap_io import read_messages
 
@@ -312,9 +317,24 @@ def _diagnose(args) -> int:
         from .store import AlertStore
 
         _require_db(args)
-        with ExitStack() as cleanup:  # closed in reverse: bus, session, store
+        with ExitStack() as cleanup:  # closed in reverse: watcher, bus, session, store
             store = AlertStore(args.db)
             cleanup.callback(store.close)
+            resolve = None
+            if args.serve_model is not None:
+                from fdir.models.served import ServedBundle
+
+                from .model_watch import registry_resolver
+                from .registry import Registry, default_root
+
+                registry = Registry(args.registry or default_root(args.db), store)
+                resolve = registry_resolver(registry, args.serve_model)
+                target = resolve()
+                if target is None:
+                    raise UsageError(f"{args.serve_model} has no production version in "
+                                     f"{registry.root}; promote one: fdir models promote "
+                                     f"{args.serve_model}@N --reason TEXT")
+                options["detector_factory"] = ServedBundle.factory(target[1], target[0])
             session = zenoh_io.session_from_args(args)
             cleanup.callback(session.close)
             bus = zenoh_io.ZenohBus(session)
@@ -334,6 +354,12 @@ def _diagnose(args) -> int:
             node = DiagnoseService(bus, store, DiagnosisPipeline(**options),
                                    command_timeout_s=args.command_timeout_s, gap_s=args.gap_s,
                                    log_interval_s=args.log_interval_s, metrics=metrics)
+            if resolve is not None:
+                from .model_watch import ModelWatcher
+
+                watcher = ModelWatcher(node, resolve, served=target[0],
+                                       interval_s=args.model_check_s).start()
+                cleanup.callback(watcher.close)
             try:
                 stop = _Stop()
                 where = "" if metrics is None else \
@@ -694,6 +720,13 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--model", metavar="BUNDLE",
                       help="diagnose with a trained model bundle (fdir train) instead of the "
                            "chi-square baseline")
+    node.add_argument("--serve-model", metavar="NAME",
+                      help="serve the production alias of NAME from the model registry, and "
+                           "swap to its new version whenever the alias moves (fdir models)")
+    node.add_argument("--registry", metavar="DIR",
+                      help="the model registry folder (default: next to --db)")
+    node.add_argument("--model-check-s", type=_POSITIVE_FLOAT, default=0.05,
+                      help="how often the production alias is checked (one indexed query)")
     node.add_argument("--gap-s", type=_POSITIVE_FLOAT, default=3.0,
                       help="no estimate from a satellite (or its process gone) this long while "
                            "its pass is on opens an operational alert")

@@ -1,8 +1,9 @@
 """Hot swap for a running diagnosis: watch what a resolver names as the model to serve (the
 registry's `production` alias) and, when it changes, load and warm the new bundle off the
 sample path, then swap it in between two samples (DiagnosisPipeline.swap, under the service's
-lock). The resolver is asked every `interval_s` and whenever `poke` is called (the
-announcement on `fdir/@v1/models/changed`), so a missed announcement costs one interval.
+lock). The resolver is asked every `interval_s` and whenever `poke` is called; with the
+registry's resolver (`registry_resolver`) a check is one indexed query, so asking every 50 ms
+costs nothing and an alias move is served within that.
 
 A bundle that fails to load, or that the pipeline refuses, is logged and counted, and the
 model served keeps running; the watcher tries again only when the resolver names another
@@ -35,8 +36,32 @@ def warm(factory) -> None:
     served.bundle.isolator.predict(np.zeros((1, width)))
 
 
+def registry_resolver(registry, name: str, alias: str = "production"):
+    """A resolver of `registry`'s alias of `name`: ("name@version", bundle folder), asking
+    the index again only when the alias's move id has grown (one indexed query a check). The
+    folder is checked against the index when the alias moves; a folder that fails the check
+    comes back as ("name@version", the error), which the watcher refuses."""
+    cached = {"move": None, "target": None}
+
+    def resolve():
+        move = registry.alias_move_id(name, alias)
+        if move != cached["move"]:
+            cached["move"] = move
+            version = registry.alias_version(name, alias)
+            if version is None:
+                cached["target"] = None
+            else:
+                try:
+                    cached["target"] = (f"{name}@{version}", registry.path(name, version))
+                except (BundleError, ValueError, OSError) as exc:
+                    cached["target"] = (f"{name}@{version}", exc)
+        return cached["target"]
+
+    return resolve
+
+
 class ModelWatcher:
-    def __init__(self, service, resolve: Callable[[], tuple[str, Path] | None],
+    def __init__(self, service, resolve: Callable[[], tuple[str, Path | Exception] | None],
                  served: str | None = None, interval_s: float = 2.0):
         self.service = service
         self.resolve = resolve
@@ -67,7 +92,9 @@ class ModelWatcher:
         if label == self.served or label == self._refused:
             return None
         try:
-            factory = ServedBundle.factory(path)
+            if isinstance(path, Exception):
+                raise path
+            factory = ServedBundle.factory(path, label)
             warm(factory)
             with self.service.lock:
                 report = self.service.pipeline.swap(factory)

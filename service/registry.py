@@ -202,13 +202,16 @@ class Registry:
         """`name@version`, loaded and checked (card against the index, files against it)."""
         return bundle.load(self.path(name, version))
 
-    def resolve(self, name: str, alias: str = "production") -> tuple[int, Path] | None:
-        """(version, bundle folder) the alias points to, or None if it points nowhere."""
+    def alias_version(self, name: str, alias: str = "production") -> int | None:
+        """The version the alias points to (None: nowhere), its files not checked."""
         rows = self.store.query("SELECT version FROM model_aliases WHERE name = ? AND alias = ?",
                                 (check_name(name), check_alias(alias)))
-        if not rows:
-            return None
-        return rows[0]["version"], self.path(name, rows[0]["version"])
+        return rows[0]["version"] if rows else None
+
+    def resolve(self, name: str, alias: str = "production") -> tuple[int, Path] | None:
+        """(version, bundle folder) the alias points to, or None if it points nowhere."""
+        version = self.alias_version(name, alias)
+        return None if version is None else (version, self.path(name, version))
 
     def alias_move_id(self, name: str, alias: str = "production") -> int:
         """The id of the alias's last move (0: never moved); a larger id means it moved."""

@@ -3,6 +3,7 @@ estimate whatever order their parts arrive in, the same alerts offline as in pro
 closed loop with its version on every alert and command, and from the command line."""
 
 import json
+import time
 import subprocess
 import sys
 from collections import Counter
@@ -174,16 +175,24 @@ def _decisions(pipeline, messages):
     return out
 
 
-def test_a_hot_swap_between_two_samples_drops_none_and_carries_the_features(trained, tmp_path):
+@pytest.fixture(scope="module")
+def forest(trained):
+    """A second bundle with the same features as `trained`'s."""
+    root, data, _, _ = trained
+    out = root / "forest"
+    train(data, "random-forest", "decision-tree", out, features=["nis", "regression"],
+          persistence=(2, 3), detector_params={"n_estimators": 10}, quiet=True)
+    return out
+
+
+def test_a_hot_swap_between_two_samples_drops_none_and_carries_the_features(trained, forest):
     """A pass fed through one pipeline whose model is swapped mid-pass, and back: every
     sample is decided once; with the same features the rolling state carries over, so from
     the persistence window on after each swap the decisions are those of a pipeline that
     served that model from the start (a rollback gives the old version's decisions back
     exactly); alert events name the version being served."""
     root, data, entries, card = trained
-    other = root / "forest"
-    train(data, "random-forest", "decision-tree", other, features=["nis", "regression"],
-          persistence=(2, 3), detector_params={"n_estimators": 10}, quiet=True)
+    other = forest
     entry = next(e for e in entries if "mag_bias" in e["scenario"])
     messages = [(topic, payload) for topic, _, payload, _ in read_messages(data / entry["file"])
                 if topic.rsplit("/", 1)[-1] in ("sensors", "actuators", "estimate")]
@@ -221,3 +230,101 @@ def test_a_hot_swap_between_two_samples_drops_none_and_carries_the_features(trai
     with pytest.raises(ValueError, match="needs estimate"):
         swapped.swap(DETECTORS["innovation-chi2"])
     assert swapped.model_version == rebuilt["to"]
+
+
+def test_diagnose_follows_the_production_alias_without_dropping_a_sample(trained, forest,
+                                                                        tmp_path):
+    """The diagnosis service fed a recorded pass while the registry's production alias moves
+    to another version and back: the watcher loads each off the sample path and swaps between
+    two samples; every sample is decided once, alerts name the registered version serving,
+    and a version whose stored files were altered is refused while the served one runs on."""
+    import os
+    import threading
+
+    from fdir.service.bus import InMemoryBus
+    from fdir.service.diagnose import DiagnoseService
+    from fdir.service.model_watch import ModelWatcher, registry_resolver
+    from fdir.service.registry import Registry
+
+    root, data, entries, _ = trained
+    entry = next(e for e in entries if "mag_bias" in e["scenario"])
+    messages = [(topic, json.loads(payload))
+                for topic, _, payload, _ in read_messages(data / entry["file"])
+                if topic.rsplit("/", 1)[-1] in ("sensors", "actuators", "estimate")]
+    registry = Registry.open(tmp_path / "alerts.db", create=True)
+    try:
+        late = root / "tree-late"  # the tree again, alarming on 2 of 3: its own card
+        train(data, "decision-tree", "decision-tree", late, features=["nis", "regression"],
+              persistence=(2, 3), quiet=True)
+        for folder in (root / "bundle", forest, late):
+            registry.register(folder, "diag", by="test")
+        registry.move("diag", "production", 1, by="test", reason="first")
+        first = registry.resolve("diag")
+        bus = InMemoryBus()
+        # no estimator answers here: commands time out at once
+        service = DiagnoseService(bus, registry.store, DiagnosisPipeline(
+            ServedBundle.factory(first[1], "diag@1")), measure_latency=False,
+            command_timeout_s=0.001)
+        watcher = ModelWatcher(service, registry_resolver(registry, "diag"), served="diag@1",
+                               interval_s=0.01).start()
+
+        def serving(label, timeout_s=10.0):
+            """Block until the watcher serves `label` (it checks every 10 ms)."""
+            done = threading.Event()
+            deadline = time.monotonic() + timeout_s
+            while watcher.served != label and time.monotonic() < deadline:
+                done.wait(0.01)
+            return watcher.served == label
+
+        quarter = len(messages) // 4
+        for topic, message in messages[:quarter]:
+            bus.publish(topic, message)
+        registry.move("diag", "production", 2, by="test", reason="the forest")
+        assert serving("diag@2")
+        for topic, message in messages[quarter:2 * quarter]:
+            bus.publish(topic, message)
+        # version 3's card altered behind the index's back: refused, 2 runs on
+        stored = registry.path("diag", 3) / "model.json"
+        os.chmod(stored, 0o644)
+        stored.write_text(stored.read_text().replace('"decision"', '"decision" '))
+        registry.move("diag", "production", 3, by="test", reason="a broken copy")
+        deadline = time.monotonic() + 10.0
+        while not watcher.failures and time.monotonic() < deadline:
+            threading.Event().wait(0.01)
+        assert [f["label"] for f in watcher.failures] == ["diag@3"]
+        assert watcher.served == "diag@2"
+        for topic, message in messages[2 * quarter:3 * quarter]:
+            bus.publish(topic, message)
+        registry.rollback("diag", "production", by="test")  # back to 2: nothing to swap
+        registry.move("diag", "production", 1, by="test", reason="back to the tree")
+        assert serving("diag@1")
+        for topic, message in messages[3 * quarter:]:
+            bus.publish(topic, message)
+        watcher.close()
+        steps = len({m["sequence"] for t, m in messages if t.endswith("/sensors")})
+        assert service.pipeline.samples == steps
+        assert dict(service.pipeline.dropped) == {}
+        assert [(w["label"], w["carried"]) for w in watcher.swaps] == \
+            [("diag@2", [entry["satellite"]]), ("diag@1", [entry["satellite"]])]
+        assert all(w["swap_ms"] < 5000 for w in watcher.swaps)
+        detectors = {e["detector"].split(" ")[0] for e in service.events}
+        assert detectors <= {"diag@1", "diag@2"} and service.events
+        service.close()
+    finally:
+        registry.close()
+
+
+def test_diagnose_serve_model_refuses_what_it_cannot_serve(tmp_path):
+    from cli_helpers import fdir
+
+    from fdir.service.registry import Registry
+
+    Registry.open(tmp_path / "alerts.db", create=True).close()
+    error = one_line_error(fdir("diagnose", "--db", str(tmp_path / "alerts.db"),
+                                "--serve-model", "nothing", timeout=60))
+    assert "nothing has no production version" in error and "fdir models promote" in error
+    assert "not both" in one_line_error(fdir(
+        "diagnose", "--db", str(tmp_path / "alerts.db"), "--serve-model", "x", "--model",
+        str(tmp_path), timeout=60))
+    assert "--model" in one_line_error(fdir(
+        "diagnose", "--serve-model", "x", "--from", str(tmp_path / "pass.mcap"), timeout=60))
