@@ -16,7 +16,8 @@ false alerts per 30 anomaly-free orbits, mean attitude error in the loop, stream
 samples/s, training seconds.
 
     python bench/learned.py [--seeds 6] [--orbits 1] [--nominal-orbits 30] [--jobs 2]
-                            [--detectors ...] [--isolators decision-tree] [--train oracle]
+                            [--detectors ...] [--isolators random-forest] [--train oracle]
+                            [--oracle-delay-steps 5]
                             [--features nis,window] [--persistence 3/5] [--max-error-deg X]
 """
 
@@ -76,20 +77,23 @@ def main(argv=None):
     parser.add_argument("--nominal-orbits", type=float, default=30.0)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--detectors", nargs="+", default=sorted(DETECTORS))
-    parser.add_argument("--isolators", nargs="+", default=["decision-tree"])
+    parser.add_argument("--isolators", nargs="+", default=["random-forest"])
     parser.add_argument("--features", default="nis,window")
     parser.add_argument("--persistence", default="3/5")
     parser.add_argument("--detector-params", default="{}",
                         help="JSON hyper-parameters given to every detector that takes them")
     parser.add_argument("--train", choices=("oracle", "free"), default="oracle",
                         help="train on the dataset flown with the oracle or without FDIR")
+    parser.add_argument("--oracle-delay-steps", type=int, default=5,
+                        help="the training oracle's delay (fdir dataset --oracle-delay-steps)")
     parser.add_argument("--max-error-deg", type=float,
                         help="learn from the steps whose estimate is within this of the truth")
     parser.add_argument("--out", default="/tmp/fdir-bench-learned")
     args = parser.parse_args(argv)
     out = Path(args.out)
-    data = _fly(out / f"oracle-{args.seeds}x{args.orbits:g}", args.scenarios, args.seeds,
-                args.orbits, args.jobs, fdir="oracle")
+    late = args.oracle_delay_steps
+    data = _fly(out / f"oracle{late}-{args.seeds}x{args.orbits:g}", args.scenarios, args.seeds,
+                args.orbits, args.jobs, fdir="oracle", oracle_delay_steps=late)
     free = _fly(out / f"free-{args.seeds}x{args.orbits:g}", args.scenarios, args.seeds,
                 args.orbits, args.jobs)
     nominal = _fly(out / f"nominal-{args.nominal_orbits:g}", [_scenario("nominal")], 1,
@@ -101,7 +105,7 @@ def main(argv=None):
     rows, baseline = [], None
     for detector in args.detectors:
         for isolator in args.isolators:
-            bundle = out / f"{detector}+{isolator}-{args.train}"
+            bundle = out / f"{detector}+{isolator}-{args.train}{late if args.train == 'oracle' else ''}"
             started = time.perf_counter()
             # the LOF detector thresholds the LOF feature itself
             wanted = features + (["lof"] if detector == "lof" and "lof" not in features else [])
@@ -138,7 +142,7 @@ def main(argv=None):
           f"{len(args.scenarios)} scenarios, and {args.nominal_orbits:g} anomaly-free orbits "
           f"({quiet_samples} samples, seed {NOMINAL_SEED}); features {args.features}, "
           f"persistence {args.persistence}, detector parameters {extra or 'default'}, trained "
-          f"on the {args.train} dataset, max error {args.max_error_deg or '-'} deg; mean "
+          f"on the {args.train} dataset (oracle {late} steps late), max error {args.max_error_deg or '-'} deg; mean "
           f"attitude error of the held-out passes without FDIR {without:.2f} deg")
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))

@@ -104,7 +104,8 @@ class ModelWatcher:
             self.failures.append({"label": label, "reason": reason})
             log.error("model %s not served (%s); %s keeps running", label, reason, self.served)
             return None
-        report.update({"label": label, "swap_ms": (time.perf_counter() - noticed) * 1e3})
+        done = time.perf_counter()
+        report.update({"label": label, "swap_ms": (done - noticed) * 1e3, "done_s": done})
         self.swaps.append(report)
         self.served, self._refused = label, None
         log.warning("model swapped: %s -> %s in %.1f ms (features carried for %d satellite(s), "
