@@ -598,7 +598,7 @@ def _train(args) -> int:
     card = train(args.dataset, args.detector, args.isolator, args.out,
                  features=[f.strip() for f in args.features.split(",") if f.strip()],
                  validation_seeds=args.validation_seeds, persistence=args.persistence,
-                 seeds=args.seeds, quiet=args.quiet)
+                 seeds=args.seeds, calibrated=not args.no_calibrate, quiet=args.quiet)
     figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
                         for k, v in card["validation"]["detector"].items() if k != "samples")
     print(f"{card['name']} {card['version']} written to {args.out} in "
@@ -819,6 +819,9 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--persistence", type=_persistence, default=(3, 5), metavar="K/N",
                       help="the bundle alarms once its detector has found K of the last N "
                            "samples anomalous")
+    node.add_argument("--no-calibrate", action="store_true",
+                      help="keep the detector's fitted threshold (by default it is chosen "
+                           "for the best event-wise F0.5 on the validation passes)")
     node.add_argument("--out", required=True, help="bundle directory to write")
     node.add_argument("--quiet", action="store_true", help="no progress bar")
     node.set_defaults(handler=_train)

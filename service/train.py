@@ -23,6 +23,7 @@ from fdir.models import bundle
 from fdir.models.detectors import DETECTORS
 from fdir.models.features import FeatureSpec, FittedFeatures, targets
 from fdir.models.isolators import ISOLATORS
+from fdir.models.scoring import EventCounts, event_counts, event_scores
 from fdir.telemetry import SENSORS
 
 from .passes import read_dataset
@@ -72,6 +73,53 @@ def sample_metrics(truth: np.ndarray, predicted: np.ndarray) -> dict:
             "precision": _ratio(tp, predicted.sum()), "recall": _ratio(tp, truth.sum())}
 
 
+def persistent(verdicts: np.ndarray, k: int, n: int) -> np.ndarray:
+    """(T,) bool: at least k of the last n verdicts anomalous (models/served.py's rule)."""
+    window = np.convolve(np.asarray(verdicts, int), np.ones(n, int))[:len(verdicts)]
+    return window >= k
+
+
+CALIBRATION_QUANTILES = (0.9, 0.95, 0.99, 0.995, 0.999, 0.9995, 0.9999)
+
+
+def calibrate(features: FittedFeatures, detector, passes, persistence) -> dict | None:
+    """Choose a stateless detector's threshold for its persistent alarms (`persistent`) on
+    `passes`, the validation passes: among the fitted threshold and the high quantiles of the
+    detector's scores on their anomaly-free steps (those above the fitted one), the one with
+    the best event-wise F0.5 (ESA-ADB corrected, models/scoring.py; false alarm runs cost
+    precision, and the time alarmed outside events costs it again), the lowest on a tie.
+    Returns what was done, None for a stateful detector (the χ² test keeps its own rule)."""
+    if getattr(detector, "stateful", False) or not hasattr(detector, "threshold_"):
+        return None
+    scores = [(detector.score(features.table(p)[0]), p.anomalous) for p in passes]
+
+    def counts(threshold) -> EventCounts:
+        total = EventCounts()
+        for score, anomalous in scores:
+            total += event_counts(anomalous, persistent(score > threshold, *persistence))
+        return total
+
+    fitted = float(detector.threshold_)
+    nominal = np.concatenate([score[~anomalous] for score, anomalous in scores])
+    candidates = [fitted] + sorted(q for q in set(np.quantile(nominal, CALIBRATION_QUANTILES)
+                                                  .tolist()) if q > fitted) \
+        if nominal.size else [fitted]
+    tried = [(t, counts(t)) for t in candidates]
+    f05 = [event_scores(c)["f05"] or 0.0 for _, c in tried]
+    best = int(np.argmax(f05))  # the first of the best: the lowest threshold
+    detector.threshold_ = float(tried[best][0])
+    return {"rule": "of the fitted threshold and the validation passes' anomaly-free score "
+                    f"quantiles {list(CALIBRATION_QUANTILES)} above it, the best event-wise "
+                    "F0.5 there (with the persistence rule), the lowest on a tie",
+            "threshold_fitted": fitted, "threshold": detector.threshold_,
+            "f05": {"fitted": f05[0], "calibrated": f05[best]},
+            "false_alarms": {"fitted": tried[0][1].false_alarms,
+                             "calibrated": tried[best][1].false_alarms},
+            "events_detected": {"fitted": tried[0][1].detected,
+                                "calibrated": tried[best][1].detected,
+                                "events": tried[best][1].events}}
+
+
 def _describe(passes) -> dict:
     return {"passes": [{"file": p.file, "scenario": p.scenario, "seed": p.seed, "epoch": p.epoch,
                         "steps": len(p)} for p in passes],
@@ -114,13 +162,16 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
           features=("lof", "regression", "nis"), validation_seeds=None,
           detector_params: dict | None = None, isolator_params: dict | None = None,
           persistence: tuple[int, int] = (1, 1), seeds=None,
-          max_error_deg: float | None = None, quiet: bool = False) -> dict:
+          max_error_deg: float | None = None, calibrated: bool = True,
+          quiet: bool = False) -> dict:
     """Fit features, detector and isolator on a dataset (its passes of `seeds`, default all)
     and write a bundle that alarms on `persistence` = (k, n): k anomalous verdicts of the
     last n; returns its card. With `max_error_deg`, the detector and the isolator learn from
     the steps whose estimate is within that angle of the truth only: once an anomaly has made
     the estimate diverge (a pass flown without FDIR), every innovation is large, the anomaly
-    active or not, and those steps describe a lost filter rather than the anomaly."""
+    active or not, and those steps describe a lost filter rather than the anomaly. With
+    `calibrated`, the detector's threshold is then chosen for the best event-wise F0.5 on the
+    validation passes (`calibrate`)."""
     if detector not in DETECTORS:
         raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
     if isolator not in ISOLATORS:
@@ -189,6 +240,8 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         done("isolator")
 
         stage("validate")
+        calibration = calibrate(fitted, detector_model, validation, (k, n)) \
+            if calibrated else None
         metrics = validate(fitted, detector_model, isolator_model, validation)
         done("validate")
 
@@ -201,6 +254,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
             "training": _describe(training), "validation": _describe(validation),
             "left_out": [p.file for p in left_out], "nominal_samples": fitted.nominal_samples,
             "max_error_deg": max_error_deg, "samples_fitted": int(len(y)),
+            "calibration": calibration,
             "timings_s": {k: round(v, 3) for k, v in timings.items()},
         }, validation=metrics, decision={"persistence": [k, n]})
         done("export")

@@ -358,3 +358,43 @@ def test_a_bundle_replaces_the_one_before_and_nothing_else(fitted, tables, tmp_p
     with pytest.raises(bundle.BundleError, match="not empty and not a bundle"):
         bundle.save(other, fitted, forest, iso, training={}, validation={})
     assert (other / "notes.txt").read_text() == "mine"
+
+
+def test_calibration_chooses_the_threshold_of_the_best_validation_f05(dataset, passes,
+                                                                     tmp_path):
+    from fdir.models.scoring import event_counts, event_scores
+    from fdir.service.train import CALIBRATION_QUANTILES, persistent
+
+    options = dict(features=["nis"], persistence=(2, 3), quiet=True,
+                   detector_params={"n_estimators": 10, "min_samples_leaf": 1})
+    loose = train(dataset, "random-forest", "decision-tree", tmp_path / "loose",
+                  calibrated=False, **options)
+    tight = train(dataset, "random-forest", "decision-tree", tmp_path / "tight", **options)
+    assert loose["training"]["calibration"] is None
+    calibration = tight["training"]["calibration"]
+    _, validation, _ = split(passes)
+    loaded = bundle.load(tmp_path / "loose")
+    scores = [(loaded.detector.score(loaded.features.table(p)[0]), p.anomalous)
+              for p in validation]
+
+    def f05(threshold):
+        total = None
+        for score, anomalous in scores:
+            counts = event_counts(anomalous, persistent(score > threshold, 2, 3))
+            total = counts if total is None else total + counts
+        return event_scores(total)["f05"] or 0.0
+
+    nominal = np.concatenate([s[~a] for s, a in scores])
+    candidates = [0.5] + sorted(q for q in set(np.quantile(nominal, CALIBRATION_QUANTILES))
+                                if q > 0.5)
+    best = max(f05(t) for t in candidates)
+    chosen = bundle.load(tmp_path / "tight").detector.threshold_
+    # training scores through scikit-learn, these through onnxruntime: equal to 1e-6
+    assert chosen == calibration["threshold"]
+    assert min(abs(chosen - t) for t in candidates) < 1e-5
+    assert f05(chosen) == best == calibration["f05"]["calibrated"]
+    assert all(f05(t) < best for t in candidates if t < chosen)  # the lowest of the best
+    assert calibration["f05"]["fitted"] == f05(0.5) <= best
+    assert (tight["version"] != loose["version"]) == (chosen != 0.5)
+    assert persistent(np.array([1, 0, 1, 1, 0, 0, 1], bool), 2, 3).tolist() == \
+        [False, False, True, True, True, False, False]
