@@ -809,8 +809,8 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--detector", required=True, help="decision-tree, random-forest, svm, "
                       "isolation-forest, extended-isolation-forest, lof or innovation-chi2")
     node.add_argument("--isolator", required=True, help="decision-tree, random-forest or svm")
-    node.add_argument("--features", default="lof,regression,nis",
-                      help="comma-separated feature groups: lof, regression, nis, window, raw")
+    node.add_argument("--features", default="nis,window",
+                      help="comma-separated feature groups: lof, regression, nis, window, raw (the LOF detector needs lof)")
     node.add_argument("--validation-seeds", type=int, nargs="+",
                       help="seeds held out for validation (default: the largest)")
     node.add_argument("--seeds", type=int, nargs="+",
