@@ -1,7 +1,9 @@
 """The model registry's endpoints (service/registry.py), added to the app by `add_routes`.
 
 Reading needs no token: `GET /models`, `GET /models/{name}` (versions and aliases),
-`GET /models/{name}/versions/{version}` (the card), `GET /models/{name}/aliases/{alias}/history`.
+`GET /models/{name}/versions/{version}` (the card), `GET /models/{name}/aliases/{alias}/history`,
+`GET /models/{name}/shadow` (per version that ran as the shadow: samples, agreement with
+production, alerts each opened, the last `limit` runs of disagreement; service/shadow.py).
 Writing needs the bearer token: `POST /models/{name}/versions` takes the bundle as the raw
 request body, a tar (`Content-Type: application/x-tar`, or `application/gzip` compressed) or
 a zip (`application/zip`) of the bundle's files, flat or in one top folder, and answers 201
@@ -25,6 +27,7 @@ from pydantic import BaseModel, Field
 
 from fdir.service.bundle_archive import MEDIA_TYPES, unpack
 from fdir.service.registry import NAME, TEXT_MAX, Registry, RegistryError
+from fdir.service.shadow import KINDS, report as shadow_report
 
 from .auth import json_body_only
 
@@ -33,7 +36,66 @@ VERSION_MAX = 2**63 - 1
 NOT_FOUND = ("unknown_model", "unknown_version")
 CONFLICT = ("no_previous", "not_set")
 Alias = Literal["production", "shadow"]
+Kind = Literal["production_only", "shadow_only", "different_sensors"]
+assert tuple(Kind.__args__) == KINDS
 MEDIA = ", ".join(MEDIA_TYPES)
+
+
+class SampleAt(BaseModel):
+    t_s: float
+    time: str
+    sequence: int = Field(description="The satellite's sensor sample sequence")
+
+
+class Disagreement(BaseModel):
+    """A run of consecutive samples of one satellite on which production and the shadow
+    said the same different things."""
+    id: str
+    satellite: str
+    kind: Kind
+    production_model: str = Field(description="The production version serving then")
+    production_sensors: list[str] = Field(description="Sensors production alarmed on")
+    shadow_sensors: list[str] = Field(description="Sensors the shadow alarmed on")
+    start: SampleAt
+    end: SampleAt
+    source_session: str
+    samples: int
+    ongoing: bool = Field(description="The run had not ended at the last write")
+
+
+class Disagreements(BaseModel):
+    total: int
+    items: list[Disagreement]
+
+
+class ShadowAlerts(BaseModel):
+    total: int
+    items: list[dict] = Field(description="The `opened` events of the shadow's alerts")
+
+
+class AlertsOpened(BaseModel):
+    production: int
+    shadow: int
+
+
+class ShadowVersion(BaseModel):
+    """What one version did as the shadow, over every time it was."""
+    version: int
+    samples: int = Field(description="Samples both production and the shadow decided")
+    agreed: int = Field(description="Samples on which both alarmed on the same sensors, "
+                                    "or neither alarmed")
+    agreement: float | None = Field(description="agreed / samples (null before a sample)")
+    alerts_opened: AlertsOpened
+    commands_withheld: int = Field(description="Commands the shadow would have sent")
+    first_seen_at: str
+    last_seen_at: str
+    disagreements: Disagreements
+    shadow_alerts: ShadowAlerts
+
+
+class ShadowReport(BaseModel):
+    name: str
+    items: list[ShadowVersion]
 
 
 class Refused(BaseModel):
@@ -140,6 +202,14 @@ def add_routes(app: FastAPI, registry: Registry, require_token) -> None:
              responses=_responses(404))
     def history(alias: Alias, name: str = _model_name()):
         return {"items": registry.history(name, alias)}
+
+    @app.get("/models/{name}/shadow", tags=["models"], response_model=ShadowReport,
+             responses=_responses(404))
+    def shadow(name: str = _model_name(),
+               limit: int = Query(100, ge=1, le=1000, description="The last runs and alerts "
+                                  "listed per version")):
+        registry.versions(name)
+        return {"name": name, "items": shadow_report(registry.store, name, limit)}
 
     @app.delete("/models/{name}/aliases/shadow", tags=["models"],
                 responses=_responses(400, 401, 404, 409), dependencies=[Depends(require_token)])

@@ -351,15 +351,26 @@ def _diagnose(args) -> int:
                                      f"{exc.strerror}; give another --metrics-port (0 picks a "
                                      "free one)") from exc
                 cleanup.callback(metrics.close)
+            shadow = None
+            if resolve is not None:
+                from .shadow import Shadow
+
+                shadow = Shadow(args.serve_model, store)
             node = DiagnoseService(bus, store, DiagnosisPipeline(**options),
                                    command_timeout_s=args.command_timeout_s, gap_s=args.gap_s,
-                                   log_interval_s=args.log_interval_s, metrics=metrics)
+                                   log_interval_s=args.log_interval_s, metrics=metrics,
+                                   shadow=shadow)
             if resolve is not None:
                 from .model_watch import ModelWatcher
 
                 watcher = ModelWatcher(node, resolve, served=target[0],
                                        interval_s=args.model_check_s).start()
                 cleanup.callback(watcher.close)
+                shadow_watcher = ModelWatcher(
+                    node, registry_resolver(registry, args.serve_model, "shadow"),
+                    interval_s=args.model_check_s, swap=node.shadow_start,
+                    clear=node.shadow_stop, role="shadow").start()
+                cleanup.callback(shadow_watcher.close)
             try:
                 stop = _Stop()
                 where = "" if metrics is None else \
@@ -722,11 +733,14 @@ def build_parser() -> argparse.ArgumentParser:
                            "chi-square baseline")
     node.add_argument("--serve-model", metavar="NAME",
                       help="serve the production alias of NAME from the model registry, and "
-                           "swap to its new version whenever the alias moves (fdir models)")
+                           "swap to its new version whenever the alias moves (fdir models); "
+                           "NAME's shadow alias, when set, runs beside it, its decisions "
+                           "stored, never sent")
     node.add_argument("--registry", metavar="DIR",
                       help="the model registry folder (default: next to --db)")
     node.add_argument("--model-check-s", type=_POSITIVE_FLOAT, default=0.05,
-                      help="how often the production alias is checked (one indexed query)")
+                      help="how often the production and shadow aliases are checked (one "
+                           "indexed query each)")
     node.add_argument("--gap-s", type=_POSITIVE_FLOAT, default=3.0,
                       help="no estimate from a satellite (or its process gone) this long while "
                            "its pass is on opens an operational alert")

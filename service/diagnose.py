@@ -12,6 +12,10 @@ Beside the data, it watches the data's flow (health.TelemetryWatch: telemetry ga
 satellite or estimator processes become operational alerts), logs the processes that appear
 and go, logs its counters every `log_interval_s`, writes a health snapshot to the store for
 the API's `/health`, and, given `metrics`, feeds Prometheus.
+
+Given a `shadow` (service/shadow.py), every message production is fed goes to the shadow
+lane too, in the same order, after production's outputs are out; the lane's commands are
+never sent and its alerts never emitted: they are counted and stored apart.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from fdir import telemetry
 
 from .health import RateLog, TelemetryWatch, counts
 from .pipeline import DiagnosisPipeline
+from .shadow import Shadow
 
 log = logging.getLogger("fdir.diagnose")
 ARRIVALS_KEPT = 100_000
@@ -34,10 +39,12 @@ class DiagnoseService:
     def __init__(self, bus, store=None, pipeline: DiagnosisPipeline | None = None,
                  command_timeout_s: float = 1.0, measure_latency: bool = True,
                  resume_timeout_s: float = 60.0, gap_s: float = 3.0,
-                 log_interval_s: float = 10.0, metrics=None, clock=time.monotonic):
+                 log_interval_s: float = 10.0, metrics=None, clock=time.monotonic,
+                 shadow: Shadow | None = None):
         self.bus = bus
         self.store = store
         self.pipeline = pipeline or DiagnosisPipeline()
+        self.shadow = shadow
         self.command_timeout_s = command_timeout_s
         self.resume_timeout_s = resume_timeout_s
         self.metrics = metrics
@@ -97,8 +104,12 @@ class DiagnoseService:
         """An estimate, or a part of a step the detector joins (sensors, actuators)."""
         arrived = time.perf_counter()
         with self.lock:
+            samples = self.pipeline.samples
             out = self.pipeline.feed(key, message)
             gap_events = self.watch.saw(message, self.clock()) if estimate else []
+            if self.shadow is not None:
+                self.shadow.saw(key, message, out, self.pipeline,
+                                self.pipeline.samples > samples)
         if estimate:
             self.samples_by_satellite[message["satellite"]] += 1
         self._emit(gap_events + out.events)
@@ -109,6 +120,9 @@ class DiagnoseService:
                              out.diagnosed)
         if self.metrics is not None and out.diagnosed is not None:
             self.metrics.decision_latency.observe(time.perf_counter() - arrived)
+        if self.shadow is not None and self.shadow.pending:
+            with self.lock:
+                self.shadow.drain(self.pipeline)
         if self.store is not None and self.clock() - self._counters_saved > 1.0:
             self.save_counters()
 
@@ -221,9 +235,22 @@ class DiagnoseService:
     def save_counters(self):
         self._counters_saved = self.clock()
         self.store.set_counters(self.counters())
+        if self.shadow is not None:
+            self.shadow.flush(self.lock)
+
+    def shadow_start(self, factory, label: str) -> dict:
+        """Under the lock (the shadow's watcher): shadow `label` from the next message on."""
+        return self.shadow.start(factory, label, self.pipeline)
+
+    def shadow_stop(self) -> str | None:
+        """Under the lock (the shadow's watcher): stop the shadow lane."""
+        return self.shadow.stop(self.pipeline)
 
     def close(self):
         for handle in self._handles:
             handle.close()
+        if self.shadow is not None:
+            with self.lock:
+                self.shadow.stop(self.pipeline)
         if self.store is not None:
             self.save_counters()

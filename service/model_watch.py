@@ -9,6 +9,8 @@ A bundle that fails to load, or that the pipeline refuses, is logged and counted
 model served keeps running; the watcher tries again only when the resolver names another
 version. Each swap is recorded (`swaps`: from, to, the satellites whose features carried over
 or started afresh, and the milliseconds from noticing the move to serving the new model).
+The same watcher, given `swap` and `clear`, follows the `shadow` alias for the shadow lane
+(service/shadow.py), which stops when that alias is cleared.
 """
 
 from __future__ import annotations
@@ -62,11 +64,20 @@ def registry_resolver(registry, name: str, alias: str = "production"):
 
 class ModelWatcher:
     def __init__(self, service, resolve: Callable[[], tuple[str, Path | Exception] | None],
-                 served: str | None = None, interval_s: float = 2.0):
+                 served: str | None = None, interval_s: float = 2.0,
+                 swap: Callable[[Callable, str], dict] | None = None,
+                 clear: Callable[[], str | None] | None = None, role: str = "model"):
+        """`swap(factory, label)` serves the new model (default: the service pipeline's
+        hot swap) and `clear()`, if given, stops serving when the resolver names nothing (the
+        shadow alias cleared); both are called under the service's lock. `role` names what
+        is served in the log."""
         self.service = service
         self.resolve = resolve
         self.served = served  # the label (name@version) of the model served now
         self.interval_s = interval_s
+        self._swap = swap or (lambda factory, label: service.pipeline.swap(factory))
+        self._clear = clear
+        self.role = role
         self.swaps: list[dict] = []
         self.failures: list[dict] = []
         self._refused: str | None = None
@@ -87,6 +98,12 @@ class ModelWatcher:
         noticed = time.perf_counter()
         target = self.resolve()
         if target is None:
+            if self._clear is not None and self.served is not None:
+                with self.service.lock:
+                    self._clear()
+                log.warning("%s %s no longer served: its alias points nowhere", self.role,
+                            self.served)
+                self.served, self._refused = None, None
             return None
         label, path = target
         if label == self.served or label == self._refused:
@@ -97,20 +114,21 @@ class ModelWatcher:
             factory = ServedBundle.factory(path, label)
             warm(factory)
             with self.service.lock:
-                report = self.service.pipeline.swap(factory)
+                report = self._swap(factory, label)
         except (BundleError, ValueError, OSError) as exc:
             self._refused = label
             reason = " ".join(str(exc).split())
             self.failures.append({"label": label, "reason": reason})
-            log.error("model %s not served (%s); %s keeps running", label, reason, self.served)
+            log.error("%s %s not served (%s); %s keeps running", self.role, label, reason,
+                      self.served)
             return None
         done = time.perf_counter()
         report.update({"label": label, "swap_ms": (done - noticed) * 1e3, "done_s": done})
         self.swaps.append(report)
         self.served, self._refused = label, None
-        log.warning("model swapped: %s -> %s in %.1f ms (features carried for %d satellite(s), "
-                    "started afresh for %d)", report["from"], report["to"], report["swap_ms"],
-                    len(report["carried"]), len(report["rebuilt"]))
+        log.warning("%s swapped: %s -> %s in %.1f ms (features carried for %d satellite(s), "
+                    "started afresh for %d)", self.role, report["from"], report["to"],
+                    report["swap_ms"], len(report["carried"]), len(report["rebuilt"]))
         return report
 
     def _run(self):

@@ -5,7 +5,9 @@ version gains the newer columns when opened (PRAGMA user_version numbers the sch
 Besides alerts and commands the store holds each process's latest health snapshot (the
 `health` table, one row a component), the diagnosis counters, and the model registry's index
 (service/registry.py: `model_versions`, `model_aliases`, `alias_moves`; versions and alias
-moves are never updated nor deleted, triggers refuse it). Closing checkpoints the
+moves are never updated nor deleted, triggers refuse it), and what the shadow lane of a
+diagnosis saw (service/shadow.py: `shadow_versions`, `shadow_disagreements`,
+`shadow_alerts`; a shadow's alerts are never in `alerts`). Closing checkpoints the
 write-ahead log into the main file, so a closed `alerts.db` copied alone is complete."""
 
 from __future__ import annotations
@@ -48,6 +50,24 @@ CREATE TABLE IF NOT EXISTS alias_moves (
     id INTEGER PRIMARY KEY AUTOINCREMENT, name TEXT NOT NULL, alias TEXT NOT NULL,
     from_version INTEGER, to_version INTEGER, moved_by TEXT NOT NULL, moved_at TEXT NOT NULL,
     reason TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS shadow_versions (
+    name TEXT NOT NULL, version INTEGER NOT NULL, samples INTEGER NOT NULL,
+    agreed INTEGER NOT NULL, production_opened INTEGER NOT NULL,
+    shadow_opened INTEGER NOT NULL, commands_withheld INTEGER NOT NULL,
+    first_seen_at TEXT NOT NULL, last_seen_at TEXT NOT NULL, PRIMARY KEY (name, version));
+CREATE TABLE IF NOT EXISTS shadow_disagreements (
+    id TEXT PRIMARY KEY, name TEXT NOT NULL, version INTEGER NOT NULL,
+    satellite TEXT NOT NULL, kind TEXT NOT NULL, production_model TEXT NOT NULL,
+    production_sensors TEXT NOT NULL, shadow_sensors TEXT NOT NULL,
+    start_t_s REAL NOT NULL, end_t_s REAL NOT NULL, start_time TEXT NOT NULL,
+    end_time TEXT NOT NULL, source_session TEXT NOT NULL, start_sequence INTEGER NOT NULL,
+    end_sequence INTEGER NOT NULL, samples INTEGER NOT NULL, ongoing INTEGER NOT NULL);
+CREATE INDEX IF NOT EXISTS shadow_disagreements_by_version
+    ON shadow_disagreements (name, version, start_t_s);
+CREATE TABLE IF NOT EXISTS shadow_alerts (
+    alert_id TEXT PRIMARY KEY, name TEXT NOT NULL, version INTEGER NOT NULL,
+    satellite TEXT NOT NULL, sensor TEXT NOT NULL, t_s REAL NOT NULL, payload TEXT NOT NULL);
+CREATE INDEX IF NOT EXISTS shadow_alerts_by_version ON shadow_alerts (name, version, t_s);
 CREATE TRIGGER IF NOT EXISTS model_versions_not_updated BEFORE UPDATE ON model_versions
     BEGIN SELECT RAISE(ABORT, 'model versions are immutable'); END;
 CREATE TRIGGER IF NOT EXISTS model_versions_not_deleted BEFORE DELETE ON model_versions
@@ -65,7 +85,7 @@ COLUMNS_ADDED = {
     "commands": [("expires_at", "TEXT"), ("source_sequence", "INTEGER"),
                  ("attempts", "INTEGER NOT NULL DEFAULT 0"), ("replied_at", "TEXT")],
 }
-SCHEMA_VERSION = 4  # 4: the model registry's tables
+SCHEMA_VERSION = 5  # 4: the model registry's tables; 5: the shadow lane's
 REPLY_STATUSES = ("ack", "refused", "no_reply")
 BUSY_TIMEOUT_S = 10.0
 

@@ -1,7 +1,7 @@
 """The model registry on real files and a real SQLite store: every kind of refused bundle
 leaves it exactly as it was; versions are numbered and immutable; aliases move with a
 history of who, when, from, to and why, and a rollback serves the version before bit for
-bit; a version-3 store migrates; the /models endpoints through a real uvicorn server; and
+bit; a version-3 store migrates to the current schema; the /models endpoints through a real uvicorn server; and
 `fdir models` through subprocesses, on the folder and through the API."""
 
 from __future__ import annotations
@@ -352,7 +352,7 @@ def test_aliases_move_with_their_history_and_rollback_serves_the_version_before(
     assert registry.resolve("nis-tree", "shadow")[0] == 2
 
 
-def test_a_version_3_store_migrates_to_4_keeping_its_alerts(bundles, tmp_path):
+def test_a_version_3_store_migrates_keeping_its_alerts(bundles, tmp_path):
     path = tmp_path / "old.db"
     store = AlertStore(path)
     fill(store)
@@ -371,9 +371,9 @@ def test_a_version_3_store_migrates_to_4_keeping_its_alerts(bundles, tmp_path):
         assert total == 4 and registry.store.alert("sat-1-1")["acked_by"] == "someone"
         assert len(registry.store.commands()) == 4
         assert registry.register(bundles[0] / "deep", "nis-tree", "alice")["version"] == 1
-    assert SCHEMA_VERSION == 4
+    assert SCHEMA_VERSION == 5  # 5: the shadow lane's tables (tests/test_shadow.py)
     migrated = sqlite3.connect(path)
-    assert migrated.execute("PRAGMA user_version").fetchone()[0] == 4
+    assert migrated.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     migrated.close()
     assert default_root(path) == tmp_path / "old.models"
     assert (tmp_path / "old.models" / "versions" / "nis-tree" / "1" / bundle.CARD).is_file()
