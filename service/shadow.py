@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 import uuid
 from collections import deque
@@ -155,6 +156,8 @@ class Shadow:
         self.stopped: list[Lane] = []  # lanes whose last figures flush has not written
         self.fed = 0  # messages fed to a lane
         self.cost_s = 0.0  # the time spent feeding them and comparing
+        self.failures: list[dict] = []  # lanes stopped by an error in their model
+        self._flushing = threading.Lock()
 
     @property
     def label(self) -> str | None:
@@ -172,6 +175,10 @@ class Shadow:
     def stop(self, production: DiagnosisPipeline) -> str | None:
         """Stop the lane (the alias cleared or moved); returns the label it shadowed."""
         self.drain(production)
+        return self._end()
+
+    def _end(self) -> str | None:
+        self.pending.clear()
         if self.lane is None:
             return None
         lane, self.lane = self.lane, None
@@ -204,9 +211,16 @@ class Shadow:
             key, message, said = self.pending.popleft()
             self.fed += 1
             samples = lane.pipeline.samples
-            out = lane.pipeline.feed(key, message)
+            try:
+                out = lane.pipeline.feed(key, message)
+            except Exception as exc:  # a broken candidate must not take production down
+                log.exception("shadow %s failed on %s; it stops until its alias names "
+                              "another version", lane.label, key)
+                self.failures.append({"label": lane.label, "reason": repr(exc)})
+                self._end()
+                break
             if lane.pipeline.samples == samples or said is None:
-                continue  # the lane started within this step: it has not got all of it
+                continue  # no sample decided by both (the lane started within a step)
             opened = _opened(out.events)
             satellite = out.diagnosed["satellite"]
             lane.counts.production_opened += said[1]
@@ -217,27 +231,32 @@ class Shadow:
                          frozenset(lane.pipeline.satellites[satellite].machine.open))
         self.cost_s += self.clock() - started
 
-    def take(self) -> list[tuple[Lane, Counts, list, list, list]]:
-        """Under the lock: what flush has to write, per lane (the counts not written yet,
-        the runs ended, the runs going on, the shadow's opened events)."""
+    def take(self) -> list[tuple[Lane, Counts, list, list]]:
+        """Under the lock: what flush has to write, per lane: the counts not written yet,
+        the rows of the runs ended and of those going on (as they are now), the shadow's
+        opened events."""
         lanes = self.stopped + ([self.lane] if self.lane is not None else [])
         self.stopped = []
         out = []
         for lane in lanes:
             delta = lane.counts.minus(lane.saved)
             lane.saved = Counts(**vars(lane.counts))
-            out.append((lane, delta, lane.ended, list(lane.runs.values()), lane.opened))
+            rows = [_run_row(lane, r, False) for r in lane.ended] + \
+                [_run_row(lane, r, True) for r in lane.runs.values()]
+            out.append((lane, delta, rows, lane.opened))
             lane.ended, lane.opened = [], []
         return out
 
     def flush(self, lock):
-        """Write what the lanes saw since the last flush to the store."""
+        """Write what the lanes saw since the last flush to the store. Flushes are written
+        one at a time, in the order taken, so a run going on is never written back older."""
         if self.store is None:
             return
-        with lock:
-            taken = self.take()
-        if taken:
-            write(self.store, taken)
+        with self._flushing:
+            with lock:
+                taken = self.take()
+            if taken:
+                write(self.store, taken)
 
 
 def _run_row(lane: Lane, run: Run, ongoing: bool) -> tuple:
@@ -252,7 +271,7 @@ def write(store, taken) -> None:
     is written again, whole, until it ends), the shadow's opened events."""
     now = _now()
     with store.transaction() as db:
-        for lane, delta, ended, going, opened in taken:
+        for lane, delta, runs, opened in taken:
             db.execute(
                 "INSERT INTO shadow_versions VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)"
                 " ON CONFLICT (name, version) DO UPDATE SET"
@@ -265,8 +284,7 @@ def write(store, taken) -> None:
                  delta.shadow_opened, delta.commands_withheld, now, now))
             db.executemany("INSERT OR REPLACE INTO shadow_disagreements VALUES"
                            " (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                           [_run_row(lane, r, False) for r in ended]
-                           + [_run_row(lane, r, True) for r in going])
+                           runs)
             db.executemany("INSERT OR IGNORE INTO shadow_alerts VALUES (?, ?, ?, ?, ?, ?, ?)",
                            [(e["alert_id"], lane.name, lane.version, e["satellite"],
                              e["sensor"], e["t_s"], json.dumps(e)) for e in opened])

@@ -65,14 +65,14 @@ class Estimator:
                 "reason": "test", "excluded": [], "leases": {}, "recovery": ""}
 
 
-def service(registry, shadow: bool):
-    """A diagnosis serving diag@1 on its own bus with an estimator; with `shadow`, a shadow
-    lane storing into the registry's store, else no store (its alerts are not mixed in)."""
+def service(registry, shadow: Shadow | None = None):
+    """A diagnosis serving diag@1 on its own bus with an estimator, storing into the store
+    of `shadow` (none without: its alerts are not mixed in)."""
     bus = InMemoryBus()
     estimator = Estimator(bus)
-    node = DiagnoseService(bus, registry.store if shadow else None, DiagnosisPipeline(
+    node = DiagnoseService(bus, None if shadow is None else shadow.store, DiagnosisPipeline(
         ServedBundle.factory(registry.path("diag", 1), "diag@1")), measure_latency=False,
-        shadow=Shadow("diag", registry.store) if shadow else None)
+        shadow=shadow)
     return bus, estimator, node
 
 
@@ -174,7 +174,7 @@ def shadowed(trained, forest, recorded, tmp_path_factory):
     registry = registered(trained, forest, path)
     try:
         registry.move("diag", "shadow", 2, by="test", reason="a candidate")
-        bus, estimator, node = service(registry, shadow=True)
+        bus, estimator, node = service(registry, Shadow("diag", registry.store))
         watcher = shadow_watcher(node, registry)
         assert until_served(watcher, "diag@2")
         started = time.perf_counter()
@@ -185,7 +185,7 @@ def shadowed(trained, forest, recorded, tmp_path_factory):
         node.close()
         with_shadow = production_view(node, estimator)
         sent, shadow_cost = list(node.sent), (node.shadow.cost_s, node.shadow.fed)
-        bus, alone_estimator, alone = service(registry, shadow=False)
+        bus, alone_estimator, alone = service(registry)
         for topic, message in recorded:
             bus.publish(topic, message)
         alone.close()
@@ -267,6 +267,26 @@ def test_the_shadow_endpoint_serves_the_figures(shadowed):
     assert "ShadowVersion" in spec["components"]["schemas"]
 
 
+def test_a_shadow_whose_model_fails_stops_and_production_runs_on(shadowed, trained,
+                                                                 recorded):
+    from fdir.models.bundle import load
+
+    class Failing(ServedBundle):
+        def update(self, step):
+            raise RuntimeError("a broken candidate")
+
+    loaded = load(trained[0] / "bundle")
+    bus, estimator, node = service(shadowed["registry"], Shadow("diag"))
+    with node.lock:
+        node.shadow_start(lambda: Failing(loaded, "diag@9"), "diag@9")
+    for topic, message in recorded:
+        bus.publish(topic, message)
+    node.close()
+    assert production_view(node, estimator) == shadowed["alone"]
+    assert [f["label"] for f in node.shadow.failures] == ["diag@9"]
+    assert node.shadow.lane is None and node.shadow.fed < 4  # the first joined step
+
+
 def test_a_shadow_set_mid_pass_starts_at_the_next_sample_and_stops_when_cleared(
         trained, forest, recorded, tmp_path):
     registry = registered(trained, forest, tmp_path / "alerts.db")
@@ -276,7 +296,7 @@ def test_a_shadow_set_mid_pass_starts_at_the_next_sample_and_stops_when_cleared(
         # split right after a message production decided a sample on
         steps = [i + 1 for i, d in enumerate(production) if d is not None]
         start, end = steps[len(steps) // 3], steps[2 * len(steps) // 3]
-        bus, estimator, node = service(registry, shadow=True)
+        bus, estimator, node = service(registry, Shadow("diag", registry.store))
         watcher = shadow_watcher(node, registry)
         for topic, message in recorded[:start]:
             bus.publish(topic, message)
