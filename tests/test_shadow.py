@@ -355,3 +355,81 @@ def test_a_version_4_store_migrates_to_5_keeping_its_alerts_and_registry(trained
     store = AlertStore(path, create=False)
     assert store.query("SELECT * FROM shadow_alerts") == []
     store.close()
+
+
+def test_fdir_diagnose_serve_model_runs_the_shadow_and_stores_what_it_saw(
+        trained, forest, recorded, tmp_path):
+    """`fdir diagnose --serve-model diag` as a process, a client of a router on a free
+    loopback port: the shadow set before it starts runs from its first sample, the pass's
+    messages published over Zenoh in lock-step (each step once the one before is decided),
+    an estimator here acknowledging the commands; clearing
+    the alias stops the lane; the figures stored on exit are those of the pipelines apart."""
+    import signal
+    import subprocess
+    import sys
+
+    from zenoh_helpers import until, wait_alive
+
+    from fdir.service import zenoh_io
+
+    db = tmp_path / "alerts.db"
+    with registered(trained, forest, db) as registry:
+        registry.move("diag", "shadow", 2, by="test", reason="a candidate")
+        path = {v: registry.path("diag", v) for v in (1, 2)}
+    production = decided(DiagnosisPipeline(ServedBundle.factory(path[1], "diag@1")), recorded)
+    figures = expected(production, decided(DiagnosisPipeline(ServedBundle.factory(
+        path[2], "diag@2")), recorded))
+    hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
+    router = zenoh_io.open_session(listen=[hub], mode="router")
+    bus = zenoh_io.ZenohBus(router)
+    estimator = Estimator(bus)
+    watermarks = []
+    decided_one = threading.Condition()
+
+    def on_diagnosed(key, message):
+        with decided_one:
+            watermarks.append(message)
+            decided_one.notify_all()
+
+    bus.subscribe(telemetry.all_satellites("diagnosed"), on_diagnosed)
+    log = tmp_path / "diagnose.log"
+    with open(log, "w") as out:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "fdir.service.cli", "diagnose", "--db", str(db),
+             "--serve-model", "diag", "--mode", "client", "--connect", hub],
+            stdout=out, stderr=subprocess.STDOUT)
+    try:
+        wait_alive(bus, telemetry.process_liveliness_key("diagnose", "*"), 60)
+        until(lambda: "shadow swapped: None -> diag@2" in log.read_text(), 30,
+              "the shadow lane to start")
+        steps = 0
+        for (topic, message), sample in zip(recorded, production):
+            bus.publish(topic, message)
+            if sample is not None:  # lock-step, as a satellite waits for its watermark
+                steps += 1
+                with decided_one:
+                    assert decided_one.wait_for(lambda: len(watermarks) == steps, 10), \
+                        f"sample {steps} not decided within 10 s"
+        with Registry.open(db) as registry:
+            registry.clear("diag", "shadow", by="test", reason="seen enough")
+        until(lambda: "shadow diag@2 no longer served" in log.read_text(), 30,
+              "the shadow lane to stop")
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 128 + signal.SIGTERM, log.read_text()[-2000:]
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=10)
+        bus.close()
+        router.close()
+    assert estimator.commands and {c["model_version"].split(" ")[0]
+                                   for c in estimator.commands} == {"diag@1"}
+    store = AlertStore(db, create=False)
+    try:
+        assert stored_counts(store, 2) == {k: figures[k] for k in
+                                           ("samples", "agreed", "production", "shadow",
+                                            "withheld")}
+        assert stored_runs(store, 2) == figures["runs"]
+        assert {a["detector"].split(" ")[0] for a in store.alerts(limit=1000)[0]} == {"diag@1"}
+    finally:
+        store.close()
