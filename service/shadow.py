@@ -170,7 +170,9 @@ class Shadow:
         lane = Lane(name, int(version), factory, production.needs)
         before = self.stop(production)
         self.lane = lane
-        return {"from": before, "to": label, "carried": [], "rebuilt": []}
+        # the lane's features start afresh for every satellite production knows
+        return {"from": before, "to": label, "carried": [],
+                "rebuilt": sorted(production.satellites)}
 
     def stop(self, production: DiagnosisPipeline) -> str | None:
         """Stop the lane (the alias cleared or moved); returns the label it shadowed."""
