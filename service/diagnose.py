@@ -215,11 +215,13 @@ class DiagnoseService:
         with self.lock:
             problems = self.watch.problems(now)
             satellites = self.watch.snapshot(now)
+            shadow = None if self.shadow is None else self.shadow.label
         wall_s = time.time()
         for satellite in satellites.values():
             satellite["last_sample_unix_s"] = round(wall_s - satellite["last_sample_age_s"], 3)
         return {"status": "degraded" if problems else "ok", "problems": problems,
                 "session": self.session, "model_version": self.pipeline.model_version,
+                "shadow_version": shadow,
                 "satellites": satellites,
                 "processes": {name: {"alive": bool(sessions)}
                               for name, sessions in sorted(self.processes.items())},

@@ -303,6 +303,7 @@ def test_a_shadow_set_mid_pass_starts_at_the_next_sample_and_stops_when_cleared(
         assert node.shadow.lane is None and not node.shadow.pending
         registry.move("diag", "shadow", 2, by="test", reason="a candidate")
         assert until_served(watcher, "diag@2")
+        assert node.health()["shadow_version"] == "diag@2"
         for topic, message in recorded[start:end]:
             bus.publish(topic, message)
         registry.clear("diag", "shadow", by="test", reason="seen enough")
@@ -311,6 +312,7 @@ def test_a_shadow_set_mid_pass_starts_at_the_next_sample_and_stops_when_cleared(
         for topic, message in recorded[end:]:
             bus.publish(topic, message)
         assert node.shadow.fed == fed and node.shadow.lane is None
+        assert node.health()["shadow_version"] is None
         watcher.close()
         node.close()
         # the lane from its start: a shadow pipeline fed the middle of the pass alone
