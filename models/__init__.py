@@ -13,3 +13,6 @@ and is deliberately not among them.
 from .baseline import InnovationChiSquare
 
 DETECTORS = {"innovation-chi2": InnovationChiSquare}
+ORACLE = "oracle"
+IN_PROCESS_DETECTORS = tuple(sorted(DETECTORS)) + (ORACLE,)
+"""What an in-process run (`fdir simulate --fdir`, service/loop.py) takes besides a bundle."""

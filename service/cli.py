@@ -659,7 +659,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="write the summary figures to this file")
     sim.add_argument("--plot", type=_output_file,
                      help="write a PNG of estimation and pointing error")
-    from .loop import DETECTOR_CHOICES
+    # the names alone: service.loop would import every service to parse the arguments
+    from fdir.models import IN_PROCESS_DETECTORS as DETECTOR_CHOICES
 
     sim.add_argument("--fdir", type=_detector(DETECTOR_CHOICES), metavar="DETECTOR",
                      help=f"fly with the diagnosis in the loop (in process, the processes' own "

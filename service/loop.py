@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from fdir import telemetry
-from fdir.models import DETECTORS
+from fdir.models import DETECTORS, IN_PROCESS_DETECTORS, ORACLE
 from fdir.models.oracle import TruthLabels, TruthOracle
 from fdir.models.served import ServedBundle, is_bundle
 from fdir.simulator import environment as env
@@ -30,8 +30,7 @@ from .estimator import EstimatorService
 from .pipeline import DiagnosisPipeline
 from .satellite import SatelliteService
 
-ORACLE = "oracle"
-DETECTOR_CHOICES = tuple(sorted(DETECTORS)) + (ORACLE,)
+DETECTOR_CHOICES = IN_PROCESS_DETECTORS
 
 
 @dataclass
