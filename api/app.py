@@ -117,12 +117,16 @@ def create_app(db_path: str | Path, token: str | None = None,
                kind: AlertKind | None = Query(
                    None, description="sensor (a sensor at fault), telemetry_gap or "
                                      "process_lost (operational alerts)"),
+               model: str | None = Query(
+                   None, max_length=TEXT_MAX,
+                   description="the model version that raised them: a registered name@n, "
+                               "or the alert's whole `detector` field"),
                since_t_s: float | None = Query(None, allow_inf_nan=False),
                until_t_s: float | None = Query(None, allow_inf_nan=False),
                limit: int = Query(100, ge=1, le=1000),
                offset: int = Query(0, ge=0, le=SQLITE_INTEGER_MAX)):
         items, total = store.alerts(satellite, sensor, severity, status, since_t_s, until_t_s,
-                                    limit, offset, kind)
+                                    limit, offset, kind, model)
         return {"total": total, "limit": limit, "offset": offset, "items": items}
 
     @app.get("/alerts/{alert_id}", responses=_errors(404))

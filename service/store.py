@@ -271,8 +271,15 @@ class AlertStore:
         return [(r["reply_status"], r["latency_ms"]) for r in rows]
 
     def alerts(self, satellite=None, sensor=None, severity=None, status=None, since_t_s=None,
-               until_t_s=None, limit=100, offset=0, kind=None) -> tuple[list[dict], int]:
+               until_t_s=None, limit=100, offset=0, kind=None,
+               model=None) -> tuple[list[dict], int]:
+        """(alerts, how many match) by the given filters; `model` is the version that raised
+        them as alerts name it: a registered `name@n` (whatever its content version), or the
+        whole `detector` field."""
         where, args = [], []
+        if model is not None:
+            where.append("(detector = ? OR substr(detector, 1, ?) = ?)")
+            args += [model, len(model) + 2, model + " ("]
         for column, value in (("satellite", satellite), ("sensor", sensor),
                               ("severity", severity), ("status", status), ("kind", kind)):
             if value is not None:

@@ -273,3 +273,17 @@ def test_an_infinite_statistic_is_reported_as_the_largest_double_on_the_wire(tmp
                **opened}
     assert telemetry.decode("alerts", telemetry.encode(message))["statistic"] == \
         sys.float_info.max
+
+
+def test_alerts_filter_by_the_model_version_that_raised_them(tmp_path):
+    store = AlertStore(tmp_path / "a.db")
+    for alert_id, detector in (("a", "rf@1 (random-forest+random-forest@0123abcd)"),
+                               ("b", "rf@10 (random-forest+random-forest@4567ef01)"),
+                               ("c", "rf@1"), ("d", "innovation-chi2/2(p=0.999)")):
+        store.record_event({**event(alert_id), "detector": detector})
+    ids = lambda **f: sorted(a["id"] for a in store.alerts(**f)[0])  # noqa: E731
+    assert ids(model="rf@1") == ["a", "c"]  # not rf@10
+    assert ids(model="rf@10") == ["b"]
+    assert ids(model="innovation-chi2/2(p=0.999)") == ["d"]
+    assert ids(model="rf") == [] and len(ids()) == 4
+    store.close()

@@ -161,6 +161,10 @@ def test_query_bounds_answer_422_never_500(db):
         page = httpx.get(f"{base}/alerts", params={"limit": 2, "offset": 1}).json()
         assert [a["id"] for a in page["items"]] == ["sat-1-2", "sat-2-1"]
         assert httpx.get(f"{base}/alerts/{'x' * 201}").status_code == 422
+        # every stored alert was raised by the detector "test"
+        assert httpx.get(f"{base}/alerts", params={"model": "test"}).json()["total"] == 4
+        assert httpx.get(f"{base}/alerts", params={"model": "rf@1"}).json()["total"] == 0
+        assert status(model="x" * 201) == 422
 
 
 def test_every_error_status_is_declared_with_its_model(db):
