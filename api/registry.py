@@ -203,6 +203,15 @@ def add_routes(app: FastAPI, registry: Registry, require_token) -> None:
     def history(alias: Alias, name: str = _model_name()):
         return {"items": registry.history(name, alias)}
 
+    @app.get("/models/{name}/swaps", tags=["models"], responses=_responses(404))
+    def swaps(name: str = _model_name(),
+              limit: int = Query(100, ge=1, le=1000, description="The last records listed")):
+        """What the diagnoses serving this model did when its aliases moved: swapped (from,
+        to, milliseconds, the satellites whose features carried over or started afresh),
+        refused a version (why) or stopped serving a cleared shadow."""
+        registry.versions(name)
+        return {"name": name, "items": registry.store.model_swaps(name, limit)}
+
     @app.get("/models/{name}/shadow", tags=["models"], response_model=ShadowReport,
              responses=_responses(404))
     def shadow(name: str = _model_name(),

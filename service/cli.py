@@ -363,13 +363,16 @@ def _diagnose(args) -> int:
             if resolve is not None:
                 from .model_watch import ModelWatcher
 
+                def record(entry, name=args.serve_model):
+                    store.record_model_swap(name, node.session, entry)
+
                 watcher = ModelWatcher(node, resolve, served=target[0],
-                                       interval_s=args.model_check_s).start()
+                                       interval_s=args.model_check_s, on_record=record).start()
                 cleanup.callback(watcher.close)
                 shadow_watcher = ModelWatcher(
                     node, registry_resolver(registry, args.serve_model, "shadow"),
                     interval_s=args.model_check_s, swap=node.shadow_start,
-                    clear=node.shadow_stop, role="shadow").start()
+                    clear=node.shadow_stop, role="shadow", on_record=record).start()
                 cleanup.callback(shadow_watcher.close)
             try:
                 stop = _Stop()

@@ -8,7 +8,9 @@ costs nothing and an alias move is served within that.
 A bundle that fails to load, or that the pipeline refuses, is logged and counted, and the
 model served keeps running; the watcher tries again only when the resolver names another
 version. Each swap is recorded (`swaps`: from, to, the satellites whose features carried over
-or started afresh, and the milliseconds from noticing the move to serving the new model).
+or started afresh, and the milliseconds from noticing the move to serving the new model), and
+every swap, refusal and stop is passed to `on_record` (diagnose stores them: the store's
+`model_swaps`, `GET /models/{name}/swaps`).
 The same watcher, given `swap` and `clear`, follows the `shadow` alias for the shadow lane
 (service/shadow.py), which stops when that alias is cleared.
 """
@@ -66,7 +68,8 @@ class ModelWatcher:
     def __init__(self, service, resolve: Callable[[], tuple[str, Path | Exception] | None],
                  served: str | None = None, interval_s: float = 2.0,
                  swap: Callable[[Callable, str], dict] | None = None,
-                 clear: Callable[[], str | None] | None = None, role: str = "model"):
+                 clear: Callable[[], str | None] | None = None, role: str = "model",
+                 on_record: Callable[[dict], None] | None = None):
         """`swap(factory, label)` serves the new model (default: the service pipeline's
         hot swap) and `clear()`, if given, stops serving when the resolver names nothing (the
         shadow alias cleared); both are called under the service's lock. `role` names what
@@ -78,6 +81,7 @@ class ModelWatcher:
         self._swap = swap or (lambda factory, label: service.pipeline.swap(factory))
         self._clear = clear
         self.role = role
+        self._on_record = on_record or (lambda record: None)
         self.swaps: list[dict] = []
         self.failures: list[dict] = []
         self._refused: str | None = None
@@ -103,6 +107,8 @@ class ModelWatcher:
                     self._clear()
                 log.warning("%s %s no longer served: its alias points nowhere", self.role,
                             self.served)
+                self._on_record({"role": self.role, "outcome": "cleared", "from": self.served,
+                                 "reason": "the alias points nowhere"})
                 self.served, self._refused = None, None
             return None
         label, path = target
@@ -119,12 +125,15 @@ class ModelWatcher:
             self._refused = label
             reason = " ".join(str(exc).split())
             self.failures.append({"label": label, "reason": reason})
+            self._on_record({"role": self.role, "outcome": "refused", "from": self.served,
+                             "to": label, "reason": reason})
             log.error("%s %s not served (%s); %s keeps running", self.role, label, reason,
                       self.served)
             return None
         done = time.perf_counter()
         report.update({"label": label, "swap_ms": (done - noticed) * 1e3, "done_s": done})
         self.swaps.append(report)
+        self._on_record({"role": self.role, "outcome": "swapped", **report})
         self.served, self._refused = label, None
         log.warning("%s swapped: %s -> %s in %.1f ms (features carried for %d satellite(s), "
                     "started afresh for %d)", self.role, report["from"], report["to"],

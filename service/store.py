@@ -68,6 +68,12 @@ CREATE TABLE IF NOT EXISTS shadow_alerts (
     alert_id TEXT PRIMARY KEY, name TEXT NOT NULL, version INTEGER NOT NULL,
     satellite TEXT NOT NULL, sensor TEXT NOT NULL, t_s REAL NOT NULL, payload TEXT NOT NULL);
 CREATE INDEX IF NOT EXISTS shadow_alerts_by_version ON shadow_alerts (name, version, t_s);
+CREATE TABLE IF NOT EXISTS model_swaps (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, name TEXT NOT NULL, role TEXT NOT NULL,
+    outcome TEXT NOT NULL, from_model TEXT, to_model TEXT, reason TEXT NOT NULL,
+    swap_ms REAL, carried TEXT NOT NULL, rebuilt TEXT NOT NULL, at TEXT NOT NULL,
+    diagnosis_session TEXT NOT NULL);
+CREATE INDEX IF NOT EXISTS model_swaps_by_name ON model_swaps (name, id);
 CREATE TRIGGER IF NOT EXISTS model_versions_not_updated BEFORE UPDATE ON model_versions
     BEGIN SELECT RAISE(ABORT, 'model versions are immutable'); END;
 CREATE TRIGGER IF NOT EXISTS model_versions_not_deleted BEFORE DELETE ON model_versions
@@ -85,7 +91,7 @@ COLUMNS_ADDED = {
     "commands": [("expires_at", "TEXT"), ("source_sequence", "INTEGER"),
                  ("attempts", "INTEGER NOT NULL DEFAULT 0"), ("replied_at", "TEXT")],
 }
-SCHEMA_VERSION = 5  # 4: the model registry's tables; 5: the shadow lane's
+SCHEMA_VERSION = 6  # 4: the model registry's tables; 5: the shadow lane's; 6: model swaps
 REPLY_STATUSES = ("ack", "refused", "no_reply")
 BUSY_TIMEOUT_S = 10.0
 
@@ -209,6 +215,29 @@ class AlertStore:
                              " latency_ms = ?, attempts = attempts + 1, replied_at = ?"
                              " WHERE id = ?",
                              (status, reason, latency_ms, _now(), command_id))
+
+    def record_model_swap(self, name: str, session: str, record: dict):
+        """One thing a diagnosis did about a model alias (service/model_watch.py's record):
+        swapped to a version, refused one (its reason), or stopped serving a cleared one."""
+        with self._lock, self._db:
+            self._db.execute(
+                "INSERT INTO model_swaps (name, role, outcome, from_model, to_model, reason,"
+                " swap_ms, carried, rebuilt, at, diagnosis_session)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (name, record["role"], record["outcome"], record.get("from"),
+                 record.get("to"), record.get("reason", ""), record.get("swap_ms"),
+                 json.dumps(record.get("carried", [])), json.dumps(record.get("rebuilt", [])),
+                 _now(), session))
+
+    def model_swaps(self, name: str, limit: int = 100) -> list[dict]:
+        """The last `limit` swap records of a model, oldest first."""
+        with self._lock:
+            rows = self._db.execute("SELECT * FROM model_swaps WHERE name = ? ORDER BY id DESC"
+                                    " LIMIT ?", (name, limit)).fetchall()
+        out = [dict(r) for r in reversed(rows)]
+        for row in out:
+            row["carried"], row["rebuilt"] = json.loads(row["carried"]), json.loads(row["rebuilt"])
+        return out
 
     def set_counters(self, counters: dict):
         with self._lock, self._db:

@@ -359,7 +359,8 @@ def test_a_version_3_store_migrates_keeping_its_alerts(bundles, tmp_path):
     store.ack("sat-1-1", "someone")
     store.close()
     old = sqlite3.connect(path)  # the schema before the registry: its tables gone, version 3
-    for table in ("model_versions", "model_aliases", "alias_moves"):
+    for table in ("model_versions", "model_aliases", "alias_moves", "model_swaps",
+                  "shadow_versions", "shadow_disagreements", "shadow_alerts"):
         old.execute(f"DROP TABLE {table}")
     old.execute("PRAGMA user_version = 3")
     old.commit()
@@ -371,7 +372,6 @@ def test_a_version_3_store_migrates_keeping_its_alerts(bundles, tmp_path):
         assert total == 4 and registry.store.alert("sat-1-1")["acked_by"] == "someone"
         assert len(registry.store.commands()) == 4
         assert registry.register(bundles[0] / "deep", "nis-tree", "alice")["version"] == 1
-    assert SCHEMA_VERSION == 5  # 5: the shadow lane's tables (tests/test_shadow.py)
     migrated = sqlite3.connect(path)
     assert migrated.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     migrated.close()

@@ -266,7 +266,8 @@ def test_diagnose_follows_the_production_alias_without_dropping_a_sample(trained
             ServedBundle.factory(first[1], "diag@1")), measure_latency=False,
             command_timeout_s=0.001)
         watcher = ModelWatcher(service, registry_resolver(registry, "diag"), served="diag@1",
-                               interval_s=0.01).start()
+                               interval_s=0.01, on_record=lambda record: registry.store
+                               .record_model_swap("diag", service.session, record)).start()
 
         def serving(label, timeout_s=10.0):
             """Block until the watcher serves `label` (it checks every 10 ms)."""
@@ -307,6 +308,23 @@ def test_diagnose_follows_the_production_alias_without_dropping_a_sample(trained
         assert [(w["label"], w["carried"]) for w in watcher.swaps] == \
             [("diag@2", [entry["satellite"]]), ("diag@1", [entry["satellite"]])]
         assert all(w["swap_ms"] < 5000 for w in watcher.swaps)
+        # the alert history keeps what the diagnosis did about the alias
+        history = registry.store.model_swaps("diag")
+        assert [(h["outcome"], h["to_model"]) for h in history] == [
+            ("swapped", watcher.swaps[0]["to"]), ("refused", "diag@3"),
+            ("swapped", watcher.swaps[1]["to"])]
+        assert history[1]["reason"] == watcher.failures[0]["reason"]
+        assert history[0]["carried"] == [entry["satellite"]] and history[0]["swap_ms"] > 0
+        assert {h["diagnosis_session"] for h in history} == {service.session}
+        import httpx
+        from test_api import serving
+
+        from fdir.api.app import create_app
+
+        with serving(create_app(tmp_path / "alerts.db", token="t" * 32)) as base:
+            served = httpx.get(f"{base}/models/diag/swaps", params={"limit": 2}).json()
+            assert served["items"] == json.loads(json.dumps(history[1:]))
+            assert httpx.get(f"{base}/models/nothing/swaps").status_code == 404
         detectors = {e["detector"].split(" ")[0] for e in service.events}
         assert detectors <= {"diag@1", "diag@2"} and service.events
         service.close()

@@ -333,13 +333,13 @@ def test_a_shadow_set_mid_pass_starts_at_the_next_sample_and_stops_when_cleared(
         registry.close()
 
 
-def test_a_version_4_store_migrates_to_5_keeping_its_alerts_and_registry(trained, tmp_path):
+def test_a_version_4_store_migrates_keeping_its_alerts_and_registry(trained, tmp_path):
     path = tmp_path / "old.db"
     with Registry.open(path, create=True) as registry:
         fill(registry.store)
         registry.register(trained[0] / "bundle", "diag", by="test")
     old = sqlite3.connect(path)  # the schema before the shadow: its tables gone, version 4
-    for table in ("shadow_versions", "shadow_disagreements", "shadow_alerts"):
+    for table in ("shadow_versions", "shadow_disagreements", "shadow_alerts", "model_swaps"):
         old.execute(f"DROP TABLE {table}")
     old.execute("PRAGMA user_version = 4")
     old.commit()
@@ -350,9 +350,9 @@ def test_a_version_4_store_migrates_to_5_keeping_its_alerts_and_registry(trained
         assert registry.store.alerts()[1] == 4 and len(registry.store.commands()) == 4
         assert [v["version"] for v in registry.versions("diag")] == [1]
         assert registry.store.query("SELECT COUNT(*) AS n FROM shadow_versions")[0]["n"] == 0
-    assert SCHEMA_VERSION == 5
+        assert registry.store.model_swaps("diag") == []
     migrated = sqlite3.connect(path)
-    assert migrated.execute("PRAGMA user_version").fetchone()[0] == 5
+    assert migrated.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     migrated.close()
     store = AlertStore(path, create=False)
     assert store.query("SELECT * FROM shadow_alerts") == []
