@@ -7,7 +7,8 @@ Besides alerts and commands the store holds each process's latest health snapsho
 (service/registry.py: `model_versions`, `model_aliases`, `alias_moves`; versions and alias
 moves are never updated nor deleted, triggers refuse it), and what the shadow lane of a
 diagnosis saw (service/shadow.py: `shadow_versions`, `shadow_disagreements`,
-`shadow_alerts`; a shadow's alerts are never in `alerts`). Closing checkpoints the
+`shadow_alerts`; a shadow's alerts are never in `alerts`), and what each diagnosis did when
+a model alias moved (service/model_watch.py: `model_swaps`). Closing checkpoints the
 write-ahead log into the main file, so a closed `alerts.db` copied alone is complete."""
 
 from __future__ import annotations
