@@ -13,7 +13,8 @@ readings of the last W steps,
 
 Under a consistent filter with white innovations the first is about 1 (χ²_3n / n / 3 times 3)
 and the second about χ²_3 (mean 3); both are 0 with no reading in the window, and capped at
-`CAP` (a covariance sum that is not positive definite gives CAP).
+`CAP` (a covariance sum whose determinant is not positive gives CAP, as the baseline's NIS is
+infinite there).
 
 `update` is the streaming form (ring buffers of the last W steps, bounded state), `transform`
 the batch form over a pass's arrays; row k of one equals row k of the other (summation order
@@ -29,40 +30,33 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from fdir.telemetry import SENSORS
 
+from .baseline import InnovationChiSquare
+
+_nis = InnovationChiSquare.nis
 CAP = 1e6
 _CHUNK_ROWS = 4096
 
 
 def _inverse_quadratic(v: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """v^T S^-1 v for stacks v (..., 3), S (..., 3, 3), by the adjugate; CAP where S is not
-    positive definite (its determinant or a leading minor not positive) or not finite."""
-    S = (S + np.swapaxes(S, -1, -2)) / 2
+    """v^T S^-1 v for stacks v (..., 3), S (..., 3, 3) (symmetric), by the adjugate: the
+    baseline's closed form (`InnovationChiSquare.nis`) over arrays, CAP where the determinant
+    is not positive (the baseline's infinity) or the result not finite."""
     a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
     d, e, f = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
     adj = np.stack([np.stack([d * f - e * e, c * e - b * f, b * e - c * d], -1),
                     np.stack([c * e - b * f, a * f - c * c, b * c - a * e], -1),
                     np.stack([b * e - c * d, b * c - a * e, a * d - b * b], -1)], -2)
     det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
-    good = (a > 0) & (a * d - b * b > 0) & (det > 0) & np.isfinite(det)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         q = np.einsum("...i,...ij,...j->...", v, adj, v) / det
-    return np.where(good & np.isfinite(q), np.minimum(np.maximum(q, 0.0), CAP), CAP)
+    return np.where((det > 0) & np.isfinite(q), np.minimum(np.maximum(q, 0.0), CAP), CAP)
 
 
 def _quadratic_one(v, S) -> float:
-    """`_inverse_quadratic` of one 3-vector and 3 x 3 matrix given as lists, in Python floats:
-    the streaming path's form, where numpy's per-call cost on 3 x 3 arrays is most of the
-    time."""
-    a, d, f = S[0][0], S[1][1], S[2][2]
-    b, c, e = (S[0][1] + S[1][0]) / 2, (S[0][2] + S[2][0]) / 2, (S[1][2] + S[2][1]) / 2
-    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
-    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
-    det = a * A + b * B + c * C
-    if not (a > 0 and F > 0 and det > 0 and math.isfinite(det)):
-        return CAP
-    x, y, z = v
-    q = (x * (A * x + B * y + C * z) + y * (B * x + D * y + E * z)
-         + z * (C * x + E * y + F * z)) / det
+    """`_inverse_quadratic` of one 3-vector and 3 x 3 matrix given as lists: the baseline's
+    own NIS in Python floats (the streaming path, where numpy's per-call cost on 3 x 3
+    arrays would be most of the time), capped alike."""
+    q = _nis(v, S)
     return min(max(q, 0.0), CAP) if math.isfinite(q) else CAP
 
 

@@ -33,7 +33,6 @@ from .mcap_io import write_run
 YEAR_DAYS = 365.25
 
 log = logging.getLogger("fdir.dataset")
-_SERVICES = ("satellite", "estimator", "diagnose")
 
 
 @dataclass(frozen=True)
@@ -72,19 +71,11 @@ def run_pass(p: PassPlan, out_dir: str) -> dict:
     if p.fdir is None:
         records = Simulation(scenario, duration_s=duration_s).run()
     else:
-        from .loop import fly
+        from .loop import fly, quiet_services
 
-        # the in-process services' lifecycle lines (alive, gone) are noise in a dataset run
-        quiet = [logging.getLogger(f"fdir.{name}") for name in _SERVICES]
-        levels = [logger.level for logger in quiet]
-        for logger in quiet:
-            logger.setLevel(logging.WARNING)
-        try:
+        with quiet_services():
             records = fly(scenario, p.fdir, p.recovery, duration_s=duration_s,
                           oracle_delay_steps=p.oracle_delay_steps).records
-        finally:
-            for logger, level in zip(quiet, levels):
-                logger.setLevel(level)
     messages = write_run(Path(out_dir) / p.file, records, scenario.satellite_id, scenario.epoch,
                          p.seed)
     summary = records.summary()

@@ -325,7 +325,7 @@ def closed_loop(model_dir, passes, recovery: str = "reset", baseline: bool = Fal
     """`attitude_error_deg` and `in_loop` of the module docstring."""
     import tempfile
 
-    from .loop import fly
+    from .loop import fly, quiet_services
 
     flown = {"with_model": [], "without_fdir": []}
     diagnosed = {"with_model": ([], [])}
@@ -334,7 +334,7 @@ def closed_loop(model_dir, passes, recovery: str = "reset", baseline: bool = Fal
         diagnosed["innovation_chi2"] = ([], [])
     detectors = {"with_model": str(model_dir), "innovation_chi2": "innovation-chi2"}
     per_pass = []
-    with tempfile.TemporaryDirectory(prefix="fdir-evaluate-") as folder:
+    with tempfile.TemporaryDirectory(prefix="fdir-evaluate-") as folder, quiet_services():
         for p in passes:
             scenario = _pass_scenario(p)
             duration_s = len(p) * scenario.run.step_s

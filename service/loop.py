@@ -10,6 +10,8 @@ only an in-process run can have.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -31,6 +33,25 @@ from .pipeline import DiagnosisPipeline
 from .satellite import SatelliteService
 
 DETECTOR_CHOICES = IN_PROCESS_DETECTORS
+
+
+_SERVICES = ("satellite", "estimator", "diagnose")
+
+
+@contextlib.contextmanager
+def quiet_services():
+    """Within the block the in-process services log errors only: a run that flies many
+    passes (a dataset, an evaluation) would otherwise print every pass's lifecycle lines,
+    alerts and commands, which are its data, not news."""
+    loggers = [logging.getLogger(f"fdir.{name}") for name in _SERVICES]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels):
+            logger.setLevel(level)
 
 
 @dataclass

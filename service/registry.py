@@ -27,13 +27,12 @@ import logging
 import os
 import re
 import shutil
-from datetime import datetime, timezone
 from pathlib import Path
 
 from fdir.models import bundle
 from fdir.models.vetting import MAX_BUNDLE_BYTES, RegistryError, vet
 
-from .store import AlertStore
+from .store import AlertStore, utc_now
 
 ALIASES = ("production", "shadow")
 CLEARABLE = ("shadow",)
@@ -49,10 +48,6 @@ def default_root(db_path) -> Path:
     """The registry folder beside a store: `alerts.db` -> `alerts.models/`."""
     db = Path(db_path)
     return db.parent / f"{db.stem}.models"
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat().replace("+00:00", "Z")
 
 
 def _sha256(data: bytes) -> str:
@@ -250,7 +245,7 @@ class Registry:
                 db.execute("INSERT INTO model_versions VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                            (name, number, f"{card['name']}@{card['version']}",
                             hashes[bundle.CARD], json.dumps(hashes, sort_keys=True),
-                            sum(map(len, files.values())), _now(), by))
+                            sum(map(len, files.values())), utc_now(), by))
             except BaseException:
                 shutil.rmtree(folder, ignore_errors=True)
                 raise
@@ -298,7 +293,7 @@ class Registry:
             "INSERT INTO alias_moves (name, alias, from_version, to_version, moved_by, moved_at,"
             " reason) VALUES (?, ?, ?, ?, ?, ?, ?)",
             (name, alias, None if current is None else current["version"], to_version, by,
-             _now(), reason)).lastrowid
+             utc_now(), reason)).lastrowid
         if to_version is None:
             db.execute("DELETE FROM model_aliases WHERE name = ? AND alias = ?", (name, alias))
         else:

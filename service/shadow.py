@@ -33,9 +33,9 @@ import time
 import uuid
 from collections import deque
 from dataclasses import dataclass, field, fields
-from datetime import datetime, timezone
 
 from .pipeline import DiagnosisPipeline
+from .store import utc_now
 
 log = logging.getLogger("fdir.diagnose")
 KINDS = ("production_only", "shadow_only", "different_sensors")
@@ -50,10 +50,6 @@ def disagreement(production: frozenset, shadow: frozenset) -> str | None:
     if not production:
         return "shadow_only"
     return "different_sensors"
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat().replace("+00:00", "Z")
 
 
 @dataclass
@@ -271,7 +267,7 @@ def _run_row(lane: Lane, run: Run, ongoing: bool) -> tuple:
 def write(store, taken) -> None:
     """One transaction: counts added to each version's row, runs written (a run going on
     is written again, whole, until it ends), the shadow's opened events."""
-    now = _now()
+    now = utc_now()
     with store.transaction() as db:
         for lane, delta, runs, opened in taken:
             db.execute(

@@ -99,7 +99,8 @@ BUSY_TIMEOUT_S = 10.0
 log = logging.getLogger("fdir.store")
 
 
-def _now() -> str:
+def utc_now() -> str:
+    """The time now, UTC, as the store writes it (ISO 8601 with Z)."""
     return datetime.now(timezone.utc).isoformat().replace("+00:00", "Z")
 
 
@@ -182,7 +183,7 @@ class AlertStore:
                      "open", event["detector"], event["t_s"], event["t_s"], event["time"],
                      event["time"], event["source"]["sequence"], event["source"]["session"],
                      event["source"]["sequence"], event["statistic"], event["threshold"],
-                     event["reason"], _now(), event.get("kind", "sensor")))
+                     event["reason"], utc_now(), event.get("kind", "sensor")))
             else:
                 closed = event["event"] == "closed"
                 self._db.execute(
@@ -215,7 +216,7 @@ class AlertStore:
             self._db.execute("UPDATE commands SET reply_status = ?, reply_reason = ?,"
                              " latency_ms = ?, attempts = attempts + 1, replied_at = ?"
                              " WHERE id = ?",
-                             (status, reason, latency_ms, _now(), command_id))
+                             (status, reason, latency_ms, utc_now(), command_id))
 
     def record_model_swap(self, name: str, session: str, record: dict):
         """One thing a diagnosis did about a model alias (service/model_watch.py's record):
@@ -228,7 +229,7 @@ class AlertStore:
                 (name, record["role"], record["outcome"], record.get("from"),
                  record.get("to"), record.get("reason", ""), record.get("swap_ms"),
                  json.dumps(record.get("carried", [])), json.dumps(record.get("rebuilt", [])),
-                 _now(), session))
+                 utc_now(), session))
 
     def model_swaps(self, name: str, limit: int = 100) -> list[dict]:
         """The last `limit` swap records of a model, oldest first."""
@@ -351,7 +352,7 @@ class AlertStore:
         with self._lock, self._db:
             changed = self._db.execute(
                 "UPDATE alerts SET acked = 1, acked_at = COALESCE(acked_at, ?),"
-                " acked_by = COALESCE(acked_by, ?) WHERE id = ?", (_now(), by, alert_id)).rowcount
+                " acked_by = COALESCE(acked_by, ?) WHERE id = ?", (utc_now(), by, alert_id)).rowcount
         return self.alert(alert_id) if changed else None
 
     def commands(self) -> list[dict]:
