@@ -134,14 +134,21 @@ class _Isolator(Model):
         sensors, kinds = self.predict(np.asarray(row, float)[None, :])
         return tuple(s for s, on in zip(SENSORS, sensors[0]) if on), str(kinds[0])
 
+    def assess(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """(scores (n, 4) as `score`, implicated (n, 4) bool as `predict`'s sensors), each
+        sensor output's model run once."""
+        X = _matrix(X)
+        assessed = [o.assess(X) for o in self.sensor_outputs_]
+        return (np.column_stack([score for _, score in assessed]),
+                np.column_stack([labels for labels, _ in assessed]).astype(bool))
+
     def assess_one(self, row) -> tuple[np.ndarray, tuple, str]:
         """One row's per-sensor scores (as `score`), implicated sensors and kind (as
         `predict_one`), each output's model run once."""
         X = np.asarray(row, float)[None, :]
-        assessed = [o.assess(X) for o in self.sensor_outputs_]
-        implicated = tuple(s for s, (labels, _) in zip(SENSORS, assessed) if labels[0])
+        scores, implicated = self.assess(X)
         kind = self.kinds_[int(self.kind_output_.labels(X)[0])]
-        return np.array([score[0] for _, score in assessed]), implicated, str(kind)
+        return scores[0], tuple(s for s, on in zip(SENSORS, implicated[0]) if on), str(kind)
 
     def export(self) -> tuple[dict, dict]:
         """(JSON-able state, files {name: bytes}) with one ONNX file per classifier."""

@@ -19,6 +19,8 @@ from __future__ import annotations
 from collections import deque
 from pathlib import Path
 
+import numpy as np
+
 from fdir.telemetry import SENSORS
 
 from .baseline import Decision
@@ -89,15 +91,69 @@ class ServedBundle:
         tested = [s for s in SENSORS
                   if s in estimate["innovations"] and estimate["innovations"][s]["valid"]]
         if sum(self._recent) < self.k:
-            return Decision(statistic={s: 0.0 for s in tested}, failing=set(), isolated=None,
-                            threshold=THRESHOLD)
+            return decision(tested, verdict.implicated)
         scores, implicated, _ = self.bundle.isolator.assess_one(row)
-        probability = dict(zip(SENSORS, scores))
-        implicated = [s for s in (*implicated, *verdict.implicated) if s in tested]
-        statistic = {s: float(probability[s]) for s in tested}
-        for s in implicated:  # the detector's own isolation (the χ² wrapper) counts too
-            statistic[s] = max(statistic[s], THRESHOLD)
-        ranked = sorted(set(implicated), key=lambda s: -statistic[s])
-        return Decision(statistic=statistic, failing=set(ranked),
-                        isolated=ranked[0] if ranked else None, threshold=THRESHOLD,
-                        implicated=tuple(ranked))
+        return decision(tested, verdict.implicated, scores, implicated)
+
+
+def decision(tested, detector_implicated, isolator_scores=None, isolator_implicated=()) \
+        -> Decision:
+    """One step's Decision: without isolator scores the bundle does not alarm (every tested
+    sensor's statistic 0); with them, each tested sensor's statistic is the isolator's
+    probability, raised to the threshold for the sensors implicated by the isolator or by the
+    detector itself (the χ² wrapper), which fail, the most probable first."""
+    if isolator_scores is None:
+        return Decision(statistic={s: 0.0 for s in tested}, failing=set(), isolated=None,
+                        threshold=THRESHOLD)
+    probability = dict(zip(SENSORS, isolator_scores))
+    implicated = [s for s in (*isolator_implicated, *detector_implicated) if s in tested]
+    statistic = {s: float(probability[s]) for s in tested}
+    for s in implicated:
+        statistic[s] = max(statistic[s], THRESHOLD)
+    ranked = sorted(set(implicated), key=lambda s: -statistic[s])
+    return Decision(statistic=statistic, failing=set(ranked),
+                    isolated=ranked[0] if ranked else None, threshold=THRESHOLD,
+                    implicated=tuple(ranked))
+
+
+def persistent(anomalous: np.ndarray, k: int, n: int) -> np.ndarray:
+    """(T,) bool: at least k of the last n verdicts (fewer at the stream's start) anomalous,
+    the persistence rule of `ServedBundle.update` over a whole stream."""
+    counts = np.cumsum(np.asarray(anomalous, dtype=np.int64))
+    window = counts.copy()
+    window[n:] -= counts[:-n]
+    return window >= k
+
+
+def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray):
+    """A whole stream's Decisions at once, equal to `ServedBundle.update` fed its steps in
+    order from a fresh start: X is the stream's feature table (FittedFeatures.table, equal to
+    the FeatureStream's rows), `tested` (T, 4) bool the sensors with a valid innovation at
+    each step. The detector scores the table in one run (a stateful one steps through it),
+    the isolator runs once over the alarmed rows. Returns (decisions, verdicts) with
+    verdicts the detector's (score, anomalous) per step."""
+    detector = bundle.detector
+    detector.reset()
+    if getattr(detector, "stateful", False):
+        verdicts = [detector.step(row) for row in X]
+        scores = np.array([v.score for v in verdicts])
+        anomalous = np.array([v.anomalous for v in verdicts], dtype=bool)
+        implicated_by_detector = [v.implicated for v in verdicts]
+    else:
+        scores = detector.score(X)
+        anomalous = scores > detector.threshold_
+        implicated_by_detector = [()] * len(X)
+    k, n = persistence(bundle.card)
+    on = persistent(anomalous, k, n)
+    rows = np.flatnonzero(on)
+    isolator_scores = np.zeros((len(X), len(SENSORS)))
+    isolator_implicated = np.zeros((len(X), len(SENSORS)), dtype=bool)
+    if len(rows):
+        isolator_scores[rows], isolator_implicated[rows] = bundle.isolator.assess(X[rows])
+    names = np.array(SENSORS)
+    decisions = [
+        decision(names[tested[i]].tolist(), implicated_by_detector[i], isolator_scores[i],
+                 names[isolator_implicated[i]].tolist()) if on[i]
+        else decision(names[tested[i]].tolist(), implicated_by_detector[i])
+        for i in range(len(X))]
+    return decisions, (scores, anomalous)

@@ -625,7 +625,8 @@ def _evaluate(args) -> int:
 
     summary = evaluate(args.model, args.dataset, seeds=args.seeds, baseline=args.baseline,
                        orbit_period_s=args.orbit_period_s, quiet=args.quiet,
-                       closed_loop_recovery=args.recovery if args.closed_loop else None)
+                       closed_loop_recovery=args.recovery if args.closed_loop else None,
+                       stream=args.stream)
     text = json.dumps(summary, indent=2)
     print(text)
     if args.summary_json:
@@ -860,6 +861,11 @@ def build_parser() -> argparse.ArgumentParser:
                            "baseline, with --baseline): attitude_error_deg")
     node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
                       help="the estimator's recovery mode in the closed-loop runs")
+    node.add_argument("--stream", action="store_true",
+                      help="serve each pass one step at a time, as the diagnosis service "
+                           "does, rather than over its feature table at once (slower; the "
+                           "same decisions but where a score is within rounding of its "
+                           "threshold)")
     node.add_argument("--summary-json", type=_output_file,
                       help="also write the figures (printed as JSON) to this file")
     node.add_argument("--quiet", action="store_true", help="no progress bar")

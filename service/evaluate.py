@@ -1,14 +1,16 @@
 """Offline evaluation of a model bundle on dataset passes (`fdir evaluate`).
 
-The dataset is read once (service/passes.py). Each pass is streamed sample by sample through
-the loaded bundle as the diagnosis service serves it (models/served.py: the feature stream fed
-the step's sensors, actuators and estimate messages, the detector's verdict, its persistence
-rule, the isolator) and the service's alert machine (service/alerts.py): a step is alarmed
-while some alert is open, and the sensors it implicates are those with an open alert, which
-is what the operator sees and what the estimator is told to exclude. The messages are rebuilt
-from the pass's arrays, which hold every field the diagnosis reads (`step_messages`), one
-step at a time. `samples_per_second` times the models and the alert machine, not the
-reading or the rebuilding.
+The dataset is read once (service/passes.py). Each pass goes through the loaded bundle's
+decisions as the diagnosis service serves it (models/served.py: the features of the step's
+sensors, actuators and estimate messages, the detector's verdict, its persistence rule, the
+isolator) and the service's alert machine (service/alerts.py): a step is alarmed while some
+alert is open, and the sensors it implicates are those with an open alert, which is what the
+operator sees and what the estimator is told to exclude. By default the decisions of a pass
+are computed over its feature table at once (`table_bundle`; `served` "table"), which
+equals serving it one step at a time (`stream_bundle`, with `stream`; `served` "stream",
+the messages rebuilt from the pass's arrays by `step_messages`) except where a score lies
+within rounding of its threshold. `samples_per_second` times the features, the models and
+the alert machine; `read_s` is the time reading the passes took.
 
 The figures (models/scoring.py defines the event-wise ones):
 * `sample`: accuracy, precision and recall of the per-step alarms against "some anomaly is
@@ -52,7 +54,7 @@ from tqdm import tqdm
 
 from fdir.models import bundle as bundles
 from fdir.models.baseline import InnovationChiSquare
-from fdir.models.served import ServedBundle
+from fdir.models.served import ServedBundle, table_decisions
 from fdir.models.scoring import (alarm_onsets, correct_isolation, delay_summary,
                                  detection_delays_s, event_counts, event_scores,
                                  per_30_orbits, EventCounts)
@@ -125,6 +127,13 @@ def _progress(progress, i: int):
         progress(_PROGRESS_STEPS)
 
 
+def _alert(out: Outputs, i: int, machine: AlertMachine, decision) -> None:
+    machine.step(decision)
+    out.alarms[i] = bool(machine.open)
+    out.implicated[i] = [s in machine.open for s in SENSORS]
+    out.isolated[i] = [s in (decision.implicated or (decision.isolated,)) for s in SENSORS]
+
+
 def _stream(detector, p: Pass, messages, progress, verdict) -> Outputs:
     """A pipeline detector (its `update` gets what the pipeline gives it: the joined step, or
     the estimate alone) and an alert machine over one pass; `verdict(decision)` is the
@@ -137,13 +146,34 @@ def _stream(detector, p: Pass, messages, progress, verdict) -> Outputs:
         started = clock()
         decision = detector.update({"sensors": sensors, "actuators": actuators,
                                     "estimate": estimate} if joined else estimate)
-        machine.step(decision)
+        _alert(out, i, machine, decision)
         out.elapsed_s += clock() - started
         out.score[i], out.verdicts[i] = verdict(decision)
-        out.alarms[i] = bool(machine.open)
-        out.implicated[i] = [s in machine.open for s in SENSORS]
-        out.isolated[i] = [s in (decision.implicated or (decision.isolated,)) for s in SENSORS]
         _progress(progress, i)
+    return out
+
+
+def tested(p: Pass) -> np.ndarray:
+    """(T, 4) bool: the sensors whose innovation the step's estimate message gives as valid,
+    those the served bundle tests."""
+    return p.innovation_valid & ~np.isnan(p.residual).all(axis=2)
+
+
+def table_bundle(loaded: bundles.Bundle, p: Pass) -> Outputs:
+    """The bundle over one pass as `stream_bundle` serves it, computed over the pass's
+    feature table at once (models/served.py `table_decisions`: the features as a table, the
+    detector's scores in one run, the isolator over the alarmed rows) and the same alert
+    machine step by step. The decisions are the stream's except where a score lies within
+    rounding (the table's features equal the stream's to 1e-9) of the threshold."""
+    out = Outputs(len(p))
+    started = time.perf_counter()
+    X, _ = loaded.features.table(p)
+    decisions, (out.score, out.verdicts) = table_decisions(loaded, X, tested(p))
+    machine = AlertMachine(f"{loaded.name}@{loaded.version}", lambda sensor: sensor,
+                           AlertPolicy())
+    for i, decision in enumerate(decisions):
+        _alert(out, i, machine, decision)
+    out.elapsed_s = time.perf_counter() - started
     return out
 
 
@@ -365,12 +395,15 @@ def closed_loop(model_dir, passes, recovery: str = "reset", baseline: bool = Fal
 
 def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
              orbit_period_s: float | None = None, quiet: bool = False,
-             closed_loop_recovery: str | None = None) -> dict:
+             closed_loop_recovery: str | None = None, stream: bool = False) -> dict:
     """The summary (module docstring) of the bundle at `model_dir` on the passes of
-    `dataset_dir` (those of `seeds` when given)."""
+    `dataset_dir` (those of `seeds` when given); with `stream`, each pass is served one step
+    at a time (`stream_bundle`) rather than over its feature table (`table_bundle`)."""
     dataset_dir = Path(dataset_dir)
     loaded = bundles.load(model_dir)
+    started = time.perf_counter()
     passes = read_dataset(dataset_dir, seeds=seeds)
+    read_s = time.perf_counter() - started
     if not passes:
         raise EvaluateError(f"{dataset_dir}: no pass to evaluate"
                             + (f" with seeds {sorted(seeds)}" if seeds else ""))
@@ -387,14 +420,19 @@ def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
     with tqdm(total=samples * (2 if baseline else 1), unit="sample", desc="evaluate",
               disable=True if quiet else None, leave=False) as bar:
         for p in passes:
-            outputs.append(stream_bundle(loaded, p, progress=bar.update))
-            bar.update(len(p) % _PROGRESS_STEPS)
+            if stream:
+                outputs.append(stream_bundle(loaded, p, progress=bar.update))
+                bar.update(len(p) % _PROGRESS_STEPS)
+            else:
+                outputs.append(table_bundle(loaded, p))
+                bar.update(len(p))
             if baseline:
                 baseline_outputs.append(stream_baseline(p, progress=bar.update))
                 bar.update(len(p) % _PROGRESS_STEPS)
     elapsed_s = sum(o.elapsed_s for o in outputs)
     summary = {
         "model": {"path": str(model_dir), "name": loaded.name, "version": loaded.version},
+        "served": "stream" if stream else "table", "read_s": read_s,
         "dataset": {"path": str(dataset_dir),
                     "index_sha256": hashlib.sha256(
                         (dataset_dir / "index.json").read_bytes()).hexdigest(),

@@ -92,8 +92,10 @@ def write_run(path: str | Path, records, satellite: str, epoch: datetime, seed: 
     return len(records) * kinds
 
 
-def read_messages(path: str | Path) -> Iterator[tuple[str, str, bytes, int]]:
-    """(topic, schema name, payload bytes, log time ns) of every message, in log-time order.
+def read_messages(path: str | Path, log_time_order: bool = True) \
+        -> Iterator[tuple[str, str, bytes, int]]:
+    """(topic, schema name, payload bytes, log time ns) of every message, in log-time order,
+    or with `log_time_order` False in the file's order (cheaper: no merge of the chunks).
     Raises McapError when the file cannot be opened or read to its end."""
     try:
         stream = open(path, "rb")
@@ -104,7 +106,7 @@ def read_messages(path: str | Path) -> Iterator[tuple[str, str, bytes, int]]:
         # chunk) are all about the file's bytes, never about the caller's code
         try:
             reader = make_reader(stream)
-            messages = reader.iter_messages(log_time_order=True)
+            messages = reader.iter_messages(log_time_order=log_time_order)
             for schema, channel, message in messages:
                 yield channel.topic, schema.name if schema else "", message.data, message.log_time
         except Exception as exc:

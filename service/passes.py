@@ -124,7 +124,8 @@ def read_pass(path: str | Path, entry: dict | None = None) -> Pass:
     by_kind: dict[str, dict] = {"sensors": {}, "actuators": {}, "estimate": {}, "truth": {}}
     satellite = None
     try:
-        for topic, _, payload, _ in read_messages(path):
+        # rows are keyed by sample, so the file's order will do
+        for topic, _, payload, _ in read_messages(path, log_time_order=False):
             parsed = parse_key(topic)
             if parsed is None or parsed[1] not in by_kind:
                 continue

@@ -24,6 +24,7 @@ from fdir.models.detectors import DETECTORS
 from fdir.models.features import FeatureSpec, FittedFeatures, targets
 from fdir.models.isolators import ISOLATORS
 from fdir.models.scoring import EventCounts, event_counts, event_scores
+from fdir.models.served import persistent
 from fdir.telemetry import SENSORS
 
 from .passes import read_dataset
@@ -71,12 +72,6 @@ def sample_metrics(truth: np.ndarray, predicted: np.ndarray) -> dict:
     tp = int((truth & predicted).sum())
     return {"samples": int(truth.size), "accuracy": _ratio((truth == predicted).sum(), truth.size),
             "precision": _ratio(tp, predicted.sum()), "recall": _ratio(tp, truth.sum())}
-
-
-def persistent(verdicts: np.ndarray, k: int, n: int) -> np.ndarray:
-    """(T,) bool: at least k of the last n verdicts anomalous (models/served.py's rule)."""
-    window = np.convolve(np.asarray(verdicts, int), np.ones(n, int))[:len(verdicts)]
-    return window >= k
 
 
 CALIBRATION_QUANTILES = (0.9, 0.95, 0.99, 0.995, 0.999, 0.9995, 0.9999)

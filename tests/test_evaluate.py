@@ -15,7 +15,7 @@ from fdir.models.scoring import (EventCounts, alarm_onsets, correct_isolation, d
                                  detection_delays_s, event_counts, event_scores, f_beta,
                                  per_30_orbits, runs)
 from fdir.service.evaluate import (EvaluateError, batch_bundle, evaluate, step_messages,
-                                   stream_bundle)
+                                   stream_bundle, table_bundle)
 from fdir.service.passes import read_dataset
 from fdir.service.train import train
 from fdir.telemetry import SENSORS
@@ -209,6 +209,28 @@ def test_the_stream_equals_the_batch_table_of_the_same_bundle(detector, isolator
         assert (streamed.implicated | ~streamed.isolated).all()
         assert not (streamed.implicated & ~streamed.alarms[:, None]).any()
     assert batch_bundle(loaded, passes[1]).verdicts.any()
+
+
+@pytest.mark.parametrize("detector,isolator", [("extended-isolation-forest", "random-forest"),
+                                               ("innovation-chi2", "decision-tree")])
+def test_the_table_decisions_are_the_served_stream(detector, isolator, dataset, passes,
+                                                   tmp_path):
+    """`fdir evaluate`'s table path (features as a table, the detector in one run, the
+    isolator over the alarmed rows, the persistence rule over the verdicts) decides as the
+    served bundle fed one step at a time: the same alerts, sensors and verdicts."""
+    out = tmp_path / "b"
+    train(dataset, detector, isolator, out, features=["nis", "window"], quiet=True,
+          persistence=(3, 5), detector_params={"ntrees": 30}
+          if detector == "extended-isolation-forest" else None)
+    loaded = bundle.load(out)
+    alarmed = 0
+    for p in passes:
+        streamed, table = stream_bundle(loaded, p), table_bundle(loaded, p)
+        np.testing.assert_allclose(table.score, streamed.score, rtol=1e-12, atol=1e-12)
+        for name in ("verdicts", "alarms", "implicated", "isolated"):
+            assert np.array_equal(getattr(table, name), getattr(streamed, name)), name
+        alarmed += int(table.alarms.sum())
+    assert alarmed > 0  # the comparison saw alerts
 
 
 def test_evaluate_a_chi_square_bundle_equals_the_baseline_block(dataset, passes, tmp_path):

@@ -363,7 +363,8 @@ def test_a_bundle_replaces_the_one_before_and_nothing_else(fitted, tables, tmp_p
 def test_calibration_chooses_the_threshold_of_the_best_validation_f05(dataset, passes,
                                                                      tmp_path):
     from fdir.models.scoring import event_counts, event_scores
-    from fdir.service.train import CALIBRATION_QUANTILES, persistent
+    from fdir.models.served import persistent
+    from fdir.service.train import CALIBRATION_QUANTILES
 
     options = dict(features=["nis"], persistence=(2, 3), quiet=True,
                    detector_params={"n_estimators": 10, "min_samples_leaf": 1})
