@@ -317,7 +317,9 @@ class RandomForestEstimator:
         return RandomForestClassifier(n_estimators=self.n_estimators, max_depth=self.max_depth,
                                       min_samples_leaf=self.min_samples_leaf,
                                       class_weight=self.class_weight,
-                                      random_state=self.random_state, n_jobs=1)
+                                      # the trees are seeded before they are dealt out: the
+                                      # forest is the same on any number of threads
+                                      random_state=self.random_state, n_jobs=-1)
 
 
 class SVMEstimator:

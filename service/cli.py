@@ -612,7 +612,8 @@ def _train(args) -> int:
     card = train(args.dataset, args.detector, args.isolator, args.out,
                  features=[f.strip() for f in args.features.split(",") if f.strip()],
                  validation_seeds=args.validation_seeds, persistence=args.persistence,
-                 seeds=args.seeds, calibrated=not args.no_calibrate, quiet=args.quiet)
+                 seeds=args.seeds, calibrated=not args.no_calibrate, quiet=args.quiet,
+                 jobs=args.jobs)
     figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
                         for k, v in card["validation"]["detector"].items() if k != "samples")
     print(f"{card['name']} {card['version']} written to {args.out} in "
@@ -626,7 +627,7 @@ def _evaluate(args) -> int:
     summary = evaluate(args.model, args.dataset, seeds=args.seeds, baseline=args.baseline,
                        orbit_period_s=args.orbit_period_s, quiet=args.quiet,
                        closed_loop_recovery=args.recovery if args.closed_loop else None,
-                       stream=args.stream)
+                       stream=args.stream, jobs=args.jobs)
     text = json.dumps(summary, indent=2)
     print(text)
     if args.summary_json:
@@ -645,6 +646,10 @@ def build_parser() -> argparse.ArgumentParser:
     def command(name, help):
         return commands.add_parser(name, help=help, description=help, epilog=EXIT_STATUS,
                                    formatter_class=_Formatter)
+
+    def reading_jobs(p):
+        p.add_argument("--jobs", type=_POSITIVE_INT, default=os.cpu_count() or 1,
+                       help="processes reading the dataset's passes (default: one a core)")
 
     def run_length(p, orbits_default=None, what="run length"):
         group = p.add_mutually_exclusive_group()
@@ -842,6 +847,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="keep the detector's fitted threshold (by default it is chosen "
                            "for the best event-wise F0.5 on the validation passes)")
     node.add_argument("--out", required=True, help="bundle directory to write")
+    reading_jobs(node)
     node.add_argument("--quiet", action="store_true", help="no progress bar")
     node.set_defaults(handler=_train)
 
@@ -868,6 +874,7 @@ def build_parser() -> argparse.ArgumentParser:
                            "threshold)")
     node.add_argument("--summary-json", type=_output_file,
                       help="also write the figures (printed as JSON) to this file")
+    reading_jobs(node)
     node.add_argument("--quiet", action="store_true", help="no progress bar")
     node.set_defaults(handler=_evaluate)
 

@@ -395,14 +395,16 @@ def closed_loop(model_dir, passes, recovery: str = "reset", baseline: bool = Fal
 
 def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
              orbit_period_s: float | None = None, quiet: bool = False,
-             closed_loop_recovery: str | None = None, stream: bool = False) -> dict:
+             closed_loop_recovery: str | None = None, stream: bool = False,
+             jobs: int = 1) -> dict:
     """The summary (module docstring) of the bundle at `model_dir` on the passes of
     `dataset_dir` (those of `seeds` when given); with `stream`, each pass is served one step
-    at a time (`stream_bundle`) rather than over its feature table (`table_bundle`)."""
+    at a time (`stream_bundle`) rather than over its feature table (`table_bundle`); `jobs`
+    processes read the passes."""
     dataset_dir = Path(dataset_dir)
     loaded = bundles.load(model_dir)
     started = time.perf_counter()
-    passes = read_dataset(dataset_dir, seeds=seeds)
+    passes = read_dataset(dataset_dir, seeds=seeds, jobs=jobs)
     read_s = time.perf_counter() - started
     if not passes:
         raise EvaluateError(f"{dataset_dir}: no pass to evaluate"

@@ -17,6 +17,8 @@ and covariance, where a batch run writes zeros.
 from __future__ import annotations
 
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -207,12 +209,20 @@ def _matches(entry: dict, scenarios) -> bool:
     return any(s in (scenario, Path(scenario).name, Path(scenario).stem) for s in scenarios)
 
 
-def read_dataset(dataset_dir: str | Path, scenarios=None, seeds=None) -> list[Pass]:
+def read_dataset(dataset_dir: str | Path, scenarios=None, seeds=None,
+                 jobs: int = 1) -> list[Pass]:
     """Every pass of a dataset in index order, or those of the given scenarios (a path as
-    given to `fdir dataset`, a file name or its stem: `sun_reflection`) and seeds."""
+    given to `fdir dataset`, a file name or its stem: `sun_reflection`) and seeds; read by
+    `jobs` processes (the passes come back in index order whatever their number)."""
     dataset_dir = Path(dataset_dir)
     index = _load_index(dataset_dir)
     chosen = [e for e in index["passes"]
               if (scenarios is None or _matches(e, scenarios))
               and (seeds is None or e["seed"] in set(seeds))]
-    return [read_pass(dataset_dir / e["file"], e) for e in chosen]
+    files = [dataset_dir / e["file"] for e in chosen]
+    jobs = max(1, min(jobs, len(chosen)))
+    if jobs == 1:
+        return [read_pass(f, e) for f, e in zip(files, chosen)]
+    # spawned, not forked: the caller may hold onnxruntime's or numba's threads
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return list(pool.map(read_pass, files, chosen))

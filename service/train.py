@@ -158,7 +158,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
           detector_params: dict | None = None, isolator_params: dict | None = None,
           persistence: tuple[int, int] = (1, 1), seeds=None,
           max_error_deg: float | None = None, calibrated: bool = True,
-          quiet: bool = False) -> dict:
+          quiet: bool = False, jobs: int = 1) -> dict:
     """Fit features, detector and isolator on a dataset (its passes of `seeds`, default all)
     and write a bundle that alarms on `persistence` = (k, n): k anomalous verdicts of the
     last n; returns its card. With `max_error_deg`, the detector and the isolator learn from
@@ -166,7 +166,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
     the estimate diverge (a pass flown without FDIR), every innovation is large, the anomaly
     active or not, and those steps describe a lost filter rather than the anomaly. With
     `calibrated`, the detector's threshold is then chosen for the best event-wise F0.5 on the
-    validation passes (`calibrate`)."""
+    validation passes (`calibrate`). `jobs` processes read the passes."""
     if detector not in DETECTORS:
         raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
     if isolator not in ISOLATORS:
@@ -199,7 +199,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
             bar.update(1)
 
         stage("read")
-        passes = read_dataset(dataset_dir, seeds=seeds)
+        passes = read_dataset(dataset_dir, seeds=seeds, jobs=jobs)
         if not passes:
             raise TrainError(f"{dataset_dir}: no pass with seeds {sorted(seeds)}")
         index_sha256 = hashlib.sha256((dataset_dir / "index.json").read_bytes()).hexdigest()

@@ -74,6 +74,19 @@ def tables(passes, fitted):
             "nominal": targets(nominal), "anomalous": targets(anomalous)}
 
 
+def test_passes_read_by_two_processes_are_those_read_by_one(dataset, passes):
+    """The passes come back whole and in index order whatever the number of readers."""
+    import dataclasses
+
+    by_two = read_dataset(dataset, jobs=2)
+    assert [p.file for p in by_two] == [p.file for p in passes]
+    for a, b in zip(by_two, passes):
+        for f in dataclasses.fields(a):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            assert (np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
+                    if isinstance(x, np.ndarray) else x == y), f.name
+
+
 # --- features --------------------------------------------------------------------------------
 
 def test_the_dataset_has_what_the_tests_need(passes):
