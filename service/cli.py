@@ -28,6 +28,7 @@ EXIT_STATUS = ("exit status: 0 done, 1 the run failed, 2 bad input, 130/143 stop
                "SIGINT/SIGTERM after a clean stop")
 COMPILING = "compiling kernels (first run, about a minute)…"
 TICK_S = 0.25
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
 
 class UsageError(Exception):
@@ -295,6 +296,9 @@ def _diagnose(args) -> int:
         from fdir.models.served import ServedBundle
 
         options["detector_factory"] = ServedBundle.factory(args.model)
+    if args.shard is not None and args.from_mcap:
+        raise UsageError("--shard splits the satellites of a live fleet between workers; "
+                         "offline (--from), leave it out")
     if args.serve_model is not None and args.from_mcap:
         raise UsageError("--serve-model serves the registry's production alias live; offline "
                          "(--from), give the version's folder with --model")
@@ -359,7 +363,8 @@ def _diagnose(args) -> int:
             node = DiagnoseService(bus, store, DiagnosisPipeline(**options),
                                    command_timeout_s=args.command_timeout_s, gap_s=args.gap_s,
                                    log_interval_s=args.log_interval_s, metrics=metrics,
-                                   shadow=shadow)
+                                   shadow=shadow, shard=args.shard,
+                                   takeover_s=args.takeover_s)
             if resolve is not None:
                 from .model_watch import ModelWatcher
 
@@ -378,6 +383,9 @@ def _diagnose(args) -> int:
                 stop = _Stop()
                 where = "" if metrics is None else \
                     f", metrics http://127.0.0.1:{metrics_port}/metrics"
+                if args.shard is not None:
+                    where += (f", shard {args.shard} (takeover after {args.takeover_s:g} s "
+                              "of a shard's absence)")
                 _started(args, f"alert store {args.db}, gap limit {args.gap_s:g} s{where}",
                          store=args.db)
                 # a tick writes the health snapshot /health ages: often enough that an outage
@@ -440,6 +448,39 @@ def _api(args) -> int:
     finally:
         sock.close()
     return 0
+
+
+def _router(args) -> int:
+    import zenoh
+
+    from . import zenoh_io
+
+    config = zenoh_io.config(args.listen, args.connect, "router", args.config)
+    if args.config is None and not args.listen:
+        config.insert_json5("listen/endpoints", json.dumps([DEFAULT_ROUTER]))
+    for setting in args.cfg:
+        path, _, value = setting.partition(":")
+        try:
+            config.insert_json5(path, value)
+        except zenoh.ZError as exc:
+            why = ("VALUE is not JSON5" if "Json5Err" in str(exc) else
+                   f"no key {path} in a Zenoh config" if "unknown key" in str(exc) else
+                   str(exc).split(" at /")[0])
+            raise UsageError(f"--cfg {setting}: {why}; give KEY:VALUE with VALUE in JSON5, "
+                             "e.g. --cfg 'transport/auth/usrpwd/dictionary_file:"
+                             "\"/run/credentials.txt\"'") from None
+    listen = ", ".join(json.loads(config.get_json("listen/endpoints")))
+    session = zenoh.open(config)
+    try:
+        stop = _Stop()
+        version = logs.package_version()
+        _log(args).info("fdir %s router started: zenoh router, listen %s, config %s", version,
+                        listen, args.config or "none",
+                        extra={"version": version, "listen": listen, "config": args.config})
+        stop.wait()
+    finally:
+        session.close()
+    return stop.code()
 
 
 def _record(args) -> int:
@@ -566,6 +607,12 @@ def _detector(choices):
         raise argparse.ArgumentTypeError(f"{text!r} is neither one of {', '.join(choices)} "
                                          "nor a model bundle folder (no model.json in it)")
     return parse
+
+
+def _shard(text: str):
+    from .shard import parse
+
+    return parse(text)
 
 
 def _speed(text: str):
@@ -751,9 +798,33 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--metrics-port", type=_port, default=None,
                       help="serve Prometheus /metrics on this 127.0.0.1 port (0 picks a free "
                            "one; default: none)")
+    node.add_argument("--shard", type=_shard, metavar="I/N",
+                      help="serve only the satellites of shard I of N (1 <= I <= N; "
+                           "rendezvous hashing of the satellite id over the live shards), "
+                           "and take over those of a shard gone for --takeover-s; the "
+                           "README's 'Deploying'; default: every satellite")
+    node.add_argument("--takeover-s", type=_POSITIVE_FLOAT, default=3.0,
+                      help="with --shard: a shard whose liveliness token has been absent "
+                           "this long (since it went, or since this worker started) has its "
+                           "satellites taken over by the others")
     _log_interval(node)
     _zenoh_arguments(node)
     node.set_defaults(handler=_diagnose)
+
+    node = command("router", "a Zenoh router the processes connect to as clients")
+    node.add_argument("--config", metavar="FILE",
+                      help="Zenoh router config (JSON5), e.g. docker/zenoh-router.json5 "
+                           "(credentials, access control); default: none, multicast "
+                           f"scouting off, listening on {DEFAULT_ROUTER}")
+    node.add_argument("--listen", action="append", default=[],
+                      help="endpoint to listen on, instead of the config's (repeatable)")
+    node.add_argument("--connect", action="append", default=[],
+                      help="another router to connect to (repeatable)")
+    node.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                      help="set one config key on top of the file, VALUE in JSON5, as zenohd "
+                           "--cfg does (repeatable)")
+    logs.add_argument(node)
+    node.set_defaults(handler=_router)
 
     node = command("api", "HTTP API over the alert store (127.0.0.1)")
     node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")

@@ -16,6 +16,17 @@ the API's `/health`, and, given `metrics`, feeds Prometheus.
 Given a `shadow` (service/shadow.py), every message production is fed goes to the shadow
 lane too, in the same order, after production's outputs are out; the lane's commands are
 never sent and its alerts never emitted: they are counted and stored apart.
+
+Given a `shard` (service/shard.py), it serves only the satellites its shard owns under the
+current membership, and declares its shard token before anything else, so that a worker
+whose share shrinks hears of the new member before that member's first message. It takes a
+satellite over at the satellite's first message it serves, not at start: the alerts then open
+in the store for that satellite are resumed (same ids, so another worker's alert is never
+opened twice) and its operational alerts closed (the watch starts afresh); the detector and
+the exclusions start fresh, and the reconciler sends the resumed alerts' exclusions again. A
+satellite it no longer owns is released at once, its alerts left open for the new owner. The
+open alerts of owned satellites that sent nothing for `resume_timeout_s` after the start are
+closed, as without shards.
 """
 
 from __future__ import annotations
@@ -30,6 +41,7 @@ from fdir import telemetry
 from .health import RateLog, TelemetryWatch, counts
 from .pipeline import DiagnosisPipeline
 from .shadow import Shadow
+from .shard import Membership, Shard, token_key
 
 log = logging.getLogger("fdir.diagnose")
 ARRIVALS_KEPT = 100_000
@@ -40,7 +52,8 @@ class DiagnoseService:
                  command_timeout_s: float = 1.0, measure_latency: bool = True,
                  resume_timeout_s: float = 60.0, gap_s: float = 3.0,
                  log_interval_s: float = 10.0, metrics=None, clock=time.monotonic,
-                 shadow: Shadow | None = None):
+                 shadow: Shadow | None = None, shard: Shard | None = None,
+                 takeover_s: float = 3.0):
         self.bus = bus
         self.store = store
         self.pipeline = pipeline or DiagnosisPipeline()
@@ -63,9 +76,17 @@ class DiagnoseService:
         self._rate_log = RateLog(log, log_interval_s, clock)
         if metrics is not None:
             metrics.bind(self)
-        if store is not None:
+        self.membership = None if shard is None else Membership(shard, takeover_s, self.clock())
+        self.held: set[str] = set()  # sharded: the satellites taken over and not released
+        self._abandoned_closed = False
+        self._handles = []
+        if shard is not None:
+            self._handles += [
+                bus.declare_alive(token_key(shard.count, shard.index, self.session)),
+                bus.watch_alive(token_key(shard.count), self._on_shard_token)]
+        elif store is not None:
             self._take_over(store.open_alerts())
-        self._handles = [bus.subscribe(telemetry.all_satellites("estimate"), self.on_estimate)]
+        self._handles += [bus.subscribe(telemetry.all_satellites("estimate"), self.on_estimate)]
         self._handles += [bus.subscribe(telemetry.all_satellites(kind), self.on_message)
                           for kind in self.pipeline.needs if kind != "estimate"]
         if measure_latency:
@@ -103,7 +124,14 @@ class DiagnoseService:
     def on_message(self, key: str, message: dict, estimate: bool = False):
         """An estimate, or a part of a step the detector joins (sensors, actuators)."""
         arrived = time.perf_counter()
+        taken = []
         with self.lock:
+            if self.membership is not None:
+                satellite = key.split("/")[2]
+                if not self.membership.owns(satellite):
+                    return
+                if satellite not in self.held:
+                    taken = self._take_satellite(satellite)
             samples = self.pipeline.samples
             out = self.pipeline.feed(key, message)
             gap_events = self.watch.saw(message, self.clock()) if estimate else []
@@ -112,7 +140,7 @@ class DiagnoseService:
                                 self.pipeline.samples > samples)
         if estimate:
             self.samples_by_satellite[message["satellite"]] += 1
-        self._emit(gap_events + out.events)
+        self._emit(taken + gap_events + out.events)
         for command in out.commands:
             self._send(command)
         if out.diagnosed is not None:
@@ -133,6 +161,55 @@ class DiagnoseService:
         with self.lock:
             events = self.watch.liveliness(satellite, role, alive, self.clock())
         self._emit(events)
+
+    def _take_satellite(self, satellite: str) -> list[dict]:
+        """Under the lock, sharded: serve `satellite` from now on; the closing events of the
+        operational alerts left open for it."""
+        self.held.add(satellite)
+        rows = [] if self.store is None else \
+            self.store.alerts(satellite=satellite, status="open", limit=1_000_000)[0]
+        sensor = [a for a in rows if a["sensor"] in telemetry.SENSORS]
+        self.pipeline.resume(sensor)
+        log.info("shard %s takes %s over (members %s; %d open alert(s) resumed)",
+                 self.membership.shard, satellite, _listed(self.membership.members),
+                 len(sensor))
+        reason = (f"diagnosis shard {self.membership.shard} took the satellite over; its "
+                  "telemetry watch starts afresh")
+        return [self.pipeline.closing_event(alert, reason) for alert in rows
+                if alert["sensor"] not in telemetry.SENSORS]
+
+    def _on_shard_token(self, key: str, alive: bool):
+        now = self.clock()
+        with self.lock:
+            self.membership.token(key, alive, now)
+            self._update_membership(now)
+
+    def _update_membership(self, now: float):
+        """Under the lock: apply a change of members; release what is no longer owned."""
+        change = self.membership.update(now)
+        if change is None:
+            return
+        before, after = change
+        released = sorted(s for s in self.held if not self.membership.owns(s))
+        for satellite in released:
+            self.held.discard(satellite)
+            self.pipeline.forget(satellite)
+            self.watch.forget(satellite)
+        log.info("shard %s: members %s (were %s)%s", self.membership.shard, _listed(after),
+                 _listed(before), f"; released {', '.join(released)}" if released else "")
+
+    def _abandoned(self) -> list[dict]:
+        """Under the lock, sharded, once `resume_timeout_s` after the start: the closing
+        events of the alerts open for owned satellites that sent nothing since."""
+        self._abandoned_closed = True
+        if self.store is None:
+            return []
+        return [self.pipeline.closing_event(
+                    alert, f"no estimate from {alert['satellite']} within "
+                           f"{self.resume_timeout_s:g} s of the diagnosis restarting")
+                for alert in self.store.open_alerts()
+                if alert["satellite"] not in self.held
+                and self.membership.owns(alert["satellite"])]
 
     def _on_process_alive(self, key: str, alive: bool):
         name, session = key.split("/")[3:5]
@@ -189,9 +266,14 @@ class DiagnoseService:
         now = self.clock()
         stall_s, self._ticked = now - self._ticked, now
         with self.lock:
+            if self.membership is not None:
+                self._update_membership(now)
             events = (self.watch.stalled(stall_s, now) if stall_s >= self.watch.gap_s else [])
             events += self.watch.check(now)
-            if now - self._started > self.resume_timeout_s:
+            if (self.membership is not None and not self._abandoned_closed
+                    and now - self._started > self.resume_timeout_s):
+                events += self._abandoned()
+            if self.membership is None and now - self._started > self.resume_timeout_s:
                 events += [e for sat in list(self.pipeline.satellites)
                            for e in self.pipeline.close_unresumed(
                                sat, f"no estimate from {sat} within {self.resume_timeout_s:g} "
@@ -216,12 +298,15 @@ class DiagnoseService:
             problems = self.watch.problems(now)
             satellites = self.watch.snapshot(now)
             shadow = None if self.shadow is None else self.shadow.label
+            shard = None if self.membership is None else {
+                "shard": str(self.membership.shard),
+                "members": sorted(self.membership.members), "satellites": sorted(self.held)}
         wall_s = time.time()
         for satellite in satellites.values():
             satellite["last_sample_unix_s"] = round(wall_s - satellite["last_sample_age_s"], 3)
         return {"status": "degraded" if problems else "ok", "problems": problems,
                 "session": self.session, "model_version": self.pipeline.model_version,
-                "shadow_version": shadow,
+                "shadow_version": shadow, "shard": shard,
                 "satellites": satellites,
                 "processes": {name: {"alive": bool(sessions)}
                               for name, sessions in sorted(self.processes.items())},
@@ -256,3 +341,7 @@ class DiagnoseService:
                 self.shadow.stop(self.pipeline)
         if self.store is not None:
             self.save_counters()
+
+
+def _listed(members) -> str:
+    return "{" + ", ".join(map(str, sorted(members))) + "}"

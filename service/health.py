@@ -93,6 +93,13 @@ class TelemetryWatch:
             stream.lost_since_s[role] = now_s
         return []
 
+    def forget(self, satellite: str):
+        """Stop watching a satellite (a diagnosis shard released it); what its tokens last
+        said is kept for when it is watched again."""
+        stream = self.streams.pop(satellite, None)
+        if stream is not None:
+            self._alive_early[satellite] = dict(stream.alive)
+
     def check(self, now_s: float) -> list[dict]:
         """The alerts due at `now_s`: a gap that lasted `gap_s`, a process gone for `gap_s`
         (a token can go for an instant while a router reconnects, so it is given the same

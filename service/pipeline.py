@@ -101,6 +101,11 @@ class DiagnosisPipeline:
             sat = self.satellites[satellite] = _Satellite(satellite, self)
         return sat
 
+    def forget(self, satellite: str):
+        """Drop a satellite's state (a diagnosis shard released it; its alerts stay open in
+        the store for the worker that takes it over)."""
+        self.satellites.pop(satellite, None)
+
     def resume(self, open_alerts: list[dict]):
         """Alerts a previous diagnosis left open (store rows); each is taken over when its
         satellite's next estimate arrives."""
