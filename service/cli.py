@@ -426,14 +426,14 @@ def _api(args) -> int:
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
-        sock.bind(("127.0.0.1", args.port))
+        sock.bind((args.host, args.port))
         sock.listen(2048)
     except OSError as exc:
         sock.close()
-        raise UsageError(f"cannot listen on 127.0.0.1:{args.port}: {exc.strerror}; "
+        raise UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}; "
                          "give another --port (0 picks a free one)") from exc
     port = sock.getsockname()[1]
-    url = f"http://127.0.0.1:{port}"
+    url = f"http://{args.host}:{port}"
     version = logs.package_version()
     _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version, url,
                     url, args.db, extra={"version": version, "url": url, "store": args.db})
@@ -826,12 +826,16 @@ def build_parser() -> argparse.ArgumentParser:
     logs.add_argument(node)
     node.set_defaults(handler=_router)
 
-    node = command("api", "HTTP API over the alert store (127.0.0.1)")
+    node = command("api", "HTTP API over the alert store (127.0.0.1 unless --host)")
     node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")
     node.add_argument("--create-db", action="store_true",
                       help="create the alert store if --db does not exist")
     node.add_argument("--port", type=_port, default=8000,
-                      help="TCP port on 127.0.0.1 (0..65535; 0 picks a free one)")
+                      help="TCP port (0..65535; 0 picks a free one)")
+    node.add_argument("--host", default="127.0.0.1",
+                      help="address to listen on; 0.0.0.0 in a container whose port is "
+                           "published (docker/compose.yaml), never on an open network "
+                           "without TLS in front")
     node.add_argument("--token-file",
                       help="bearer token for the mutating endpoints, created (mode 0600) if "
                            "missing; FDIR_API_TOKEN overrides it (default: <db>.token)")
