@@ -83,7 +83,7 @@ class DiagnoseService:
         if shard is not None:
             self._handles += [
                 bus.declare_alive(token_key(shard.count, shard.index, self.session)),
-                bus.watch_alive(token_key(shard.count), self._on_shard_token)]
+                bus.watch_alive(token_key("*"), self._on_shard_token)]
         elif store is not None:
             self._take_over(store.open_alerts())
         self._handles += [bus.subscribe(telemetry.all_satellites("estimate"), self.on_estimate)]
@@ -179,6 +179,13 @@ class DiagnoseService:
                 if alert["sensor"] not in telemetry.SENSORS]
 
     def _on_shard_token(self, key: str, alive: bool):
+        count = key.split("/")[-3]
+        if count != str(self.membership.shard.count):
+            if alive:
+                log.warning("a diagnosis runs as one of %s shards (token %s) beside this one "
+                            "of %d: give every worker the same N, or satellites are served "
+                            "twice or missed", count, key, self.membership.shard.count)
+            return
         now = self.clock()
         with self.lock:
             self.membership.token(key, alive, now)

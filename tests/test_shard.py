@@ -141,6 +141,12 @@ def test_the_survivor_takes_a_stopped_workers_satellites_over_and_resumes_its_al
         assert events[-1]["session"] == sessions[0]
         assert {e["alert_id"] for e in events} == {opened[0]["alert_id"]}
         assert [a["id"] for a in store.open_alerts()] == [opened[0]["alert_id"]]
+        # a worker of another shard count is refused a say in the membership
+        stray = bus.declare_alive(token_key(3, 2, "stray"))
+        clock.now_s += 10.0
+        workers[0].tick()
+        assert workers[0].membership.members == {1}
+        stray.close()
     finally:
         for w in workers:
             w.close()
