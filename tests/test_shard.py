@@ -2,7 +2,8 @@
 BLAKE2b as documented) gives every satellite to exactly one shard and moves only a removed
 member's satellites; the membership rule's timing; two DiagnoseService workers on one bus and
 one SQLite store split the satellites, and the survivor of a worker that stops takes its
-satellites over with their open alert resumed, not opened again; bad --shard input."""
+satellites over with their open alert resumed, not opened again, and gives them back (and
+only them) when it returns; bad --shard input."""
 
 from __future__ import annotations
 
@@ -147,6 +148,22 @@ def test_the_survivor_takes_a_stopped_workers_satellites_over_and_resumes_its_al
         workers[0].tick()
         assert workers[0].membership.members == {1}
         stray.close()
+
+        # shard 2 comes back: exactly its satellites move back, its alert resumed again
+        workers.append(DiagnoseService(bus, store, shard=Shard(2, 2), takeover_s=3.0,
+                                       clock=clock, measure_latency=False))
+        assert workers[0].held == set(first)  # released at once, before any message
+        for s in satellites:
+            diagnosed[s].clear()
+        step(3)
+        for s in satellites:
+            assert set(diagnosed[s]) == {sessions[0] if s in first else workers[2].session}, s
+        events = [e for e in store.events()
+                  if e["satellite"] == faulty and e["sensor"] == "sun_sensor"]
+        assert [e["event"] for e in events if e["event"] != "updated"] == \
+            ["opened", "resumed", "resumed"]
+        assert events[-1]["session"] == workers[2].session
+        assert {e["alert_id"] for e in events} == {opened[0]["alert_id"]}
     finally:
         for w in workers:
             w.close()
