@@ -41,5 +41,4 @@ WORKDIR /var/lib/fdir
 RUN fdir simulate --duration-s 20 --fdir innovation-chi2 --recovery reset --quiet >/dev/null \
     && fdir simulate --duration-s 20 --quiet >/dev/null
 EXPOSE 7447 8000
-ENTRYPOINT []
 CMD ["fdir", "--help"]

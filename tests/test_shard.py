@@ -168,3 +168,33 @@ def test_the_survivor_takes_a_stopped_workers_satellites_over_and_resumes_its_al
         for w in workers:
             w.close()
         store.close()
+
+
+def test_a_shard_closes_the_open_alerts_of_its_own_satellites_that_never_come_back(tmp_path):
+    bus, clock = InMemoryBus(), _Clock()
+    store = AlertStore(tmp_path / "alerts.db")
+    mine = next(s for s in (f"sat-{i}" for i in range(20)) if owner(s, [1, 2]) == 1)
+    theirs = next(s for s in (f"sat-{i}" for i in range(20)) if owner(s, [1, 2]) == 2)
+    # a previous diagnosis left an alert open on each
+    previous = DiagnoseService(bus, store, measure_latency=False)
+    for k in range(3):
+        for s in (mine, theirs):
+            bus.publish(telemetry.key(s, "estimate"), estimate(s, k, "est", "sat", "sun_sensor"))
+    previous.close()
+    assert sorted(a["satellite"] for a in store.open_alerts()) == sorted([mine, theirs])
+    workers = [DiagnoseService(bus, store, shard=Shard(i, 2), resume_timeout_s=60.0,
+                               clock=clock, measure_latency=False) for i in (1, 2)]
+    try:
+        clock.now_s += 59.0
+        workers[0].tick()
+        assert len(store.open_alerts()) == 2
+        clock.now_s += 2.0
+        workers[0].tick()
+        assert [a["satellite"] for a in store.open_alerts()] == [theirs]
+        closed = store.alerts(satellite=mine)[0][0]
+        assert closed["close_reason"] == (f"no estimate from {mine} within 60 s of the "
+                                          "diagnosis restarting")
+    finally:
+        for w in workers:
+            w.close()
+        store.close()
