@@ -200,3 +200,28 @@ def test_a_router_config_that_cannot_be_used_is_one_line_and_exit_2(tmp_path):
                         f"tcp/127.0.0.1:{zenoh_io.free_port()}", "--cfg",
                         f'transport/auth/usrpwd/dictionary_file:"{tmp_path / "none.txt"}"'))
     one_line_error(fdir("router", "--cfg", "mode"), "--cfg", "JSON5")
+
+
+def test_the_api_listens_on_the_host_it_is_given(tmp_path):
+    """What the compose file's `--host 0.0.0.0` relies on, shown with another loopback
+    address: the API answers there and not on 127.0.0.1."""
+    import httpx
+
+    api = subprocess.Popen([FDIR, "api", "--db", tmp_path / "a.db", "--create-db", "--host",
+                            "127.0.0.2", "--port", "0", "--log-format", "json"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        started = json.loads(api.stderr.readline())  # the first line: bound and listening
+        url = started["url"]
+        assert url.startswith("http://127.0.0.2:")
+        until(lambda: httpx.get(f"{url}/health", timeout=5).status_code in (200, 503), 30,
+              "the API answering")
+        with pytest.raises(httpx.ConnectError):
+            httpx.get(url.replace("127.0.0.2", "127.0.0.1") + "/health", timeout=5)
+    finally:
+        api.send_signal(signal.SIGTERM)
+        try:
+            api.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            api.kill()
+            api.wait(timeout=5)
