@@ -23,6 +23,10 @@ COPY examples/scenarios examples/scenarios
 RUN /opt/fdir/bin/pip install . && /opt/fdir/bin/fdir --version
 
 FROM python:${PYTHON_VERSION}-slim AS runtime
+# the OpenMP runtime, for a dependency the build stage compiled from source with it
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libgomp1 \
+    && rm -rf /var/lib/apt/lists/*
 RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/fdir --create-home fdir
 COPY --from=build /opt/fdir /opt/fdir
 COPY examples/scenarios /opt/fdir/scenarios
