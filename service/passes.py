@@ -223,6 +223,8 @@ def read_dataset(dataset_dir: str | Path, scenarios=None, seeds=None,
     jobs = max(1, min(jobs, len(chosen)))
     if jobs == 1:
         return [read_pass(f, e) for f, e in zip(files, chosen)]
-    # spawned, not forked: the caller may hold onnxruntime's or numba's threads
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+    # forked: a spawned reader would import the caller's main module again, which a script
+    # without a __main__ guard cannot bear; a reader only parses files, so the threads the
+    # caller may hold (onnxruntime's, numba's) are never needed in it
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork")) as pool:
         return list(pool.map(read_pass, files, chosen))
