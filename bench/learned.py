@@ -4,10 +4,11 @@ persistence rule, alert machine, exclusions, the estimator's recovery).
 
 Datasets flown (or reused): the anomaly scenarios with seeds 1..S, flown with the oracle in
 the loop (`fdir dataset --fdir oracle`: the estimate stays healthy, as a working diagnosis
-keeps it) and without FDIR, and one long anomaly-free pass with a seed no other pass has.
-Each pair is trained on seeds 1..S-1 of the --train dataset (validation S-1, `fdir train`'s
-split by seed and epoch). Held out: seed S of every scenario, each pass flown again with the
-diagnosis in the loop (`fdir evaluate --closed-loop`, its `in_loop` figures: recorded
+keeps it) and, to train on them (--train free), without FDIR, and one long anomaly-free pass
+with a seed no other pass has.
+Each pair is trained on seeds 1..S of the --train dataset (validation S, `fdir train`'s
+split by seed and epoch). Held out: seeds S+1..S+H of every scenario, flown as the training
+passes into a dataset of their own, each pass flown again with the diagnosis in the loop (`fdir evaluate --closed-loop`, its `in_loop` figures: recorded
 innovations would carry the recording's exclusions), and the long nominal pass, scored as
 recorded (anomaly-free and without FDIR, it holds nothing a diagnosis would have changed but
 its own false exclusions). One table: event-wise F0.5 (ESA-ADB corrected), channel-aware
@@ -15,10 +16,10 @@ isolation F0.5, median detection delay, recall of the panel dipole and of the bi
 false alerts per 30 anomaly-free orbits, mean attitude error in the loop, streaming
 samples/s, training seconds.
 
-    python bench/learned.py [--seeds 6] [--orbits 1] [--nominal-orbits 30] [--jobs 2]
+    python bench/learned.py [--seeds 5] [--held-out-seeds 4] [--orbits 1] [--nominal-orbits 30] [--jobs 2]
                             [--detectors ...] [--isolators random-forest] [--train oracle]
                             [--oracle-delay-steps 5]
-                            [--features nis,window] [--persistence 3/5] [--max-error-deg X]
+                            [--features nis,window] [--persistence auto] [--max-error-deg X]
 """
 
 from __future__ import annotations
@@ -72,14 +73,15 @@ def _figures(held_out: dict, error: dict, nominal: dict) -> list:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenarios", nargs="+", default=[_scenario(s) for s in SCENARIOS])
-    parser.add_argument("--seeds", type=int, default=6)
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--held-out-seeds", type=int, default=4)
     parser.add_argument("--orbits", type=float, default=1.0)
     parser.add_argument("--nominal-orbits", type=float, default=30.0)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--detectors", nargs="+", default=sorted(DETECTORS))
     parser.add_argument("--isolators", nargs="+", default=["random-forest"])
     parser.add_argument("--features", default="nis,window")
-    parser.add_argument("--persistence", default="3/5")
+    parser.add_argument("--persistence", default="auto")
     parser.add_argument("--detector-params", default="{}",
                         help="JSON hyper-parameters given to every detector that takes them")
     parser.add_argument("--train", choices=("oracle", "free"), default="oracle",
@@ -95,13 +97,17 @@ def main(argv=None):
     data = _fly(out / f"oracle{late}-{args.seeds}x{args.orbits:g}", args.scenarios, args.seeds,
                 args.orbits, args.jobs, fdir="oracle", oracle_delay_steps=late)
     free = _fly(out / f"free-{args.seeds}x{args.orbits:g}", args.scenarios, args.seeds,
-                args.orbits, args.jobs)
+                args.orbits, args.jobs) if args.train == "free" else None
+    held_out = _fly(out / f"heldout{late}-{args.seeds + 1}to{args.seeds + args.held_out_seeds}",
+                    args.scenarios, args.held_out_seeds, args.orbits, args.jobs,
+                    first_seed=args.seeds + 1, fdir="oracle", oracle_delay_steps=late)
     nominal = _fly(out / f"nominal-{args.nominal_orbits:g}", [_scenario("nominal")], 1,
                    args.nominal_orbits, 1, first_seed=NOMINAL_SEED)
     features = [f for f in args.features.split(",") if f]
-    persistence = tuple(int(v) for v in args.persistence.split("/"))
+    persistence = None if args.persistence == "auto" else \
+        tuple(int(v) for v in args.persistence.split("/"))
     extra = json.loads(args.detector_params)
-    held_out, training_seeds = [args.seeds], list(range(1, args.seeds))
+    training_seeds = list(range(1, args.seeds + 1))
     rows, baseline = [], None
     for detector in args.detectors:
         for isolator in args.isolators:
@@ -116,7 +122,7 @@ def main(argv=None):
                   detector_params=accepted or None, max_error_deg=args.max_error_deg,
                   quiet=True)
             trained_s = time.perf_counter() - started
-            summary = evaluate(bundle, data, seeds=held_out, baseline=baseline is None,
+            summary = evaluate(bundle, held_out, baseline=baseline is None,
                                quiet=True, closed_loop_recovery="reset")
             quiet = evaluate(bundle, nominal, baseline=baseline is None, quiet=True)
             if baseline is None:
@@ -133,12 +139,13 @@ def main(argv=None):
               "error deg (mean)", "samples/s", "training s"]
     rows.append(["innovation-chi2 (the service's baseline)", "-", *_figures(*baseline), "-"])
     without = summary["attitude_error_deg"]["without_fdir"]["mean"]
-    index = json.loads((data / "index.json").read_text())["passes"]
-    samples = sum(p["steps"] for p in index if p["seed"] in held_out)
+    samples = sum(p["steps"] for p in json.loads((held_out / "index.json").read_text())
+                  ["passes"])
     quiet_samples = sum(p["steps"] for p in json.loads((nominal / "index.json").read_text())
                         ["passes"])
     print(f"trained on seeds {training_seeds[0]}-{training_seeds[-1]} (validation "
-          f"{training_seeds[-1]}), held out: seed {args.seeds}, {samples} samples of "
+          f"{training_seeds[-1]}), held out: seeds {args.seeds + 1}-{args.seeds + args.held_out_seeds}, "
+          f"{samples} samples of "
           f"{len(args.scenarios)} scenarios, and {args.nominal_orbits:g} anomaly-free orbits "
           f"({quiet_samples} samples, seed {NOMINAL_SEED}); features {args.features}, "
           f"persistence {args.persistence}, detector parameters {extra or 'default'}, trained "

@@ -567,12 +567,14 @@ _NON_NEGATIVE_FLOAT = _number(float, zero=True)
 _NON_NEGATIVE_INT = _number(int, zero=True)
 
 
-def _persistence(text: str) -> tuple[int, int]:
-    """An argparse type: K/N with 1 <= K <= N."""
+def _persistence(text: str) -> tuple[int, int] | None:
+    """An argparse type: K/N with 1 <= K <= N, or auto (None)."""
+    if text == "auto":
+        return None
     try:
         k, n = (int(v) for v in text.split("/"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not K/N (e.g. 3/5)") from None
+        raise argparse.ArgumentTypeError(f"{text!r} is not K/N (e.g. 3/5) or auto") from None
     if not 1 <= k <= n:
         raise argparse.ArgumentTypeError(f"{text}: K/N needs 1 <= K <= N")
     return k, n
@@ -915,9 +917,11 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--seeds", type=int, nargs="+",
                       help="use the passes of these seeds only (default: every pass), so that "
                            "others stay held out for `fdir evaluate`")
-    node.add_argument("--persistence", type=_persistence, default=(3, 5), metavar="K/N",
+    node.add_argument("--persistence", type=_persistence, default="auto", metavar="K/N|auto",
                       help="the bundle alarms once its detector has found K of the last N "
-                           "samples anomalous")
+                           "samples anomalous; auto (the default): the calibration chooses "
+                           "1/1, 2/3 or 3/5 for the best event-wise F0.5 on the validation "
+                           "passes, then the shortest delay (3/5 without calibration)")
     node.add_argument("--no-calibrate", action="store_true",
                       help="keep the detector's fitted threshold (by default it is chosen "
                            "for the best event-wise F0.5 on the validation passes)")

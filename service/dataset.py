@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 import multiprocessing
 import signal
 from dataclasses import dataclass
@@ -48,15 +49,25 @@ class PassPlan:
     oracle_delay_steps: int = 0
 
 
+EPOCH_STRIDE = (math.sqrt(5.0) - 1.0) / 2.0
+"""The year fraction a dataset's epochs move by per first seed: the golden ratio's, so that
+the shifts of first seeds never repeat (Weyl's equidistribution)."""
+
+
 def plan(scenarios: list[str], seeds: int, orbits: float | None = None, fdir: str | None = None,
          recovery: str = "reset", first_seed: int = 1,
          oracle_delay_steps: int = 0) -> list[PassPlan]:
-    """Every scenario with seeds first_seed .. first_seed + N - 1; pass i of P starts i/P of a
-    year after its scenario's epoch (whole seconds)."""
+    """Every scenario with seeds first_seed .. first_seed + N - 1; pass i of P starts
+    (i/P + (first_seed - 1) x EPOCH_STRIDE) of a year (modulo one) after its scenario's epoch,
+    in whole seconds: a dataset flown from a later first seed, to be held out, starts at
+    another point of the year, so that no pass of it shares an epoch with one of a dataset
+    from seed 1, whatever their sizes (i/P and j/Q both start at 0)."""
     combos = [(s, seed) for s in scenarios for seed in range(first_seed, first_seed + seeds)]
     total = len(combos)
+    shift = (first_seed - 1) * EPOCH_STRIDE
     return [PassPlan(index=i, scenario=str(s), seed=seed,
-                     epoch_offset_s=float(round(i / total * YEAR_DAYS * 86400.0)),
+                     epoch_offset_s=float(round((i / total + shift) % 1.0
+                                                * YEAR_DAYS * 86400.0)),
                      orbits=orbits, file=f"pass-{i:04d}.mcap", fdir=fdir, recovery=recovery,
                      oracle_delay_steps=oracle_delay_steps)
             for i, (s, seed) in enumerate(combos)]

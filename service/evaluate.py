@@ -281,11 +281,14 @@ def score(passes, outputs, periods_s: dict) -> dict:
     return summary
 
 
-def _seen_in_training(card: dict, passes) -> list[str]:
-    """The passes the bundle was trained on: same scenario, seed and epoch (one simulation)."""
-    trained = {(Path(d["scenario"]).stem, d["seed"], d["epoch"])
-               for d in card.get("training", {}).get("training", {}).get("passes", [])}
-    return [p.file for p in passes if (Path(p.scenario).stem, p.seed, p.epoch) in trained]
+def _seen_in_training(card: dict, passes) -> tuple[list[str], list[str]]:
+    """The passes the bundle was trained on (same scenario, seed and epoch: one simulation),
+    and the others that share an epoch with a training pass (the geometry it learned)."""
+    trained = card.get("training", {}).get("training", {}).get("passes", [])
+    same = {(Path(d["scenario"]).stem, d["seed"], d["epoch"]) for d in trained}
+    epochs = {d["epoch"] for d in trained}
+    seen = [p.file for p in passes if (Path(p.scenario).stem, p.seed, p.epoch) in same]
+    return seen, [p.file for p in passes if p.epoch in epochs and p.file not in seen]
 
 
 def _timed(block: dict, samples: int, elapsed_s: float) -> dict:
@@ -411,11 +414,16 @@ def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
                             + (f" with seeds {sorted(seeds)}" if seeds else ""))
     clean = [p for p in passes if not p.anomalous.any()]
     periods = orbit_periods_s(clean, orbit_period_s)
-    seen = _seen_in_training(loaded.card, passes)
+    seen, sharing = _seen_in_training(loaded.card, passes)
     if seen:
         log.warning("evaluate: %d of %d passes were in the bundle's training data (%s); "
                     "choose held-out seeds with --seeds", len(seen), len(passes),
                     ", ".join(seen[:3]) + (" ..." if len(seen) > 3 else ""))
+    if sharing:
+        log.warning("evaluate: %d of %d passes share an epoch with a training pass (%s); "
+                    "fly held-out passes with another first seed (fdir dataset --first-seed)",
+                    len(sharing), len(passes),
+                    ", ".join(sharing[:3]) + (" ..." if len(sharing) > 3 else ""))
     samples = int(sum(len(p) for p in passes))
     outputs, baseline_outputs = [], []
     # no bar where stderr is not a terminal, and none left behind: an error stays one line
@@ -440,7 +448,8 @@ def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
                         (dataset_dir / "index.json").read_bytes()).hexdigest(),
                     "passes": len(passes), "seeds": sorted({p.seed for p in passes}),
                     "scenarios": sorted({Path(p.scenario).stem for p in passes}),
-                    "passes_seen_in_training": seen},
+                    "passes_seen_in_training": seen,
+                    "passes_sharing_a_training_epoch": sharing},
         **_timed(score(passes, outputs, periods), samples, elapsed_s),
     }
     f05 = summary["event"]["f05"]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from fdir.models import bundle
 from fdir.models.detectors import DETECTORS
 from fdir.models.features import FeatureSpec, FittedFeatures, targets
 from fdir.models.isolators import ISOLATORS
-from fdir.models.scoring import EventCounts, event_counts, event_scores
+from fdir.models.scoring import EventCounts, detection_delays_s, event_counts, event_scores
 from fdir.models.served import persistent
 from fdir.telemetry import SENSORS
 
@@ -75,44 +76,59 @@ def sample_metrics(truth: np.ndarray, predicted: np.ndarray) -> dict:
 
 
 CALIBRATION_QUANTILES = (0.9, 0.95, 0.99, 0.995, 0.999, 0.9995, 0.9999)
+PERSISTENCE_CHOICES = ((1, 1), (2, 3), (3, 5))
+"""The persistence rules `fdir train --persistence auto` chooses from, quickest first."""
+DEFAULT_PERSISTENCE = (3, 5)
+"""The rule of a bundle whose persistence is not calibrated (auto without calibration, or a
+stateful detector)."""
 
 
-def calibrate(features: FittedFeatures, detector, passes, persistence) -> dict | None:
-    """Choose a stateless detector's threshold for its persistent alarms (`persistent`) on
-    `passes`, the validation passes: among the fitted threshold and the high quantiles of the
-    detector's scores on their anomaly-free steps (those above the fitted one), the one with
-    the best event-wise F0.5 (ESA-ADB corrected, models/scoring.py; false alarm runs cost
-    precision, and the time alarmed outside events costs it again), the lowest on a tie.
-    Returns what was done, None for a stateful detector (the χ² test keeps its own rule)."""
+def calibrate(features: FittedFeatures, detector, passes, persistences) -> dict | None:
+    """Choose a stateless detector's threshold, and its persistence rule among
+    `persistences` ((k, n) pairs, `persistent`), on `passes`, the validation passes: among
+    the fitted threshold and the high quantiles of the detector's scores on their anomaly-free
+    steps (those above the fitted one), the pair with the best event-wise F0.5 (ESA-ADB
+    corrected, models/scoring.py; false alarm runs cost precision, and the time alarmed
+    outside events costs it again); on a tie the one with the shortest median detection
+    delay, then the earlier rule, then the lowest threshold. Returns what was done (with the
+    `persistence` chosen), None for a stateful detector (the χ² test keeps its own rule)."""
     if getattr(detector, "stateful", False) or not hasattr(detector, "threshold_"):
         return None
-    scores = [(detector.score(features.table(p)[0]), p.anomalous) for p in passes]
+    scores = [(detector.score(features.table(p)[0]), p) for p in passes]
 
-    def counts(threshold) -> EventCounts:
-        total = EventCounts()
-        for score, anomalous in scores:
-            total += event_counts(anomalous, persistent(score > threshold, *persistence))
-        return total
+    def tried(threshold, persistence) -> tuple[EventCounts, float]:
+        total, delays = EventCounts(), []
+        for score, p in scores:
+            alarms = persistent(score > threshold, *persistence)
+            total += event_counts(p.anomalous, alarms)
+            delays.extend(detection_delays_s(p.anomalous, alarms, p.t_s))
+        return total, float(np.median(delays)) if delays else math.inf
 
     fitted = float(detector.threshold_)
-    nominal = np.concatenate([score[~anomalous] for score, anomalous in scores])
-    candidates = [fitted] + sorted(q for q in set(np.quantile(nominal, CALIBRATION_QUANTILES)
+    nominal = np.concatenate([score[~p.anomalous] for score, p in scores])
+    thresholds = [fitted] + sorted(q for q in set(np.quantile(nominal, CALIBRATION_QUANTILES)
                                                   .tolist()) if q > fitted) \
         if nominal.size else [fitted]
-    tried = [(t, counts(t)) for t in candidates]
-    f05 = [event_scores(c)["f05"] or 0.0 for _, c in tried]
-    best = int(np.argmax(f05))  # the first of the best: the lowest threshold
-    detector.threshold_ = float(tried[best][0])
+    results = [(persistence, t, *tried(t, persistence))
+               for persistence in persistences for t in thresholds]
+    f05 = [event_scores(c)["f05"] or 0.0 for _, _, c, _ in results]
+    best = min(range(len(results)), key=lambda i: (-f05[i], results[i][3], i))
+    persistence, detector.threshold_, counts, delay_s = results[best]
+    first = results[:len(thresholds)]  # the first rule's, at the fitted threshold first
     return {"rule": "of the fitted threshold and the validation passes' anomaly-free score "
-                    f"quantiles {list(CALIBRATION_QUANTILES)} above it, the best event-wise "
-                    "F0.5 there (with the persistence rule), the lowest on a tie",
-            "threshold_fitted": fitted, "threshold": detector.threshold_,
+                    f"quantiles {list(CALIBRATION_QUANTILES)} above it, and of the persistence "
+                    f"rules {[list(r) for r in persistences]}, the best event-wise F0.5 there, "
+                    "then the shortest median detection delay, the earlier rule and the lowest "
+                    "threshold",
+            "threshold_fitted": fitted, "threshold": float(detector.threshold_),
+            "persistence": list(persistence),
             "f05": {"fitted": f05[0], "calibrated": f05[best]},
-            "false_alarms": {"fitted": tried[0][1].false_alarms,
-                             "calibrated": tried[best][1].false_alarms},
-            "events_detected": {"fitted": tried[0][1].detected,
-                                "calibrated": tried[best][1].detected,
-                                "events": tried[best][1].events}}
+            "delay_median_s": {"fitted": None if math.isinf(first[0][3]) else first[0][3],
+                               "calibrated": None if math.isinf(delay_s) else delay_s},
+            "false_alarms": {"fitted": first[0][2].false_alarms,
+                             "calibrated": counts.false_alarms},
+            "events_detected": {"fitted": first[0][2].detected, "calibrated": counts.detected,
+                                "events": counts.events}}
 
 
 def _describe(passes) -> dict:
@@ -156,17 +172,18 @@ def validate(features: FittedFeatures, detector, isolator, passes) -> dict:
 def train(dataset_dir, detector: str, isolator: str, out_dir,
           features=("lof", "regression", "nis"), validation_seeds=None,
           detector_params: dict | None = None, isolator_params: dict | None = None,
-          persistence: tuple[int, int] = (1, 1), seeds=None,
+          persistence: tuple[int, int] | None = (1, 1), seeds=None,
           max_error_deg: float | None = None, calibrated: bool = True,
           quiet: bool = False, jobs: int = 1) -> dict:
     """Fit features, detector and isolator on a dataset (its passes of `seeds`, default all)
     and write a bundle that alarms on `persistence` = (k, n): k anomalous verdicts of the
-    last n; returns its card. With `max_error_deg`, the detector and the isolator learn from
+    last n (None: the calibration chooses among PERSISTENCE_CHOICES); returns its card. With `max_error_deg`, the detector and the isolator learn from
     the steps whose estimate is within that angle of the truth only: once an anomaly has made
     the estimate diverge (a pass flown without FDIR), every innovation is large, the anomaly
     active or not, and those steps describe a lost filter rather than the anomaly. With
-    `calibrated`, the detector's threshold is then chosen for the best event-wise F0.5 on the
-    validation passes (`calibrate`). `jobs` processes read the passes."""
+    `calibrated`, the detector's threshold (and a persistence None) is then chosen for the best
+    event-wise F0.5 on the validation passes (`calibrate`). `jobs` processes read the
+    passes."""
     if detector not in DETECTORS:
         raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
     if isolator not in ISOLATORS:
@@ -177,9 +194,10 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         isolator_model = ISOLATORS[isolator](**(isolator_params or {}))
     except (TypeError, ValueError) as exc:
         raise TrainError(str(exc)) from None
-    k, n = persistence
-    if not 1 <= k <= n:
-        raise TrainError(f"persistence {k}/{n}: give k/n with 1 <= k <= n")
+    choices = PERSISTENCE_CHOICES if persistence is None else (tuple(persistence),)
+    for k, n in choices:
+        if not 1 <= k <= n:
+            raise TrainError(f"persistence {k}/{n}: give k/n with 1 <= k <= n")
     if detector == "innovation-chi2" and "nis" not in spec.features:
         # known before the passes are read: refused at once, in one line
         raise TrainError("the innovation-chi2 detector needs the nis features: add nis to "
@@ -235,8 +253,10 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         done("isolator")
 
         stage("validate")
-        calibration = calibrate(fitted, detector_model, validation, (k, n)) \
+        calibration = calibrate(fitted, detector_model, validation, choices) \
             if calibrated else None
+        k, n = calibration["persistence"] if calibration else \
+            choices[0] if len(choices) == 1 else DEFAULT_PERSISTENCE
         metrics = validate(fitted, detector_model, isolator_model, validation)
         done("validate")
 

@@ -21,6 +21,20 @@ def test_plan_spreads_epochs_over_the_year_and_varies_seeds():
     assert len({p.file for p in passes}) == 6
 
 
+def test_a_dataset_from_a_later_first_seed_shares_no_epoch_with_one_from_seed_1():
+    """Held-out passes flown apart (`--first-seed`) must not share a training pass's
+    geometry: with i/P of a year alone, pass 0 of every dataset would start at the epoch."""
+    training = plan(["a.toml", "b.toml"], seeds=5)
+    assert [p.epoch_offset_s for p in training] == \
+        [float(round(i / 10 * 365.25 * 86400)) for i in range(10)]  # seed 1: as before
+    for first_seed, seeds in ((6, 4), (7, 4), (6, 5), (11, 2)):
+        held_out = plan(["a.toml", "b.toml"], seeds=seeds, first_seed=first_seed)
+        gaps_days = [abs(a.epoch_offset_s - b.epoch_offset_s) / 86400
+                     for a in held_out for b in training]
+        assert min(gaps_days) > 0.5, (first_seed, seeds)
+        assert all(0 <= p.epoch_offset_s < 365.25 * 86400 for p in held_out)
+
+
 def test_dataset_writes_one_labelled_mcap_per_pass_and_an_index(tmp_path):
     out = tmp_path / "data"
     done = subprocess.run(

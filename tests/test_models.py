@@ -373,6 +373,50 @@ def test_a_bundle_replaces_the_one_before_and_nothing_else(fitted, tables, tmp_p
     assert (other / "notes.txt").read_text() == "mine"
 
 
+def test_auto_persistence_is_the_rule_of_the_best_validation_f05_then_delay(dataset, passes,
+                                                                           tmp_path):
+    """`--persistence auto`: the calibration tries every rule of PERSISTENCE_CHOICES with every
+    candidate threshold; the bundle alarms on the pair of the best event-wise F0.5 on the
+    validation passes, the shortest median delay among those."""
+    from fdir.models.scoring import detection_delays_s, event_counts, event_scores
+    from fdir.models.served import persistence, persistent
+    from fdir.service.train import CALIBRATION_QUANTILES, PERSISTENCE_CHOICES
+
+    options = dict(features=["nis", "window"], quiet=True,
+                   detector_params={"n_estimators": 10, "min_samples_leaf": 1})
+    train(dataset, "random-forest", "decision-tree", tmp_path / "loose", calibrated=False,
+          persistence=(1, 1), **options)
+    card = train(dataset, "random-forest", "decision-tree", tmp_path / "auto", persistence=None,
+                 **options)
+    calibration = card["training"]["calibration"]
+    assert card["decision"]["persistence"] == calibration["persistence"]
+    assert tuple(calibration["persistence"]) in PERSISTENCE_CHOICES
+    _, validation, _ = split(passes)
+    loose = bundle.load(tmp_path / "loose")
+    scores = [(loose.detector.score(loose.features.table(p)[0]), p) for p in validation]
+
+    def figures(threshold, k, n):
+        total, delays = None, []
+        for score, p in scores:
+            alarms = persistent(score > threshold, k, n)
+            counts = event_counts(p.anomalous, alarms)
+            total = counts if total is None else total + counts
+            delays.extend(detection_delays_s(p.anomalous, alarms, p.t_s))
+        return event_scores(total)["f05"] or 0.0, np.median(delays) if delays else np.inf
+
+    nominal = np.concatenate([s[~p.anomalous] for s, p in scores])
+    thresholds = [0.5] + sorted(q for q in set(np.quantile(nominal, CALIBRATION_QUANTILES))
+                                if q > 0.5)
+    tried = {(rule, t): figures(t, *rule) for rule in PERSISTENCE_CHOICES for t in thresholds}
+    best = max(tried.values(), key=lambda fd: (fd[0], -fd[1]))
+    chosen = bundle.load(tmp_path / "auto")
+    assert persistence(chosen.card) == tuple(calibration["persistence"])
+    # the chosen pair scores the best (ONNX scores here, scikit-learn's there: 1e-6 apart)
+    assert figures(chosen.detector.threshold_, *calibration["persistence"]) == best
+    assert calibration["f05"]["calibrated"] == best[0]
+    assert calibration["delay_median_s"]["calibrated"] == best[1]
+    assert best[0] > 0
+
 def test_calibration_chooses_the_threshold_of_the_best_validation_f05(dataset, passes,
                                                                      tmp_path):
     from fdir.models.scoring import event_counts, event_scores
