@@ -209,6 +209,14 @@ SCHEMAS = {
                                       "commands have been answered (lock-step pacing)", {
         "source": _SOURCE,
         "commands": {"type": "integer", "minimum": 0},
+    }, optional={
+        "statistic": {"type": "object", "propertyNames": _SENSOR_NAME,
+                      "additionalProperties": {"type": "number"},
+                      "description": "the detector's statistic of each sensor tested"},
+        "threshold": {"type": "number", "description": "the statistic's alarm threshold"},
+        "features": {"type": "object", "additionalProperties": {"type": "number"},
+                     "description": "the features the detector names (a learned bundle's "
+                                    "lof, savma)"},
     }),
 }
 SCHEMAS["command/exclude"] = {

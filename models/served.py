@@ -27,6 +27,8 @@ from .bundle import Bundle, load
 THRESHOLD = 0.5
 NEEDS = ("sensors", "actuators", "estimate")
 DEFAULT_PERSISTENCE = (1, 1)
+NAMED_FEATURES = {"lof": "lof", "regression_savma": "savma"}
+"""Feature columns a served bundle reports with each decision (`features`), by column."""
 
 
 def persistence(card: dict) -> tuple[int, int]:
@@ -56,6 +58,9 @@ class ServedBundle:
         self.k, n = persistence(bundle.card)
         self._recent = deque(maxlen=n)
         self.verdict = None  # the detector's verdict of the last step
+        self._named = [(i, NAMED_FEATURES[c]) for i, c in enumerate(bundle.features.names)
+                       if c in NAMED_FEATURES]
+        self.features: dict[str, float] = {}
         bundle.detector.reset()
 
     @classmethod
@@ -84,6 +89,7 @@ class ServedBundle:
     def update(self, step: dict) -> Decision:
         estimate = step["estimate"]
         row = self.stream.update(step["sensors"], step["actuators"], estimate)
+        self.features = {name: float(row[i]) for i, name in self._named}
         verdict = self.verdict = self.bundle.detector.step(row)
         self._recent.append(verdict.anomalous)
         tested = [s for s in SENSORS

@@ -17,6 +17,7 @@ or repeated gets a `diagnosed` watermark, which lock-step satellites wait for.
 from __future__ import annotations
 
 import logging
+import sys
 import uuid
 from collections import Counter
 from dataclasses import dataclass, field
@@ -53,6 +54,23 @@ class _Satellite:
         self.source_session: str | None = None
         self.estimator_session: str | None = None
         self.resumed: list[dict] = []
+
+
+def _finite(value: float) -> float:
+    """JSON has no infinity: a value beyond every double is written as the largest."""
+    return max(-sys.float_info.max, min(float(value), sys.float_info.max))
+
+
+def _scores(decision, detector) -> dict:
+    """What a `diagnosed` watermark says of its decision, for the dashboard: the detector's
+    statistic per sensor tested and the threshold, and the features a detector names
+    (`features`, a learned bundle's LOF and SAVMA); a NaN is left out."""
+    body = {"statistic": {s: _finite(v) for s, v in decision.statistic.items() if v == v},
+            "threshold": _finite(decision.threshold)}
+    features = getattr(detector, "features", None)
+    if features:
+        body["features"] = {name: _finite(v) for name, v in features.items() if v == v}
+    return body
 
 
 class DiagnosisPipeline:
@@ -188,7 +206,8 @@ class DiagnosisPipeline:
         out.events = [self._stamp(message, "alerts", e) for e in out.events]
         out.commands = sat.exclusions.reconcile(message, sat.machine.wanted(),
                                                 sat.detector.model_version)
-        out.diagnosed = self._stamp(message, "diagnosed", {"commands": len(out.commands)})
+        out.diagnosed = self._stamp(message, "diagnosed", {"commands": len(out.commands),
+                                                           **_scores(decision, sat.detector)})
         return out
 
     def on_reply(self, command: dict, reply: dict | None):
