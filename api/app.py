@@ -4,7 +4,7 @@ commands, acknowledgement, Prometheus metrics, and the model registry (`/models`
 diagnosis process writes.
 
 `create_app(db_path, token=None, token_file=None, create=False, stale_after_s=5.0,
-registry_root=None, max_bundle_bytes=64 MiB)`:
+registry_root=None, max_bundle_bytes=64 MiB, bus=None)`:
 
 - the store at `db_path` must exist unless `create` (a mistyped path is refused with
   `fdir.service.store.StoreMissing`, a FileNotFoundError);
@@ -22,6 +22,9 @@ registry_root=None, max_bundle_bytes=64 MiB)`:
   the problems (see `fdir.api.health`);
 - `/metrics` is the Prometheus exposition of the store's contents and of the requests served,
   from a registry of this app's own (see `fdir.api.metrics`);
+- `/` is the operator's dashboard (see `fdir.api.dashboard`), `/fleet` its fleet view, and
+  given a `bus` (a Zenoh session's, service/zenoh_io.py) `/live` streams what the page plots
+  (`fdir.api.live`);
 - `/docs` is Swagger UI served from files installed with the package (no CDN), the document at
   `/openapi.json` declares every status the app answers.
 """
@@ -43,9 +46,11 @@ from fdir.service.registry import MAX_BUNDLE_BYTES, Registry, default_root
 from fdir.service.store import AlertStore
 from fdir.telemetry import ALERT_KINDS, SEVERITIES
 
+from . import dashboard
 from . import health as health_check
 from . import registry as registry_routes
 from .auth import bearer_check, json_body_only, resolve_token
+from .live import LiveFeed
 from .metrics import RequestCounting, registry_for
 
 Severity = Literal["WATCH", "WARNING", "DISTRESS", "CRITICAL"]
@@ -77,7 +82,7 @@ def _errors(*codes: int) -> dict:
 def create_app(db_path: str | Path, token: str | None = None,
                token_file: str | Path | None = None, create: bool = False,
                stale_after_s: float = 5.0, registry_root: str | Path | None = None,
-               max_bundle_bytes: int = MAX_BUNDLE_BYTES) -> FastAPI:
+               max_bundle_bytes: int = MAX_BUNDLE_BYTES, bus=None) -> FastAPI:
     store = AlertStore(db_path, create=create)
     try:
         token = resolve_token(db_path, token, token_file)
@@ -88,9 +93,13 @@ def create_app(db_path: str | Path, token: str | None = None,
     models = Registry(default_root(db_path) if registry_root is None else registry_root, store,
                       max_bundle_bytes=max_bundle_bytes)
 
+    feed = LiveFeed(bus) if bus is not None else None
+
     @asynccontextmanager
     async def lifespan(_app):
         yield
+        if feed is not None:
+            feed.close()
         store.close()
 
     app = FastAPIOffline(title="fdir", version="1", redoc_url=None, lifespan=lifespan,
@@ -151,4 +160,5 @@ def create_app(db_path: str | Path, token: str | None = None,
         return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
 
     registry_routes.add_routes(app, models, require_token)
+    dashboard.add_routes(app, store, feed)
     return app

@@ -429,16 +429,31 @@ def _api(args) -> int:
     version = logs.package_version()
     _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version, url,
                     url, args.db, extra={"version": version, "url": url, "store": args.db})
-    try:
+    with ExitStack() as cleanup:  # closed in reverse: bus, session, socket
+        cleanup.callback(sock.close)
+        bus = None
+        if args.connect or args.listen or args.zenoh_config:
+            from . import zenoh_io
+
+            session = zenoh_io.session_from_args(args)
+            cleanup.callback(session.close)
+            bus = zenoh_io.ZenohBus(session)
+            cleanup.callback(bus.close)
+            _log(args).info("live feed for the dashboard from Zenoh (%s %s)", args.mode,
+                            " ".join(args.connect + args.listen) or args.zenoh_config)
         try:
             app = create_app(args.db, create=args.create_db, token_file=args.token_file,
-                             stale_after_s=args.stale_after_s)
+                             stale_after_s=args.stale_after_s, bus=bus)
         except TokenError as exc:
             raise UsageError(f"API token: {exc}") from exc
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", log_config=None))
-        server.run(sockets=[sock])
-    finally:
-        sock.close()
+        class Server(uvicorn.Server):
+            # the dashboard's event streams never end by themselves, and a stop waits for
+            # the responses under way
+            def handle_exit(self, sig, frame):
+                app.state.stop_streams()
+                super().handle_exit(sig, frame)
+
+        Server(uvicorn.Config(app, log_level="warning", log_config=None)).run(sockets=[sock])
     return 0
 
 
@@ -766,7 +781,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "missing; FDIR_API_TOKEN overrides it (default: <db>.token)")
     node.add_argument("--stale-after-s", type=_POSITIVE_FLOAT, default=3.0,
                       help="/health is degraded when the diagnosis's snapshot is older")
-    logs.add_argument(node)
+    _zenoh_arguments(node)
+    node._option_string_actions["--connect"].help += "; with it (or --listen, or "\
+        "--zenoh-config) the dashboard's live view is fed from Zenoh, without it the API "\
+        "opens no session"
     node.set_defaults(handler=_api)
 
     node = command("record", "record every fdir/@v1/** message to MCAP")
@@ -795,7 +813,8 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
                       help="the estimator's recovery mode (thesis chapter 7)")
     node.add_argument("--serve", action="store_true",
-                      help="keep the API up afterwards, until SIGINT or SIGTERM")
+                      help="print the live dashboard's URL before the run starts, and keep "
+                           "the API up afterwards, until SIGINT or SIGTERM")
     node.add_argument("--record", type=_output_file,
                       help="also record every message to this MCAP file")
     node.add_argument("--summary-json", type=_output_file,

@@ -1,5 +1,7 @@
 """`fdir demo`, the main job: satellite, estimator, diagnose and api as child processes over
-Zenoh on loopback, live progress, and the run's figures at the end. The same scenario and seed
+Zenoh on loopback, live progress, and the run's figures at the end. With `serve`, the
+dashboard's URL is printed once the API takes connections, before the satellite starts, and
+the API (its live feed connected to the demo's router) stays up after the run. The same scenario and seed
 are also flown in-process without FDIR for comparison."""
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ import logging
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -162,6 +165,21 @@ class _Children:
             pass  # every member has exited already
 
 
+def _wait_listening(port: int, proc: subprocess.Popen, children: _Children,
+                    timeout_s: float = 60.0) -> None:
+    """Until the API process takes connections on `port` (RunFailed if it stops first)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+            return
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RunFailed(f"the API did not take connections on port {port}: "
+                                f"{children.last_log_line('api')}") from None
+            time.sleep(0.05)
+
+
 def _stats(values):
     values = np.asarray(values, dtype=float)
     if values.size == 0:
@@ -219,8 +237,12 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
                 children.spawn("diagnose", ["diagnose", "--db", str(db), "--create-db", *common])
                 children.spawn("estimator", ["estimator", "--scenario", scenario_path,
                                              "--recovery", recovery, *common])
-                children.spawn("api", ["api", "--db", str(db), "--create-db",
-                                       "--port", str(api_port)])
+                api = children.spawn("api", ["api", "--db", str(db), "--create-db",
+                                             "--port", str(api_port), *common])
+                if serve:
+                    _wait_listening(api_port, api, children)
+                    print(f"Dashboard on {url}/ (API docs {url}/docs); it stays up after "
+                          "the run, until Ctrl-C", file=sys.stderr, flush=True)
                 waits = ["--wait-for", "diagnose", "--wait-for", "monitor"]
                 if record:
                     children.spawn("record", ["record", "--out", str(record), *common])
@@ -290,7 +312,8 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
         print(f"({paired}; give --workdir DIR to keep the alert store, a plot and the logs)",
               file=sys.stderr)
     if serve:
-        print(f"API on http://127.0.0.1:{api_port}/docs — Ctrl-C to stop", file=sys.stderr)
+        print(f"Dashboard on {url}/ (API docs {url}/docs) — Ctrl-C to stop", file=sys.stderr,
+              flush=True)
         api = children.procs["api"]
         while api.poll() is None:
             time.sleep(0.5)

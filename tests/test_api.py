@@ -192,7 +192,8 @@ def test_every_error_status_is_declared_with_its_model(db):
                         ("/models/{name}/aliases/shadow", "delete"): {"200", "400", "401",
                                                                       "404", "409", "422"},
                         ("/models/{name}/shadow", "get"): {"200", "404", "422"},
-                        ("/models/{name}/swaps", "get"): {"200", "404", "422"}}
+                        ("/models/{name}/swaps", "get"): {"200", "404", "422"},
+                        ("/fleet", "get"): {"200"}}
     ack = spec["paths"]["/alerts/{alert_id}/ack"]["post"]["responses"]
     for code in ("400", "401", "404", "415"):
         schema = ack[code]["content"]["application/json"]["schema"]
@@ -417,7 +418,7 @@ def test_schemathesis_finds_no_server_error_and_no_undeclared_status(db):
             "GET /models/{name}/versions/{version}", "POST /models/{name}/versions",
             "PUT /models/{name}/aliases/{alias}", "POST /models/{name}/aliases/{alias}/rollback",
             "GET /models/{name}/aliases/{alias}/history", "DELETE /models/{name}/aliases/shadow",
-            "GET /models/{name}/shadow", "GET /models/{name}/swaps"}
+            "GET /models/{name}/shadow", "GET /models/{name}/swaps", "GET /fleet"}
         statuses = set()
         positive, negative = (schemathesis.GenerationMode.POSITIVE,
                               schemathesis.GenerationMode.NEGATIVE)
