@@ -211,11 +211,33 @@ def artifact(tmp_path: Path, name: str) -> Path:
     return folder / name
 
 
+def registered(store: AlertStore) -> None:
+    """The registry's index of three versions of `nis-tree`: production moved from 1 to 2,
+    3 the shadow, which agreed with production on 990 of 1000 samples."""
+    at = "2026-06-21T00:00:00Z"
+    with store.transaction() as db:
+        for version in (1, 2, 3):
+            db.execute("INSERT INTO model_versions VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                       ("nis-tree", version, f"versions/nis-tree/{version}", "ab" * 32, "{}",
+                        2048 * version, at, "alice"))
+        for alias, source, target, reason in (("production", None, 1, "validated"),
+                                              ("production", 1, 2, "faster"),
+                                              ("shadow", None, 3, "trial")):
+            db.execute("INSERT INTO alias_moves (name, alias, from_version, to_version,"
+                       " moved_by, moved_at, reason) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                       ("nis-tree", alias, source, target, "alice", at, reason))
+        db.execute("INSERT INTO model_aliases VALUES ('nis-tree', 'production', 2, 2),"
+                   " ('nis-tree', 'shadow', 3, 3)")
+        db.execute("INSERT INTO shadow_versions VALUES ('nis-tree', 3, 1000, 990, 10, 12, 4,"
+                   " ?, ?)", (at, at))
+
+
 def test_the_page_loads_its_views_with_no_console_error_nor_external_request(
         tmp_path, browser):
     db = tmp_path / "alerts.db"
     store = AlertStore(db)
     fill(store)
+    registered(store)
     store.close()
     with serving(create_app(db, token=TOKEN)) as base:
         watched = Watched(browser, base)
@@ -239,7 +261,10 @@ def test_the_page_loads_its_views_with_no_console_error_nor_external_request(
             assert "closed after 240 s" in page.inner_text('#timeline tr[data-alert-id="sat-1-1"]')
 
             page.click('button[data-view="models"]')
-            page.wait_for_selector("text=No model in the registry yet.")
+            card = page.wait_for_selector('[data-model="nis-tree"]').inner_text()
+            for shown in ("production\nnis-tree@2", "shadow\nnis-tree@3", "@1 → @2",
+                          "faster", "99.00 %", "10 / 12"):
+                assert shown in card, shown
             shot = artifact(tmp_path, "dashboard-store.png")
             page.screenshot(path=str(shot), full_page=True)
             print(f"screenshot: {shot}")

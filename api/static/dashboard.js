@@ -94,7 +94,7 @@ const severityRank = (s) => SEVERITIES.indexOf(s);
 function showAccess() {
   $("#token").value = S.token;
   $("#operator").value = S.operator;
-  $("#token-state").textContent = S.token ? "token set: acknowledging enabled" : "read only";
+  $("#token-state").textContent = S.token ? "can acknowledge" : "read only";
   for (const button of document.querySelectorAll("button.ack")) {
     button.disabled = !S.token;
     button.title = S.token ? "Acknowledge this alert" : "Enter the API token to acknowledge";
@@ -273,7 +273,6 @@ function renderSatelliteHead() {
   const bits = [];
   if (last) bits.push(`mode ${last.mode}`, `t = ${last.t_s.toFixed(0)} s`, new Date(last.x * 1e3).toISOString().slice(0, 19).replace("T", " ") + " UTC");
   if (sat) bits.push(`last sample ${age(sat.last_sample_age_s)}`);
-  if (sat && sat.model_version) bits.push(sat.model_version);
   $("#sat-meta").textContent = bits.join(" · ");
 }
 
@@ -387,7 +386,10 @@ function makeChart(id, series, { log = false, label = "" } = {}) {
     width, height: 210,
     tzDate: (ts) => uPlot.tzDate(new Date(ts * 1e3), "Etc/UTC"),
     scales: { x: { time: true }, y: log ? { distr: 3 } : { range: (u, lo, hi) => [Math.min(0, lo), hi > 0 ? hi * 1.1 : 1] } },
-    axes: [{ ...AXIS, values: (u, splits) => splits.map((v) => new Date(v * 1e3).toISOString().slice(11, 19)) }, { ...AXIS, size: 62, label, labelSize: 18, labelFont: "12px system-ui",
+    axes: [{ ...AXIS, space: 55, values: (u, splits) => {
+      const seconds = splits.length > 1 && (splits[1] - splits[0]) % 60 !== 0;
+      return splits.map((v) => new Date(v * 1e3).toISOString().slice(11, seconds ? 19 : 16));
+    } }, { ...AXIS, size: 62, label, labelSize: 18, labelFont: "12px system-ui",
       values: (u, vals) => vals.map((v) => (v === null ? "" : Math.abs(v) >= 1e4 || (Math.abs(v) < 1e-2 && v !== 0) ? v.toExponential(0) : +v.toPrecision(3))) }],
     series: [{ label: "UTC", value: (u, v) => (v === null ? "–" : new Date(v * 1e3).toISOString().slice(11, 19)) }, ...series],
     legend: { live: true },
@@ -407,6 +409,11 @@ function sensorsIn(points, field) {
   const names = new Set();
   for (const p of points) for (const k of Object.keys(p[field] || {})) names.add(k);
   return Object.keys(SENSOR_STYLE).filter((s) => names.has(s));
+}
+
+function setData(chart, data) {
+  chart.setData(data);
+  if (chart.cursor.left < 0 && data[0].length) chart.setLegend({ idx: data[0].length - 1 });
 }
 
 function ensureChart(key, id, build) {
@@ -445,29 +452,30 @@ function draw(now = false) {
   const tested = sensorsIn(points, "statistic");
   const stat = ensureChart("statistic", "c-statistic", { signature: tested.join(), options: { log: true, label: "statistic" },
     series: [...sensorSeries(tested), { label: "threshold", stroke: "#e6ebf1", dash: [6, 5], width: 1.2, points: { show: false } }] });
-  stat.setData([xs, ...tested.map((s) => points.map((p) => floor(p.statistic[s]))), points.map((p) => p.threshold)]);
+  setData(stat, [xs, ...tested.map((s) => points.map((p) => floor(p.statistic[s]))), points.map((p) => p.threshold)]);
 
   const withNis = sensorsIn(points, "nis");
   const nis = ensureChart("nis", "c-nis", { signature: withNis.join(), options: { log: true, label: "NIS" }, series: sensorSeries(withNis) });
-  nis.setData([xs, ...withNis.map((s) => points.map((p) => floor(p.nis[s])))]);
+  setData(nis, [xs, ...withNis.map((s) => points.map((p) => floor(p.nis[s])))]);
 
   const axes = ["x", "y", "z"];
   const sigma = ensureChart("sigma", "c-sigma", { signature: "xyz", options: { log: true, label: "1σ, deg" },
     series: axes.map((a, i) => ({ label: `about ${a}`, stroke: ["#56b4e9", "#e69f00", "#cc79a7"][i], dash: [[], [9, 4], [2, 3]][i], width: 1.6, points: { show: false } })) });
-  sigma.setData([xs, ...axes.map((a, i) => points.map((p) => floor(p.sigma_attitude_deg[i])))]);
+  setData(sigma, [xs, ...axes.map((a, i) => points.map((p) => floor(p.sigma_attitude_deg[i])))]);
 
   const hasTruth = points.some((p) => p.error_deg !== null);
   $("#c-error-empty").hidden = hasTruth || !points.length;
   const error = ensureChart("error", "c-error", { signature: "error", options: { label: "deg" },
     series: [{ label: "error", stroke: "#56b4e9", fill: "rgba(86,180,233,.12)", width: 1.6, points: { show: false } }] });
-  error.setData([xs, points.map((p) => p.error_deg)]);
+  setData(error, [xs, points.map((p) => p.error_deg)]);
 
   const featureNames = [...new Set(points.flatMap((p) => Object.keys(p.features || {})))].sort();
   $("#c-features-empty").hidden = featureNames.length > 0;
   $("#c-features").hidden = featureNames.length === 0;
+  $("#features-panel").classList.toggle("wide", featureNames.length === 0);
   const features = ensureChart("features", "c-features", { signature: featureNames.join(), options: { log: true, label: "value" },
     series: featureNames.map((n, i) => ({ label: n, stroke: ["#e69f00", "#56b4e9", "#cc79a7"][i % 3], dash: [[], [9, 4], [2, 3]][i % 3], width: 1.6, points: { show: false } })) });
-  features.setData([xs, ...featureNames.map((n) => points.map((p) => floor(p.features[n])))]);
+  setData(features, [xs, ...featureNames.map((n) => points.map((p) => floor(p.features[n])))]);
 }
 
 window.addEventListener("resize", () => {
@@ -526,7 +534,7 @@ async function modelCard(summary) {
       el("thead", {}, el("tr", {}, ["Shadow", "Samples", "Agreement", "Alerts opened (prod / shadow)", "Commands withheld", "Disagreements"].map((h) => el("th", { text: h })))),
       el("tbody", {}, shadow.items.map((v) => el("tr", {},
         el("td", { class: "mono", text: `@${v.version}` }), el("td", { class: "num", text: v.samples }),
-        el("td", {}, v.agreement === null ? "–" : el("span", {}, el("span", { class: "meter" }, el("span", { style: `width:${(100 * v.agreement).toFixed(1)}%` })),
+        el("td", { style: "white-space:nowrap" }, v.agreement === null ? "–" : el("span", {}, el("span", { class: "meter" }, el("span", { style: `width:${(100 * v.agreement).toFixed(1)}%` })),
           ` ${(100 * v.agreement).toFixed(2)} %`)),
         el("td", { class: "num", text: `${v.alerts_opened.production} / ${v.alerts_opened.shadow}` }),
         el("td", { class: "num", text: v.commands_withheld }),
