@@ -27,7 +27,7 @@ from fdir import telemetry
 from fdir.models.baseline import InnovationChiSquare
 
 POINTS_KEPT = 3600
-LOG_KEPT = 50_000
+LOG_KEPT = 5_000  # about 20 s of a lock-step run at full speed
 PENDING_KEPT = 10_000
 SETTLE_S = 0.5
 QUATERNION_VECTOR = slice(3, 6)  # covariance_diagonal is over [w (3), q (4)], q scalar last

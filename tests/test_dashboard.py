@@ -5,8 +5,10 @@ alerts). Then in a real headless browser: Debian's chromium (/usr/bin/chromium) 
 Playwright. Over a filled store, the page loads its three views with no console error and no
 request to anywhere but the API; over a real `fdir demo --serve` (its child processes over
 Zenoh, the API's live feed connected to the demo's router), an alert appears on the page
-within 2 s of its publication on the bus (seen by a Zenoh subscriber of the test), and the
-acknowledgement clicked on the page reaches the SQLite store. Screenshots are saved to the
+within 2 s of its publication on the bus (seen by a Zenoh subscriber of the test), the
+plotted points are within 1 s of the diagnosis's watermarks, and the acknowledgement clicked
+on the page reaches the SQLite store; and the page reconnects by itself when the API goes
+away and comes back. Screenshots are saved to the
 test's tmp folder (or $FDIR_TEST_ARTIFACTS) and their paths printed."""
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from fdir.api.dashboard import state_of
 from fdir.api.live import LiveFeed
 from fdir.service import messages, zenoh_io
 from fdir.service.bus import InMemoryBus
+from fdir.service.pipeline import DiagnosisPipeline
 from fdir.service.store import AlertStore
 from fdir.telemetry import SENSORS
 
@@ -116,6 +119,16 @@ def test_the_feed_joins_a_step_in_any_order_and_settles_one_without_a_watermark(
     assert feed.since(number) == (number + 1, [("alert", alert)])
     assert [p["t_s"] for p in feed.snapshot()[1][SAT]] == [0, 1, 2]
     feed.close()
+
+
+def test_the_baseline_diagnosis_watermark_carries_each_sensors_nis_and_the_threshold():
+    pipeline = DiagnosisPipeline()
+    out = pipeline.feed(telemetry.key(SAT, "estimate"), _step(0, sun_residual=0.3)["estimate"])
+    diagnosed = telemetry.decode("diagnosed", telemetry.encode(out.diagnosed))
+    assert diagnosed["statistic"] == pytest.approx(
+        {"magnetometer": 0.0, "horizon_sensor": 0.0, "sun_sensor": 9.0})
+    assert diagnosed["threshold"] == pytest.approx(25.9, abs=0.01)  # chi2(3) at 1 - 1e-5
+    assert "features" not in diagnosed
 
 
 def test_a_reader_fallen_behind_the_log_starts_again_from_a_snapshot():
@@ -358,6 +371,9 @@ def test_a_demo_alert_appears_within_2_s_and_its_acknowledgement_reaches_the_sto
         published: queue.Queue = queue.Queue()
         bus.subscribe(telemetry.all_satellites("alerts"), lambda key, m: m["event"] == "opened"
                       and published.put((m, time.monotonic())))
+        diagnosed = []  # (sample time, when the test saw its watermark)
+        bus.subscribe(telemetry.all_satellites("diagnosed"),
+                      lambda key, m: diagnosed.append((m["t_s"], time.monotonic())))
 
         watched = Watched(browser, url.rstrip("/"))
         page = watched.page
@@ -377,6 +393,10 @@ def test_a_demo_alert_appears_within_2_s_and_its_acknowledgement_reaches_the_sto
         page.wait_for_selector(row, timeout=max(remaining_ms, 1))
         assert time.monotonic() - seen <= APPEARS_WITHIN_S
         assert alert["sensor"] in page.inner_text(row)
+        # and the plotted points are at most 1 s behind the diagnosis
+        t_s, seen = diagnosed[-1]
+        page.wait_for_function(f"() => S.points['cubesat-lat'].at(-1).t_s >= {t_s}",
+                               timeout=max((1.0 - (time.monotonic() - seen)) * 1e3, 1))
         page.wait_for_selector(f'#fleet-table [data-alert-id="{alert["alert_id"]}"]',
                                state="attached")
 

@@ -12,10 +12,13 @@ import numpy as np
 import pytest
 from cli_helpers import one_line_error
 
+from fdir import telemetry
+from fdir.models import bundle
 from fdir.models.served import ServedBundle
 from fdir.service.join import StepJoin
 from fdir.service.loop import fly
 from fdir.service.mcap_io import read_messages
+from fdir.service.passes import read_dataset
 from fdir.service.pipeline import DiagnosisPipeline
 from fdir.service.train import train
 from fdir.simulator.scenario import load
@@ -75,6 +78,25 @@ def test_offline_the_bundle_gives_the_same_alerts_whatever_the_order_within_a_st
     assert first.samples == second.samples == len(by_step)
     assert dict(first.dropped) == {} and dict(second.dropped) == {}
     assert any(sensor == "magnetometer" and event == "opened" for _, sensor, event, _ in events)
+
+
+def test_the_watermark_carries_the_decision_and_the_features_the_table_holds(trained):
+    root, data, entries, card = trained
+    index = next(i for i, e in enumerate(entries) if "mag_bias" in e["scenario"])
+    table, names = bundle.load(root / "bundle").features.table(read_dataset(data)[index])
+    pipeline = DiagnosisPipeline(ServedBundle.factory(root / "bundle"))
+    diagnosed = []
+    for topic, _, payload, _ in read_messages(data / entries[index]["file"]):
+        out = pipeline.feed_bytes(topic, payload)
+        if out.diagnosed is not None:
+            assert telemetry.decode("diagnosed", telemetry.encode(out.diagnosed))
+            diagnosed.append(out.diagnosed)
+    assert len(diagnosed) == len(table)
+    assert [d["features"]["savma"] for d in diagnosed] == pytest.approx(
+        table[:, names.index("regression_savma")].tolist(), rel=1e-9)
+    assert {d["threshold"] for d in diagnosed} == {0.5}
+    alarmed = {s for d in diagnosed for s, v in d["statistic"].items() if v >= 0.5}
+    assert "magnetometer" in alarmed
 
 
 def test_the_bundle_in_the_closed_loop_names_its_version(trained):
