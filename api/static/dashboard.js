@@ -607,7 +607,6 @@ function onAlert(m) {
 function connect() {
   const source = new EventSource("/live");
   source.addEventListener("open", () => {
-    setLink("live", "live");
     quietly(loadOpen(), "open alerts");
     refetchFleetSoon();
     if (S.selected) { S.timelineOf = null; refreshSatellite(); }
@@ -615,6 +614,7 @@ function connect() {
   source.addEventListener("snapshot", (e) => {
     S.points = JSON.parse(e.data);
     S.snapshots = (S.snapshots || 0) + 1;
+    setLink("live", "live");
     renderSatelliteChoices();
     draw(true);
   });
