@@ -446,6 +446,7 @@ def _api(args) -> int:
                              stale_after_s=args.stale_after_s, bus=bus)
         except TokenError as exc:
             raise UsageError(f"API token: {exc}") from exc
+
         class Server(uvicorn.Server):
             # the dashboard's event streams never end by themselves, and a stop waits for
             # the responses under way

@@ -1,8 +1,8 @@
 """`fdir demo`, the main job: satellite, estimator, diagnose and api as child processes over
-Zenoh on loopback, live progress, and the run's figures at the end. With `serve`, the
-dashboard's URL is printed once the API takes connections, before the satellite starts, and
-the API (its live feed connected to the demo's router) stays up after the run. The same scenario and seed
-are also flown in-process without FDIR for comparison."""
+Zenoh on loopback, live progress, and the run's figures at the end. The API's live feed
+connects to the demo's router; with `serve`, the dashboard's URL is printed once the API
+takes connections, before the satellite starts, and the API stays up after the run. The same
+scenario and seed are also flown in-process without FDIR for comparison."""
 
 from __future__ import annotations
 
