@@ -1,7 +1,7 @@
 """`fdir demo`, the main job: satellite, estimator, diagnose and api as child processes over
-Zenoh on loopback, live progress, and the run's figures at the end. The API's live feed
-connects to the demo's router; with `serve`, the dashboard's URL is printed once the API
-takes connections, before the satellite starts, and the API stays up after the run. The same
+Zenoh on loopback, live progress, and the run's figures at the end. With `serve`, the API's
+live feed connects to the demo's router, the dashboard's URL is printed once the API takes
+connections, before the satellite starts, and the API stays up after the run. The same
 scenario and seed are also flown in-process without FDIR for comparison."""
 
 from __future__ import annotations
@@ -237,8 +237,11 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
                 children.spawn("diagnose", ["diagnose", "--db", str(db), "--create-db", *common])
                 children.spawn("estimator", ["estimator", "--scenario", scenario_path,
                                              "--recovery", recovery, *common])
+                # the live feed only when someone is to watch: it is one more subscriber
+                # of every message, which a plain run need not pay for
                 api = children.spawn("api", ["api", "--db", str(db), "--create-db",
-                                             "--port", str(api_port), *common])
+                                             "--port", str(api_port),
+                                             *(common if serve else [])])
                 if serve:
                     _wait_listening(api_port, api, children)
                     print(f"Dashboard on {url}/ (API docs {url}/docs); it stays up after "

@@ -262,7 +262,8 @@ def test_the_page_loads_its_views_with_no_console_error_nor_external_request(
             order = page.locator("#fleet-table tr[data-satellite]").evaluate_all(
                 "rows => rows.map(r => [r.dataset.satellite, r.cells[0].textContent])")
             assert order == [["sat-1", "critical"], ["sat-2", "distress"]]
-            assert page.locator("#open-table tr[data-alert-id]").count() == 2
+            page.wait_for_function(
+                "() => document.querySelectorAll('#open-table tr[data-alert-id]').length === 2")
             page.wait_for_selector('#link[data-state="unavailable"]')
             assert page.locator("button[data-ack]").first.is_disabled()  # no token given
 
@@ -340,7 +341,7 @@ def test_the_page_reconnects_when_the_api_goes_away_and_comes_back(tmp_path, bro
 def _demo(workdir: Path, port: int) -> subprocess.Popen:
     return subprocess.Popen(
         [FDIR, "demo", "--serve", "--scenario", "bias_early", "--orbits", "0.02",
-         "--speed", "5", "--quiet", "--workdir", str(workdir), "--port", str(port)],
+         "--speed", "4", "--quiet", "--workdir", str(workdir), "--port", str(port)],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         start_new_session=True)
 
