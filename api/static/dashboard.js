@@ -16,6 +16,7 @@ const SENSOR_STYLE = {  // Okabe-Ito colours, told apart by dash as well
 const SPAN_FILL = { WATCH: "rgba(76,155,232,.20)", WARNING: "rgba(242,193,78,.22)",
   DISTRESS: "rgba(240,140,58,.26)", CRITICAL: "rgba(255,95,162,.28)" };
 const ECLIPSE_FILL = "rgba(140,150,190,.16)";
+const ANOMALY_STRIP = "#e6ebf1";  // the simulator's truth: an anomaly is injected
 const POINTS_KEPT = 3600;
 const LOG_FLOOR = 1e-4;
 const FLEET_EVERY_MS = 2000;
@@ -352,18 +353,22 @@ function shade(u, regions) {
   ctx.beginPath();
   ctx.rect(bbox.left, bbox.top, bbox.width, bbox.height);
   ctx.clip();
-  for (const [x0, x1, fill, top] of regions) {
+  const strip = 3 * devicePixelRatio;
+  for (const [x0, x1, fill, top, bottom] of regions) {
     const a = u.valToPos(x0, "x", true);
-    const b = u.valToPos(x1, "x", true);
-    ctx.fillStyle = fill;
-    ctx.fillRect(a, bbox.top, Math.max(b - a, 1), bbox.height);
-    if (top) { ctx.fillStyle = top; ctx.fillRect(a, bbox.top, Math.max(b - a, 1), 3 * devicePixelRatio); }
+    const width = Math.max(u.valToPos(x1, "x", true) - a, 1);
+    if (fill) { ctx.fillStyle = fill; ctx.fillRect(a, bbox.top, width, bbox.height); }
+    if (top) { ctx.fillStyle = top; ctx.fillRect(a, bbox.top, width, strip); }
+    if (bottom) { ctx.fillStyle = bottom; ctx.fillRect(a, bbox.top + bbox.height - strip, width, strip); }
   }
   ctx.restore();
 }
 
 function regionsFor(points) {
-  const out = spans(points, (p) => p.eclipse).map(([a, b]) => [a, b, ECLIPSE_FILL, null]);
+  const out = spans(points, (p) => p.eclipse).map(([a, b]) => [a, b, ECLIPSE_FILL, null, null]);
+  for (const [a, b] of spans(points, (p) => p.anomalies && p.anomalies.length)) {
+    out.push([a, b, null, null, ANOMALY_STRIP]);
+  }
   if (!points.length) return out;
   const last = points[points.length - 1];
   const offset = last.x - last.t_s;
