@@ -44,6 +44,10 @@ STATES = ("nominal", "watch", "warning", "telemetry gap", "distress", "critical"
 State = Literal["nominal", "watch", "warning", "telemetry gap", "distress", "critical"]
 assert tuple(State.__args__) == STATES
 OPEN_ALERTS_READ = 10_000
+# the browser itself refuses any request beyond this server (the favicon is an empty data:
+# URL; the charts' inline styles are the library's)
+CSP = ("default-src 'self'; img-src 'self' data:; style-src 'self' 'unsafe-inline'; "
+       "script-src 'self'; connect-src 'self'; frame-ancestors 'none'; form-action 'none'")
 
 
 class OpenAlert(BaseModel):
@@ -158,7 +162,8 @@ def add_routes(app: FastAPI, store: AlertStore, feed: LiveFeed | None) -> None:
 
     @app.get("/", include_in_schema=False)
     def page():
-        return FileResponse(STATIC / "index.html", media_type="text/html")
+        return FileResponse(STATIC / "index.html", media_type="text/html",
+                            headers={"Content-Security-Policy": CSP})
 
     @app.get("/fleet", response_model=Fleet, tags=["dashboard"])
     def fleet_view():

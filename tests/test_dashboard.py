@@ -256,7 +256,8 @@ def test_the_page_loads_its_views_with_no_console_error_nor_external_request(
         watched = Watched(browser, base)
         page = watched.page
         try:
-            page.goto(f"{base}/")
+            response = page.goto(f"{base}/")
+            assert response.headers["content-security-policy"].startswith("default-src 'self'")
             page.wait_for_selector("#fleet-table tr[data-satellite]")
             # worst first: sat-1 has a CRITICAL alert open, sat-2 a DISTRESS one
             order = page.locator("#fleet-table tr[data-satellite]").evaluate_all(
