@@ -3,10 +3,11 @@ API is given) and kept for the last `max_points` samples of each satellite.
 
 One point a sensor sample, joined on the sample (its satellite's session and sequence) from
 the messages of three processes, which arrive in any order: the estimate (each sensor's NIS
-e^T S^-1 e, the estimate's 1-sigma attitude and rate, the excluded sensors, the mode), the
-diagnosis's `diagnosed` watermark (the detector's statistic per sensor, its threshold, the
-features a learned detector names) and, where the simulator publishes it, the truth (eclipse,
-and the attitude estimation error: the angle between the true and the estimated quaternion).
+e^T S^-1 e, the estimate's 1-sigma attitude about each axis, the excluded sensors, the
+mode), the diagnosis's `diagnosed` watermark (the detector's statistic per sensor, its
+threshold, the features a learned detector names) and, where the simulator publishes it, the
+truth (eclipse, the anomalies injected, and the attitude estimation error: the angle between
+the true and the estimated quaternion).
 A point is out once its estimate and its watermark are in, or `settle_s` after its estimate
 when no watermark comes (no diagnosis running). Alert events are passed on as they arrive.
 
@@ -92,7 +93,6 @@ class LiveFeed:
                 # small angles: a rotation by theta moves the quaternion's vector by theta/2
                 sigma_attitude_deg=[math.degrees(2.0 * math.sqrt(max(v, 0.0)))
                                     for v in p[QUATERNION_VECTOR]],
-                sigma_rate_deg_s=[math.degrees(math.sqrt(max(v, 0.0))) for v in p[0:3]],
                 excluded=m["excluded"], mode=m["mode"], quaternion=m["quaternion"])
             self._settle(m["satellite"], m["source"], part)
             self.last_seen_unix_s[m["satellite"]] = self.clock()
@@ -137,8 +137,7 @@ class LiveFeed:
         point = {"satellite": satellite, "t_s": part["t_s"], "x": part["x"],
                  "nis": part["nis"], "statistic": part.get("statistic", {}),
                  "threshold": part.get("threshold"), "features": part.get("features", {}),
-                 "sigma_attitude_deg": part["sigma_attitude_deg"],
-                 "sigma_rate_deg_s": part["sigma_rate_deg_s"], "excluded": part["excluded"],
+                 "sigma_attitude_deg": part["sigma_attitude_deg"], "excluded": part["excluded"],
                  "mode": part["mode"], "eclipse": part.get("eclipse"),
                  "anomalies": part.get("anomalies"),
                  "error_deg": None if truth is None else _angle_deg(truth, estimate)}
