@@ -484,7 +484,7 @@ function draw(now = false) {
 }
 
 window.addEventListener("resize", () => {
-  for (const [key, chart] of Object.entries(S.charts)) {
+  for (const chart of Object.values(S.charts)) {
     const box = chart.root.parentElement;
     chart.setSize({ width: Math.max(box.clientWidth, 300), height: 210 });
   }
@@ -625,7 +625,7 @@ function connect() {
   });
   source.addEventListener("points", (e) => addPoints(JSON.parse(e.data)));
   source.addEventListener("alert", (e) => onAlert(JSON.parse(e.data)));
-  source.addEventListener("unavailable", (e) => setLink("unavailable", "no live feed"));
+  source.addEventListener("unavailable", () => setLink("unavailable", "no live feed"));
   source.addEventListener("error", () => {
     if ($("#link").dataset.state !== "unavailable") setLink("reconnecting", "reconnecting…");
   });
