@@ -275,6 +275,12 @@ def test_the_page_loads_its_views_with_no_console_error_nor_external_request(
                 '#timeline tr[data-alert-id="sat-1-2"]')
             assert "closed after 240 s" in page.inner_text('#timeline tr[data-alert-id="sat-1-1"]')
 
+            # a laptop's screen as well as a 1080p one: nothing wider than the window
+            for viewport in ({"width": 1366, "height": 768}, VIEWPORT):
+                page.set_viewport_size(viewport)
+                assert page.evaluate("() => document.documentElement.scrollWidth") <= \
+                    viewport["width"]
+
             page.click('button[data-view="models"]')
             card = page.wait_for_selector('[data-model="nis-tree"]').inner_text()
             for shown in ("production\nnis-tree@2", "shadow\nnis-tree@3", "@1 → @2",
