@@ -6,10 +6,11 @@ diagnosis process writes.
 `create_app(db_path, token=None, token_file=None, create=False, stale_after_s=5.0,
 registry_root=None, max_bundle_bytes=64 MiB)`:
 
-- the store at `db_path` must exist unless `create` (a mistyped path is refused with
-  `fdir.service.store.StoreMissing`, a FileNotFoundError);
+- `db_path` is a SQLite file or a `postgresql://user@host:port/dbname` URL; the store must
+  exist unless `create` (a mistyped path is refused with `fdir.service.store.StoreMissing`,
+  a FileNotFoundError);
 - the registry's files are under `registry_root`, by default `<db stem>.models/` beside the
-  store, its index in the store;
+  store (`<dbname>.models/` in the current folder for PostgreSQL), its index in the store;
 - mutating endpoints (`POST /alerts/{id}/ack`, the registry's POST, PUT and DELETE) need
   `Authorization: Bearer <token>`, the token being `token`, else $FDIR_API_TOKEN, else the
   content of `token_file` (default `<db_path>.token`), created with a random token and mode
@@ -52,7 +53,7 @@ Severity = Literal["WATCH", "WARNING", "DISTRESS", "CRITICAL"]
 assert tuple(Severity.__args__) == SEVERITIES
 AlertKind = Literal["sensor", "telemetry_gap", "process_lost"]
 assert tuple(AlertKind.__args__) == ALERT_KINDS
-SQLITE_INTEGER_MAX = 2**63 - 1  # OFFSET is a signed 64-bit integer in SQLite
+SQL_INTEGER_MAX = 2**63 - 1  # OFFSET is a signed 64-bit integer in SQLite and PostgreSQL
 TEXT_MAX = 200
 
 log = logging.getLogger("fdir.api")
@@ -124,7 +125,7 @@ def create_app(db_path: str | Path, token: str | None = None,
                since_t_s: float | None = Query(None, allow_inf_nan=False),
                until_t_s: float | None = Query(None, allow_inf_nan=False),
                limit: int = Query(100, ge=1, le=1000),
-               offset: int = Query(0, ge=0, le=SQLITE_INTEGER_MAX)):
+               offset: int = Query(0, ge=0, le=SQL_INTEGER_MAX)):
         items, total = store.alerts(satellite, sensor, severity, status, since_t_s, until_t_s,
                                     limit, offset, kind, model)
         return {"total": total, "limit": limit, "offset": offset, "items": items}

@@ -1,7 +1,8 @@
 """The API token and the bearer check of the mutating endpoints.
 
 The token is, in this order: the one given to `create_app`, the environment variable
-FDIR_API_TOKEN, or the content of a token file (by default `<db>.token`, next to the store),
+FDIR_API_TOKEN, or the content of a token file (by default `<db>.token`, next to the store;
+`<dbname>.token` in the current folder for a PostgreSQL store),
 which is created on the first start with a random token and mode 0600. Only the
 `Authorization: Bearer <token>` header is accepted: no cookie, so a web page cannot make a
 browser act for the operator (no CSRF), and bodies that are not JSON, such as form posts,
@@ -17,6 +18,8 @@ from pathlib import Path
 
 from fastapi import HTTPException, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from fdir.service.store import local_name
 
 TOKEN_ENV = "FDIR_API_TOKEN"
 TOKEN_BYTES = 32
@@ -37,7 +40,7 @@ def resolve_token(db_path: str | Path, token: str | None = None,
     elif os.environ.get(TOKEN_ENV) is not None:
         token, source = os.environ[TOKEN_ENV].strip(), TOKEN_ENV
     else:
-        path = Path(token_file) if token_file is not None else Path(f"{db_path}.token")
+        path = Path(token_file) if token_file is not None else Path(f"{local_name(db_path)}.token")
         token, source = _read_or_create(path), str(path)
     if not token:
         raise TokenError(f"the API token from {source} is empty: set {TOKEN_ENV} to a secret,"

@@ -6,7 +6,6 @@ processes it watches. Any problem makes the status "degraded" (HTTP 503)."""
 from __future__ import annotations
 
 import os
-import sqlite3
 import time
 from typing import Any, Literal
 
@@ -85,13 +84,13 @@ def check(store: AlertStore, stale_after_s: float) -> Health:
         counters = store.counters()
         store_health.open_alerts = store.alerts(status="open", limit=1)[1]
         store_health.reachable = True
-    except sqlite3.Error as e:
+    except store.errors as e:
         problems.append(f"store {store.path} cannot be read: {e}")
     if store_health.reachable:
         try:
             store.check_writable(API_COMPONENT, {"pid": os.getpid(), "checked_unix_s": now})
             store_health.writable = True
-        except sqlite3.Error as e:
+        except store.errors as e:
             problems.append(f"store {store.path} cannot be written: {e}")
 
     diagnose = DiagnoseHealth(present=False, fresh=False, stale_after_s=stale_after_s)

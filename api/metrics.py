@@ -6,7 +6,6 @@ status."""
 from __future__ import annotations
 
 import logging
-import sqlite3
 
 from prometheus_client import CollectorRegistry, Counter
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
@@ -35,7 +34,7 @@ class StoreCollector:
         up = GaugeMetricFamily("fdir_store_up", "1 when the alert store could be read")
         try:
             families = self._families()
-        except sqlite3.Error as e:
+        except self.store.errors as e:
             log.warning("metrics: store %s cannot be read: %s", self.store.path, e)
             up.add_metric([], 0)
             yield up

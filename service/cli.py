@@ -94,7 +94,13 @@ def _started(args, what: str, **fields) -> None:
 
 
 def _require_db(args) -> None:
-    if not args.create_db and not Path(args.db).exists():
+    """A SQLite store that does not exist is refused here; a PostgreSQL one is checked when
+    it is opened (the server tells)."""
+    from .store_backends import check_url, is_url
+
+    if is_url(args.db):
+        check_url(args.db)
+    elif not args.create_db and not Path(args.db).exists():
         raise UsageError(f"alert store {args.db} does not exist: give the path of an existing "
                          "store, or add --create-db to start a new one there")
 
@@ -318,7 +324,7 @@ def _diagnose(args) -> int:
 
         _require_db(args)
         with ExitStack() as cleanup:  # closed in reverse: watcher, bus, session, store
-            store = AlertStore(args.db)
+            store = AlertStore(args.db, create=args.create_db)
             cleanup.callback(store.close)
             resolve = None
             if args.serve_model is not None:
@@ -378,8 +384,8 @@ def _diagnose(args) -> int:
                 stop = _Stop()
                 where = "" if metrics is None else \
                     f", metrics http://127.0.0.1:{metrics_port}/metrics"
-                _started(args, f"alert store {args.db}, gap limit {args.gap_s:g} s{where}",
-                         store=args.db)
+                _started(args, f"alert store {store.path}, gap limit {args.gap_s:g} s{where}",
+                         store=store.path)
                 # a tick writes the health snapshot /health ages: often enough that an outage
                 # shows within a second of the gap limit
                 while not stop.wait(TICK_S):
@@ -411,6 +417,8 @@ def _api(args) -> int:
     from fdir.api.app import create_app
     from fdir.api.auth import TokenError
 
+    from .store_backends import check_url, is_url
+
     _require_db(args)
     # bound and listening here, so that a port in use is one line, --port 0 gets its real
     # port logged, and the URL logged takes connections from then on (they wait in the
@@ -427,8 +435,9 @@ def _api(args) -> int:
     port = sock.getsockname()[1]
     url = f"http://127.0.0.1:{port}"
     version = logs.package_version()
+    shown = check_url(args.db)[0] if is_url(args.db) else args.db
     _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version, url,
-                    url, args.db, extra={"version": version, "url": url, "store": args.db})
+                    url, shown, extra={"version": version, "url": url, "store": shown})
     try:
         try:
             app = create_app(args.db, create=args.create_db, token_file=args.token_file,
@@ -721,7 +730,9 @@ def build_parser() -> argparse.ArgumentParser:
     node.set_defaults(handler=_estimator)
 
     node = command("diagnose", "diagnosis pipeline, alerts and commands")
-    node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")
+    node.add_argument("--db", default="alerts.db",
+                      help="alert store (must exist): a SQLite file, or "
+                           "postgresql://user@host:port/dbname")
     node.add_argument("--create-db", action="store_true",
                       help="create the alert store if --db does not exist")
     node.add_argument("--from", dest="from_mcap",
@@ -756,7 +767,9 @@ def build_parser() -> argparse.ArgumentParser:
     node.set_defaults(handler=_diagnose)
 
     node = command("api", "HTTP API over the alert store (127.0.0.1)")
-    node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")
+    node.add_argument("--db", default="alerts.db",
+                      help="alert store (must exist): a SQLite file, or "
+                           "postgresql://user@host:port/dbname")
     node.add_argument("--create-db", action="store_true",
                       help="create the alert store if --db does not exist")
     node.add_argument("--port", type=_port, default=8000,
@@ -886,7 +899,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"),
         ("fdir.models.bundle", "BundleError"), ("fdir.service.passes", "PassError"),
         ("fdir.service.train", "TrainError"), ("fdir.service.evaluate", "EvaluateError"),
-        ("fdir.models.vetting", "RegistryError"))
+        ("fdir.models.vetting", "RegistryError"), ("fdir.service.store_backends", "BadStoreUrl"))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -63,7 +63,8 @@ def add_parser(command, formatter_class, positive_float) -> None:
         where.add_argument("--api", metavar="URL",
                            help="a running `fdir api` instead of the folder, e.g. "
                                 "http://127.0.0.1:8000")
-        p.add_argument("--db", help=f"alert store holding the registry's index (default "
+        p.add_argument("--db", help=f"alert store holding the registry's index, a SQLite file "
+                                    f"or postgresql://user@host:port/dbname (default "
                                     f"{DEFAULT_DB}; not with --api)")
         p.add_argument("--create-db", action="store_true",
                        help="create the alert store if --db does not exist")

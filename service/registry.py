@@ -2,9 +2,10 @@
 versions (`name@3`), and two movable aliases, `production` and `shadow`, every move of which
 is recorded (who, when, from, to, why) and never changed.
 
-Where things are: the index is in the alert store's SQLite file (service/store.py, tables
-`model_versions`, `model_aliases`, `alias_moves`); the files under the registry folder, by
-default `<db stem>.models/` beside the store:
+Where things are: the index is in the alert store (service/store.py, tables
+`model_versions`, `model_aliases`, `alias_moves`; a SQLite file or a PostgreSQL database);
+the files under the registry folder, by default `<db stem>.models/` beside a SQLite store,
+`<dbname>.models/` in the current folder for a PostgreSQL one:
 * `objects/<sha256[:2]>/<sha256>`, every file once, named by its sha256 and read-only;
 * `versions/<name>/<n>/`, a bundle folder of hard links to those objects, which
   `models.bundle.load` reads as any bundle (checking every file's sha256 against the card;
@@ -32,7 +33,7 @@ from pathlib import Path
 from fdir.models import bundle
 from fdir.models.vetting import MAX_BUNDLE_BYTES, RegistryError, vet
 
-from .store import AlertStore, utc_now
+from .store import AlertStore, local_name, utc_now
 
 ALIASES = ("production", "shadow")
 CLEARABLE = ("shadow",)
@@ -45,8 +46,9 @@ __all__ = ["ALIASES", "MAX_BUNDLE_BYTES", "Registry", "RegistryError", "default_
 
 
 def default_root(db_path) -> Path:
-    """The registry folder beside a store: `alerts.db` -> `alerts.models/`."""
-    db = Path(db_path)
+    """The registry folder beside a store: `alerts.db` -> `alerts.models/`, and
+    `postgresql://.../alerts` -> `alerts.models/` in the current folder."""
+    db = local_name(db_path)
     return db.parent / f"{db.stem}.models"
 
 
@@ -237,8 +239,8 @@ class Registry:
         card = vet(files, self.max_bundle_bytes)
         hashes = {n: _sha256(d) for n, d in files.items()}
         with self.store.transaction() as db:
-            number = db.execute("SELECT COALESCE(MAX(version), 0) + 1 FROM model_versions"
-                                " WHERE name = ?", (name,)).fetchone()[0]
+            number = db.execute("SELECT COALESCE(MAX(version), 0) + 1 AS n FROM model_versions"
+                                " WHERE name = ?", (name,)).fetchone()["n"]
             folder = self.root / "versions" / name / str(number)
             try:
                 self._write(files, hashes, folder)
@@ -291,9 +293,9 @@ class Registry:
                                     (current["move_id"],)).fetchone())
         move_id = db.execute(
             "INSERT INTO alias_moves (name, alias, from_version, to_version, moved_by, moved_at,"
-            " reason) VALUES (?, ?, ?, ?, ?, ?, ?)",
+            " reason) VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING id",
             (name, alias, None if current is None else current["version"], to_version, by,
-             utc_now(), reason)).lastrowid
+             utc_now(), reason)).fetchone()["id"]
         if to_version is None:
             db.execute("DELETE FROM model_aliases WHERE name = ? AND alias = ?", (name, alias))
         else:

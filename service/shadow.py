@@ -39,6 +39,14 @@ from .store import utc_now
 
 log = logging.getLogger("fdir.diagnose")
 KINDS = ("production_only", "shadow_only", "different_sensors")
+RUN_COLUMNS = ("id", "name", "version", "satellite", "kind", "production_model",
+               "production_sensors", "shadow_sensors", "start_t_s", "end_t_s", "start_time",
+               "end_time", "source_session", "start_sequence", "end_sequence", "samples",
+               "ongoing")
+# a run going on is written again, whole, by every flush until it ends
+RUN_UPSERT = (f"INSERT INTO shadow_disagreements ({', '.join(RUN_COLUMNS)})"
+              f" VALUES ({', '.join('?' for _ in RUN_COLUMNS)}) ON CONFLICT (id) DO UPDATE SET "
+              + ", ".join(f"{c} = excluded.{c}" for c in RUN_COLUMNS[1:]))
 
 
 def disagreement(production: frozenset, shadow: frozenset) -> str | None:
@@ -280,10 +288,9 @@ def write(store, taken) -> None:
                 " last_seen_at = excluded.last_seen_at",
                 (lane.name, lane.version, delta.samples, delta.agreed, delta.production_opened,
                  delta.shadow_opened, delta.commands_withheld, now, now))
-            db.executemany("INSERT OR REPLACE INTO shadow_disagreements VALUES"
-                           " (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                           runs)
-            db.executemany("INSERT OR IGNORE INTO shadow_alerts VALUES (?, ?, ?, ?, ?, ?, ?)",
+            db.executemany(RUN_UPSERT, runs)
+            db.executemany("INSERT INTO shadow_alerts VALUES (?, ?, ?, ?, ?, ?, ?)"
+                           " ON CONFLICT (alert_id) DO NOTHING",
                            [(e["alert_id"], lane.name, lane.version, e["satellite"],
                              e["sensor"], e["t_s"], json.dumps(e)) for e in opened])
 

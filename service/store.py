@@ -1,6 +1,8 @@
-"""Alert and command history in SQL: SQLite in WAL mode, one file, shared by the diagnosis
-process (writer) and the API (reader, plus acknowledgements). A file written by an earlier
-version gains the newer columns when opened (PRAGMA user_version numbers the schema).
+"""Alert and command history in SQL, shared by the diagnosis process (writer) and the API
+(reader, plus acknowledgements): a SQLite file in WAL mode, or a PostgreSQL database when the
+store is given as `postgresql://user@host:port/dbname` (service/store_backends.py). The schema
+is the same on both, built by the numbered migrations of service/migrations.py: a store
+written by an earlier version gains what is newer when opened.
 
 Besides alerts and commands the store holds each process's latest health snapshot (the
 `health` table, one row a component), the diagnosis counters, and the model registry's index
@@ -8,93 +10,28 @@ Besides alerts and commands the store holds each process's latest health snapsho
 moves are never updated nor deleted, triggers refuse it), and what the shadow lane of a
 diagnosis saw (service/shadow.py: `shadow_versions`, `shadow_disagreements`,
 `shadow_alerts`; a shadow's alerts are never in `alerts`), and what each diagnosis did when
-a model alias moved (service/model_watch.py: `model_swaps`). Closing checkpoints the
-write-ahead log into the main file, so a closed `alerts.db` copied alone is complete."""
+a model alias moved (service/model_watch.py: `model_swaps`). Closing a SQLite store
+checkpoints the write-ahead log into the main file, so a closed `alerts.db` copied alone is
+complete."""
 
 from __future__ import annotations
 
 import json
 import logging
-import sqlite3
 import threading
 import time
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS alerts (
-    id TEXT PRIMARY KEY, satellite TEXT NOT NULL, sensor TEXT NOT NULL,
-    severity TEXT NOT NULL, status TEXT NOT NULL, detector TEXT NOT NULL,
-    opened_t_s REAL NOT NULL, updated_t_s REAL NOT NULL, closed_t_s REAL,
-    opened_sequence INTEGER NOT NULL, peak_statistic REAL NOT NULL, threshold REAL NOT NULL,
-    reason TEXT NOT NULL, created_at TEXT NOT NULL,
-    acked INTEGER NOT NULL DEFAULT 0, acked_at TEXT, acked_by TEXT);
-CREATE INDEX IF NOT EXISTS alerts_by_time ON alerts (satellite, opened_t_s);
-CREATE TABLE IF NOT EXISTS alert_events (
-    alert_id TEXT NOT NULL, event TEXT NOT NULL, t_s REAL NOT NULL, payload TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS commands (
-    id TEXT PRIMARY KEY, alert_id TEXT, satellite TEXT NOT NULL, sensor TEXT NOT NULL,
-    action TEXT NOT NULL, issued_at TEXT NOT NULL, payload TEXT NOT NULL,
-    reply_status TEXT, reply_reason TEXT, latency_ms REAL);
-CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
-CREATE TABLE IF NOT EXISTS health (
-    component TEXT PRIMARY KEY, payload TEXT NOT NULL, updated_at REAL NOT NULL);
-CREATE TABLE IF NOT EXISTS model_versions (
-    name TEXT NOT NULL, version INTEGER NOT NULL, bundle TEXT NOT NULL,
-    card_sha256 TEXT NOT NULL, files TEXT NOT NULL, bytes INTEGER NOT NULL,
-    registered_at TEXT NOT NULL, registered_by TEXT NOT NULL, PRIMARY KEY (name, version));
-CREATE TABLE IF NOT EXISTS model_aliases (
-    name TEXT NOT NULL, alias TEXT NOT NULL, version INTEGER NOT NULL,
-    move_id INTEGER NOT NULL, PRIMARY KEY (name, alias));
-CREATE TABLE IF NOT EXISTS alias_moves (
-    id INTEGER PRIMARY KEY AUTOINCREMENT, name TEXT NOT NULL, alias TEXT NOT NULL,
-    from_version INTEGER, to_version INTEGER, moved_by TEXT NOT NULL, moved_at TEXT NOT NULL,
-    reason TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS shadow_versions (
-    name TEXT NOT NULL, version INTEGER NOT NULL, samples INTEGER NOT NULL,
-    agreed INTEGER NOT NULL, production_opened INTEGER NOT NULL,
-    shadow_opened INTEGER NOT NULL, commands_withheld INTEGER NOT NULL,
-    first_seen_at TEXT NOT NULL, last_seen_at TEXT NOT NULL, PRIMARY KEY (name, version));
-CREATE TABLE IF NOT EXISTS shadow_disagreements (
-    id TEXT PRIMARY KEY, name TEXT NOT NULL, version INTEGER NOT NULL,
-    satellite TEXT NOT NULL, kind TEXT NOT NULL, production_model TEXT NOT NULL,
-    production_sensors TEXT NOT NULL, shadow_sensors TEXT NOT NULL,
-    start_t_s REAL NOT NULL, end_t_s REAL NOT NULL, start_time TEXT NOT NULL,
-    end_time TEXT NOT NULL, source_session TEXT NOT NULL, start_sequence INTEGER NOT NULL,
-    end_sequence INTEGER NOT NULL, samples INTEGER NOT NULL, ongoing INTEGER NOT NULL);
-CREATE INDEX IF NOT EXISTS shadow_disagreements_by_version
-    ON shadow_disagreements (name, version, start_t_s);
-CREATE TABLE IF NOT EXISTS shadow_alerts (
-    alert_id TEXT PRIMARY KEY, name TEXT NOT NULL, version INTEGER NOT NULL,
-    satellite TEXT NOT NULL, sensor TEXT NOT NULL, t_s REAL NOT NULL, payload TEXT NOT NULL);
-CREATE INDEX IF NOT EXISTS shadow_alerts_by_version ON shadow_alerts (name, version, t_s);
-CREATE TABLE IF NOT EXISTS model_swaps (
-    id INTEGER PRIMARY KEY AUTOINCREMENT, name TEXT NOT NULL, role TEXT NOT NULL,
-    outcome TEXT NOT NULL, from_model TEXT, to_model TEXT, reason TEXT NOT NULL,
-    swap_ms REAL, carried TEXT NOT NULL, rebuilt TEXT NOT NULL, at TEXT NOT NULL,
-    diagnosis_session TEXT NOT NULL);
-CREATE INDEX IF NOT EXISTS model_swaps_by_name ON model_swaps (name, id);
-CREATE TRIGGER IF NOT EXISTS model_versions_not_updated BEFORE UPDATE ON model_versions
-    BEGIN SELECT RAISE(ABORT, 'model versions are immutable'); END;
-CREATE TRIGGER IF NOT EXISTS model_versions_not_deleted BEFORE DELETE ON model_versions
-    BEGIN SELECT RAISE(ABORT, 'model versions are immutable'); END;
-CREATE TRIGGER IF NOT EXISTS alias_moves_not_updated BEFORE UPDATE ON alias_moves
-    BEGIN SELECT RAISE(ABORT, 'the alias history is append-only'); END;
-CREATE TRIGGER IF NOT EXISTS alias_moves_not_deleted BEFORE DELETE ON alias_moves
-    BEGIN SELECT RAISE(ABORT, 'the alias history is append-only'); END;
-"""
-# Columns added since the first release of the store, added in place to an older file.
-COLUMNS_ADDED = {
-    "alerts": [("opened_time", "TEXT"), ("updated_time", "TEXT"), ("source_session", "TEXT"),
-               ("source_sequence", "INTEGER"), ("close_reason", "TEXT"),
-               ("kind", "TEXT NOT NULL DEFAULT 'sensor'")],
-    "commands": [("expires_at", "TEXT"), ("source_sequence", "INTEGER"),
-                 ("attempts", "INTEGER NOT NULL DEFAULT 0"), ("replied_at", "TEXT")],
-}
-SCHEMA_VERSION = 6  # 4: the model registry's tables; 5: the shadow lane's; 6: model swaps
+from .migrations import SCHEMA_VERSION
+from .store_backends import (BadStoreUrl, StoreMissing, StoreUnavailable, is_url, local_name,
+                             migrate, open_backend)
+
 REPLY_STATUSES = ("ack", "refused", "no_reply")
-BUSY_TIMEOUT_S = 10.0
+
+__all__ = ["AlertStore", "BadStoreUrl", "REPLY_STATUSES", "SCHEMA_VERSION", "StoreMissing",
+           "StoreUnavailable", "is_url", "local_name", "utc_now"]
 
 log = logging.getLogger("fdir.store")
 
@@ -104,71 +41,54 @@ def utc_now() -> str:
     return datetime.now(timezone.utc).isoformat().replace("+00:00", "Z")
 
 
-class StoreMissing(FileNotFoundError):
-    """The store file does not exist and creating it was not asked for."""
-
-
 class AlertStore:
     def __init__(self, path: str | Path, create: bool = True):
-        """Open the store at `path`; with create=False a missing file raises StoreMissing and
-        nothing is created (a mistyped path must not become a new, empty store)."""
-        self.path = str(path)
-        if not create and not Path(self.path).is_file():
-            raise StoreMissing(f"no alert store at {self.path}: check the path, or pass"
-                               " --create-db to start with an empty one")
+        """Open the store at `path` (a SQLite file, or a postgresql:// URL); with
+        create=False a missing store raises StoreMissing and nothing is created (a mistyped
+        path must not become a new, empty store). A URL that is not one raises BadStoreUrl,
+        a server that cannot be reached StoreUnavailable."""
+        self._backend = open_backend(path, create)
+        self.path = self._backend.where
+        self.dialect = self._backend.dialect
+        self.errors = self._backend.errors
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=BUSY_TIMEOUT_S)
-        self._db.row_factory = sqlite3.Row
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=NORMAL")
-        self._db.executescript(SCHEMA)
-        self._migrate()
-        self._db.commit()
+        try:
+            migrate(self._backend)
+        except BaseException:
+            self._backend.close()
+            raise
 
-    def _migrate(self):
-        if self._db.execute("PRAGMA user_version").fetchone()[0] >= SCHEMA_VERSION:
-            return
-        for table, columns in COLUMNS_ADDED.items():
-            have = {r["name"] for r in self._db.execute(f"PRAGMA table_info({table})")}
-            for name, kind in columns:
-                if name not in have:
-                    self._db.execute(f"ALTER TABLE {table} ADD COLUMN {name} {kind}")
-        self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+    @property
+    def _db(self):
+        return self._backend.db
 
     def close(self):
-        """Checkpoint the write-ahead log into the main file, then close. SQLite does this by
-        itself only when the last connection to the file closes, and the API or a second
-        process often still holds one."""
         with self._lock:
-            try:
-                self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-            except sqlite3.Error as e:
-                log.warning("store %s: checkpoint on close failed: %s", self.path, e)
-            self._db.close()
+            self._backend.close()
+
+    @contextmanager
+    def _write(self):
+        with self._lock, self._backend.write() as db:
+            yield db
 
     @contextmanager
     def transaction(self):
         """The connection inside one write transaction, committed at the end and rolled back
-        on an exception. BEGIN IMMEDIATE takes the write lock at once, so that what is read
-        in it cannot be changed by another process before it is written."""
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                yield self._db
-            except BaseException:
-                self._db.rollback()
-                raise
-            self._db.commit()
+        on an exception, which no other writer of the store can interleave with: what is
+        read in it cannot be changed by another process before it is written. Its
+        `execute(sql, args)` takes `?` placeholders on both backends."""
+        with self._lock, self._backend.exclusive() as db:
+            yield db
 
-    def query(self, sql: str, args=()) -> list[sqlite3.Row]:
-        """The rows of one read-only statement."""
+    def query(self, sql: str, args=()) -> list:
+        """The rows of one read-only statement (read by column name)."""
         with self._lock:
             return self._db.execute(sql, args).fetchall()
 
     def record_event(self, event: dict):
         """One alert event. An alert row is created once, by its `opened` event, and never
         replaced (alert ids are unique), so its acknowledgement is never lost."""
-        with self._lock, self._db:
+        with self._write():
             self._db.execute("INSERT INTO alert_events VALUES (?, ?, ?, ?)",
                              (event["alert_id"], event["event"], event["t_s"],
                               json.dumps(event)))
@@ -189,17 +109,18 @@ class AlertStore:
                 self._db.execute(
                     "UPDATE alerts SET severity = ?, status = ?, updated_t_s = ?,"
                     " updated_time = ?, source_session = ?, source_sequence = ?,"
-                    " peak_statistic = MAX(peak_statistic, ?),"
+                    " peak_statistic = CASE WHEN ? > peak_statistic THEN ? ELSE peak_statistic END,"
                     " closed_t_s = CASE WHEN ? THEN ? ELSE closed_t_s END,"
                     " close_reason = CASE WHEN ? THEN ? ELSE close_reason END WHERE id = ?",
                     (event["severity"], event["status"], event["t_s"], event["time"],
                      event["source"]["session"], event["source"]["sequence"],
-                     event["statistic"], closed, event["t_s"], closed, event["reason"],
+                     event["statistic"], event["statistic"], closed, event["t_s"], closed,
+                     event["reason"],
                      event["alert_id"]))
 
     def record_command(self, command: dict):
         """A command as sent; sending it again (same id) changes nothing here."""
-        with self._lock, self._db:
+        with self._write():
             self._db.execute(
                 "INSERT INTO commands (id, alert_id, satellite, sensor, action, issued_at,"
                 " expires_at, source_sequence, payload) VALUES (?,?,?,?,?,?,?,?,?)"
@@ -212,7 +133,7 @@ class AlertStore:
         """The outcome of one attempt: ack, refused, or no_reply (nothing came back)."""
         if status not in REPLY_STATUSES:
             raise ValueError(f"reply status must be one of {REPLY_STATUSES}")
-        with self._lock, self._db:
+        with self._write():
             self._db.execute("UPDATE commands SET reply_status = ?, reply_reason = ?,"
                              " latency_ms = ?, attempts = attempts + 1, replied_at = ?"
                              " WHERE id = ?",
@@ -221,7 +142,7 @@ class AlertStore:
     def record_model_swap(self, name: str, session: str, record: dict):
         """One thing a diagnosis did about a model alias (service/model_watch.py's record):
         swapped to a version, refused one (its reason), or stopped serving a cleared one."""
-        with self._lock, self._db:
+        with self._write():
             self._db.execute(
                 "INSERT INTO model_swaps (name, role, outcome, from_model, to_model, reason,"
                 " swap_ms, carried, rebuilt, at, diagnosis_session)"
@@ -242,8 +163,9 @@ class AlertStore:
         return out
 
     def set_counters(self, counters: dict):
-        with self._lock, self._db:
-            self._db.executemany("INSERT OR REPLACE INTO counters VALUES (?, ?)",
+        with self._write():
+            self._db.executemany("INSERT INTO counters VALUES (?, ?) ON CONFLICT (name)"
+                                 " DO UPDATE SET value = excluded.value",
                                  list(counters.items()))
 
     def counters(self) -> dict:
@@ -252,7 +174,7 @@ class AlertStore:
 
     def write_health(self, component: str, payload: dict):
         """Replace `component`'s health snapshot, stamped with the current Unix time."""
-        with self._lock, self._db:
+        with self._write():
             self._upsert_health(component, payload)
 
     def _upsert_health(self, component: str, payload: dict):
@@ -270,15 +192,10 @@ class AlertStore:
 
     def check_writable(self, component: str, payload: dict, timeout_s: float = 1.0):
         """Write `component`'s heartbeat row, waiting at most timeout_s for another writer's
-        lock; raises sqlite3.Error when the store cannot be written. A committed row, since
-        BEGIN IMMEDIATE alone succeeds on a read-only file."""
-        with self._lock:
-            self._db.execute(f"PRAGMA busy_timeout = {int(timeout_s * 1e3)}")
-            try:
-                with self._db:
-                    self._upsert_health(component, payload)
-            finally:
-                self._db.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1e3)}")
+        locks; raises one of `errors` when the store cannot be written. A committed row,
+        since on SQLite BEGIN IMMEDIATE alone succeeds on a read-only file."""
+        with self._lock, self._backend.write_within(timeout_s):
+            self._upsert_health(component, payload)
 
     def alert_counts(self) -> dict[tuple[str, str], int]:
         """{(severity, status): number of alerts}."""
@@ -324,7 +241,8 @@ class AlertStore:
             args.append(until_t_s)
         clause = (" WHERE " + " AND ".join(where)) if where else ""
         with self._lock:
-            total = self._db.execute(f"SELECT COUNT(*) FROM alerts{clause}", args).fetchone()[0]
+            total = self._db.execute(f"SELECT COUNT(*) AS n FROM alerts{clause}",
+                                     args).fetchone()["n"]
             rows = self._db.execute(
                 f"SELECT * FROM alerts{clause} ORDER BY opened_t_s, id LIMIT ? OFFSET ?",
                 args + [limit, offset]).fetchall()
@@ -345,11 +263,11 @@ class AlertStore:
                                         " ORDER BY issued_at", (alert_id,)).fetchall()
         out = _alert(row)
         out["events"] = [json.loads(e["payload"]) for e in events]
-        out["commands"] = [{k: c[k] for k in c.keys() if k != "payload"} for c in commands]
+        out["commands"] = [_command(c) for c in commands]
         return out
 
     def ack(self, alert_id: str, by: str) -> dict | None:
-        with self._lock, self._db:
+        with self._write():
             changed = self._db.execute(
                 "UPDATE alerts SET acked = 1, acked_at = COALESCE(acked_at, ?),"
                 " acked_by = COALESCE(acked_by, ?) WHERE id = ?", (utc_now(), by, alert_id)).rowcount
@@ -358,7 +276,7 @@ class AlertStore:
     def commands(self) -> list[dict]:
         with self._lock:
             rows = self._db.execute("SELECT * FROM commands ORDER BY issued_at, rowid").fetchall()
-        return [{k: r[k] for k in r.keys() if k != "payload"} for r in rows]
+        return [_command(r) for r in rows]
 
     def events(self) -> list[dict]:
         """Every alert event, in the order they were recorded."""
@@ -372,3 +290,8 @@ def _alert(row) -> dict:
     out["acked"] = bool(out["acked"])
     out["source"] = {"session": out.pop("source_session"), "sequence": out.pop("source_sequence")}
     return out
+
+
+def _command(row) -> dict:
+    """A command row without its payload nor PostgreSQL's ordering column."""
+    return {k: row[k] for k in row.keys() if k not in ("payload", "rowid")}

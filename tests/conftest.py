@@ -31,3 +31,27 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     b = np.atleast_2d(b)
     cos = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    """A real PostgreSQL server for the session (tests/postgres_server.py), stopped at the end
+    whatever happened."""
+    from postgres_server import PostgresServer
+
+    server = PostgresServer()
+    try:
+        yield server.start()
+    finally:
+        server.stop()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db(request, tmp_path, monkeypatch):
+    """The --db of a new, empty store, once a SQLite file and once a PostgreSQL database of
+    its own; the test runs in tmp_path, where a PostgreSQL store's registry folder and token
+    file go by default."""
+    monkeypatch.chdir(tmp_path)
+    if request.param == "sqlite":
+        return tmp_path / "alerts.db"
+    return request.getfixturevalue("postgres").new_database()

@@ -1,8 +1,9 @@
 """The alert state machine on synthetic detector decisions (transitions, the number of
 emissions, including "nothing changed, nothing emitted", and which sensors it wants out), the
-chi-square detector's persistence and gross rules, the exclusion reconciler, and the SQLite
-store on real files (refusing a missing file, a closed file complete without its log, health
-rows, an older file's migration)."""
+chi-square detector's persistence and gross rules, the exclusion reconciler, and the store:
+on real SQLite files (refusing a missing file, a closed file complete without its log, an
+older file's migration) and, for what the store does (health rows, aggregates, filters,
+acknowledgements, transactions), on a SQLite file and on a real PostgreSQL server alike."""
 
 import shutil
 import sqlite3
@@ -15,7 +16,9 @@ from fdir import telemetry
 from fdir.models.baseline import Decision, InnovationChiSquare, chi2_quantile
 from fdir.service.alerts import AlertMachine, AlertPolicy, severity_of
 from fdir.service.exclusions import Exclusions
-from fdir.service.store import SCHEMA_VERSION, AlertStore, StoreMissing
+from fdir.service.migrations import MIGRATIONS
+from fdir.service.store import (SCHEMA_VERSION, AlertStore, BadStoreUrl, StoreMissing,
+                                StoreUnavailable)
 
 T = 10.0
 
@@ -202,8 +205,8 @@ def test_a_closed_store_file_copied_alone_holds_every_table_and_row(tmp_path):
     copied.close()
 
 
-def test_health_rows_are_replaced_and_stamped_with_unix_time(tmp_path):
-    store = AlertStore(tmp_path / "a.db")
+def test_health_rows_are_replaced_and_stamped_with_unix_time(db):
+    store = AlertStore(db)
     assert store.read_health() == {}
     store.write_health("diagnose", {"status": "degraded", "problems": ["x"]})
     before = time.time()
@@ -217,8 +220,8 @@ def test_health_rows_are_replaced_and_stamped_with_unix_time(tmp_path):
     store.close()
 
 
-def test_aggregates_for_metrics_count_what_was_stored(tmp_path):
-    store = AlertStore(tmp_path / "a.db")
+def test_aggregates_for_metrics_count_what_was_stored(db):
+    store = AlertStore(db)
     fill(store)
     store.record_event(event("sat-1-2", kind="updated", severity="DISTRESS", t_s=400.0,
                              sensor="magnetometer"))
@@ -275,8 +278,8 @@ def test_an_infinite_statistic_is_reported_as_the_largest_double_on_the_wire(tmp
         sys.float_info.max
 
 
-def test_alerts_filter_by_the_model_version_that_raised_them(tmp_path):
-    store = AlertStore(tmp_path / "a.db")
+def test_alerts_filter_by_the_model_version_that_raised_them(db):
+    store = AlertStore(db)
     for alert_id, detector in (("a", "rf@1 (random-forest+random-forest@0123abcd)"),
                                ("b", "rf@10 (random-forest+random-forest@4567ef01)"),
                                ("c", "rf@1"), ("d", "innovation-chi2/2(p=0.999)")):
@@ -287,3 +290,81 @@ def test_alerts_filter_by_the_model_version_that_raised_them(tmp_path):
     assert ids(model="innovation-chi2/2(p=0.999)") == ["d"]
     assert ids(model="rf") == [] and len(ids()) == 4
     store.close()
+
+
+def test_filters_pages_acknowledgements_and_order_are_the_same_on_both_backends(db):
+    store = AlertStore(db)
+    fill(store)
+    store.record_event(event("sat-1-2", kind="updated", severity="DISTRESS", t_s=400.0,
+                             sensor="magnetometer") | {"statistic": 10.0})
+    store.record_event(event("sat-1-2", kind="updated", severity="CRITICAL", t_s=410.0,
+                             sensor="magnetometer") | {"statistic": 90.0})
+    ids = lambda **f: [a["id"] for a in store.alerts(**f)[0]]  # noqa: E731
+    assert ids() == ["sat-1-1", "sat-1-2", "sat-2-1", "sat-2-2"]
+    assert ids(satellite="sat-2") == ["sat-2-1", "sat-2-2"]
+    assert ids(sensor="magnetometer", status="open") == ["sat-1-2"]
+    assert ids(severity="WATCH") == ["sat-2-1"] and ids(kind="telemetry_gap") == []
+    assert ids(since_t_s=120.0, until_t_s=180.0) == ["sat-1-2", "sat-2-1"]
+    page, total = store.alerts(limit=2, offset=1)
+    assert [a["id"] for a in page] == ["sat-1-2", "sat-2-1"] and total == 4
+    assert store.alerts(offset=2**63 - 1) == ([], 4)
+    updated = store.alert("sat-1-2")
+    assert updated["peak_statistic"] == 90.0 and updated["severity"] == "CRITICAL"
+    assert [e["event"] for e in updated["events"]] == ["opened", "updated", "updated"]
+    closed = store.alert("sat-1-1")
+    assert (closed["closed_t_s"], closed["close_reason"]) == (300.0, "test closed")
+    assert [c["id"] for c in store.alert("sat-2-2")["commands"]] == ["c3", "c4"]
+    assert [c["id"] for c in store.commands()] == ["c1", "c2", "c3", "c4"]
+    assert set(store.commands()[0]) == set(store.alert("sat-1-1")["commands"][0])
+    assert "payload" not in store.commands()[0]
+    assert [e["alert_id"] for e in store.events()][:2] == ["sat-1-1", "sat-1-2"]
+    assert store.alert("nope") is None and store.ack("nope", "x") is None
+    acked = store.ack("sat-1-2", "alice")
+    again = store.ack("sat-1-2", "bob")
+    assert acked["acked"] is True and again["acked_by"] == "alice"
+    assert again["acked_at"] == acked["acked_at"]
+    store.set_counters({"samples": 2000, "new": 1})
+    assert store.counters()["samples"] == 2000 and store.counters()["dropped_schema"] == 5
+    store.check_writable("api", {"pid": 1})
+    assert store.read_health()["api"]["payload"] == {"pid": 1}
+    with pytest.raises(KeyError):
+        with store.transaction() as tx:
+            tx.execute("INSERT INTO counters VALUES (?, ?)", ("rolled_back", 1))
+            raise KeyError("undo")
+    assert "rolled_back" not in store.counters()
+    store.close()
+
+
+def test_a_store_opened_again_keeps_everything_and_its_schema_version(db):
+    store = AlertStore(db)
+    fill(store)
+    expected = (store.alerts(limit=1000), store.commands(), store.counters(), store.events())
+    store.close()
+    again = AlertStore(db, create=False)
+    assert (again.alerts(limit=1000), again.commands(), again.counters(),
+            again.events()) == expected
+    assert again._backend.version() == SCHEMA_VERSION == MIGRATIONS[-1].version
+    again.close()
+
+
+def test_a_postgresql_database_without_the_store_is_refused_unless_created(postgres):
+    url = postgres.new_database()
+    with pytest.raises(StoreMissing) as refused:
+        AlertStore(url, create=False)
+    assert "--create-db" in str(refused.value) and url.rsplit("/", 1)[1] in str(refused.value)
+    store = AlertStore(url)
+    applied = store.query("SELECT version, about FROM schema_migrations ORDER BY version")
+    assert [(r["version"], r["about"]) for r in applied] == \
+        [(m.version, m.about) for m in MIGRATIONS]
+    store.close()
+    AlertStore(url, create=False).close()
+
+
+def test_a_bad_or_unreachable_postgresql_url_is_one_clear_error(postgres):
+    for url in ("postgresql://fdir@127.0.0.1:notaport/db", "postgresql://fdir@127.0.0.1/",
+                "postgresql://fdir@127.0.0.1:0/db"):
+        with pytest.raises(BadStoreUrl, match="postgresql://user@host:port/dbname"):
+            AlertStore(url)
+    with pytest.raises(StoreUnavailable, match="cannot connect") as unreachable:
+        AlertStore(f"postgresql://fdir:secret@127.0.0.1:{postgres.port}/no_such_db")
+    assert "no_such_db" in str(unreachable.value) and "secret" not in str(unreachable.value)
