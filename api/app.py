@@ -55,12 +55,14 @@ AlertKind = Literal["sensor", "telemetry_gap", "process_lost"]
 assert tuple(AlertKind.__args__) == ALERT_KINDS
 SQL_INTEGER_MAX = 2**63 - 1  # OFFSET is a signed 64-bit integer in SQLite and PostgreSQL
 TEXT_MAX = 200
+# PostgreSQL text cannot hold NUL: refused on both backends, so that both answer the same
+NO_NUL = r"^[^\x00]*$"
 
 log = logging.getLogger("fdir.api")
 
 
 class Ack(BaseModel):
-    by: str = Field(default="operator", min_length=1, max_length=100,
+    by: str = Field(default="operator", min_length=1, max_length=100, pattern=NO_NUL,
                     description="Who acknowledges (recorded with the alert)")
 
 
@@ -111,15 +113,15 @@ def create_app(db_path: str | Path, token: str | None = None,
                         status_code=200 if report.status == "ok" else 503)
 
     @app.get("/alerts")
-    def alerts(satellite: str | None = Query(None, max_length=TEXT_MAX),
-               sensor: str | None = Query(None, max_length=TEXT_MAX),
+    def alerts(satellite: str | None = Query(None, max_length=TEXT_MAX, pattern=NO_NUL),
+               sensor: str | None = Query(None, max_length=TEXT_MAX, pattern=NO_NUL),
                severity: Severity | None = None,
                status: Literal["open", "closed"] | None = None,
                kind: AlertKind | None = Query(
                    None, description="sensor (a sensor at fault), telemetry_gap or "
                                      "process_lost (operational alerts)"),
                model: str | None = Query(
-                   None, max_length=TEXT_MAX,
+                   None, max_length=TEXT_MAX, pattern=NO_NUL,
                    description="the model version that raised them: a registered name@n, "
                                "or the alert's whole `detector` field"),
                since_t_s: float | None = Query(None, allow_inf_nan=False),
@@ -131,7 +133,7 @@ def create_app(db_path: str | Path, token: str | None = None,
         return {"total": total, "limit": limit, "offset": offset, "items": items}
 
     @app.get("/alerts/{alert_id}", responses=_errors(404))
-    def alert(alert_id: str = PathParam(max_length=TEXT_MAX)):
+    def alert(alert_id: str = PathParam(max_length=TEXT_MAX, pattern=NO_NUL)):
         found = store.alert(alert_id)
         if found is None:
             raise HTTPException(status_code=404, detail=f"no alert {alert_id}")
@@ -139,7 +141,8 @@ def create_app(db_path: str | Path, token: str | None = None,
 
     @app.post("/alerts/{alert_id}/ack", responses=_errors(400, 401, 404, 415),
               dependencies=[Depends(require_token), Depends(json_body_only)])
-    def ack(alert_id: str = PathParam(max_length=TEXT_MAX), body: Ack | None = None):
+    def ack(alert_id: str = PathParam(max_length=TEXT_MAX, pattern=NO_NUL),
+            body: Ack | None = None):
         found = store.ack(alert_id, (body or Ack()).by)
         if found is None:
             raise HTTPException(status_code=404, detail=f"no alert {alert_id}")

@@ -70,9 +70,10 @@ def check_alias(alias: str) -> str:
 
 
 def _text(label: str, value: str) -> str:
-    if not isinstance(value, str) or not value.strip() or len(value) > TEXT_MAX:
+    if not isinstance(value, str) or not value.strip() or len(value) > TEXT_MAX \
+            or "\x00" in value:
         raise RegistryError(f"bad_{label}", f"the {label} must be 1 to {TEXT_MAX} characters, "
-                            f"not {value!r}")
+                            f"no NUL, not {value!r}")
     return value.strip()
 
 

@@ -248,9 +248,7 @@ class Postgres:
     def write_within(self, timeout_s: float):
         db = self.db
         with db.conn.transaction():
-            milliseconds = max(1, int(timeout_s * 1e3))
-            db.execute(f"SET LOCAL lock_timeout = {milliseconds}")
-            db.execute(f"SET LOCAL statement_timeout = {milliseconds}")
+            db.execute(f"SET LOCAL lock_timeout = {max(1, int(timeout_s * 1e3))}")
             yield db
 
     def close(self) -> None:

@@ -1,5 +1,6 @@
 """The HTTP API served by a real uvicorn server on a free loopback port, over real SQLite
-files: bearer-token auth of the acknowledgement (token from the caller, the environment or a
+files and, for what reads and writes the store (acknowledgements, queries, /health, metrics,
+schemathesis), over a real PostgreSQL server alike: bearer-token auth of the acknowledgement (token from the caller, the environment or a
 0600 token file), bounded query parameters, every answered status declared in the OpenAPI
 document, Swagger UI with no external URL, /health from the store and the diagnosis snapshot,
 Prometheus metrics matching the store, and schemathesis over the whole document."""
@@ -28,7 +29,7 @@ from zenoh_helpers import until
 from fdir.api.app import create_app
 from fdir.api.auth import TOKEN_ENV, TokenError
 from fdir.service.bundle_archive import MEDIA_TYPES
-from fdir.service.store import AlertStore, StoreMissing
+from fdir.service.store import AlertStore, StoreMissing, is_url
 
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -54,14 +55,49 @@ def serving(app):
     assert not thread.is_alive(), "the API server did not stop"
 
 
-@pytest.fixture
-def db(tmp_path):
-    """A store file with four alerts and four commands (closed again: the app opens it)."""
-    path = tmp_path / "alerts.db"
-    store = AlertStore(path)
+def _filled(db):
+    store = AlertStore(db)
     fill(store)
     store.close()
-    return path
+    return db
+
+
+@pytest.fixture
+def db(db):
+    """A store with four alerts and four commands (closed again: the app opens it), once a
+    SQLite file and once a PostgreSQL database."""
+    return _filled(db)
+
+
+@pytest.fixture
+def sqlite_db(tmp_path):
+    """The same store, a SQLite file only: for what is about files."""
+    return _filled(tmp_path / "alerts.db")
+
+
+@contextmanager
+def another_writer(db):
+    """Another connection holding the write lock of the store's health rows for the block;
+    yields the words of the error a writer that gives up waiting gets."""
+    if is_url(db):
+        import psycopg
+
+        blocker = psycopg.connect(str(db))
+        try:
+            # EXCLUSIVE lets readers through, as SQLite's lock does
+            blocker.execute("LOCK TABLE health IN EXCLUSIVE MODE")
+            yield "canceling statement due to lock timeout"
+        finally:
+            blocker.rollback()
+            blocker.close()
+    else:
+        blocker = sqlite3.connect(db, isolation_level=None)
+        blocker.execute("BEGIN EXCLUSIVE")
+        try:
+            yield "database is locked"
+        finally:
+            blocker.execute("ROLLBACK")
+            blocker.close()
 
 
 def snapshot(status="ok", problems=(), age_s=0.5, alive=True) -> dict:
@@ -111,7 +147,8 @@ def test_acknowledging_needs_the_bearer_token_and_refuses_form_posts(db):
 
 
 def test_the_token_file_is_created_once_with_mode_0600_and_the_environment_wins(
-        tmp_path, db, monkeypatch, caplog):
+        tmp_path, sqlite_db, monkeypatch, caplog):
+    db = sqlite_db
     monkeypatch.delenv(TOKEN_ENV, raising=False)
     token_file = tmp_path / "alerts.db.token"
     with caplog.at_level(logging.INFO, logger="fdir.api"):
@@ -154,21 +191,25 @@ def test_query_bounds_answer_422_never_500(db):
 
         for bad in ({"offset": 2**63}, {"offset": 10**30}, {"offset": -1}, {"limit": 0},
                     {"limit": 1001}, {"since_t_s": "nan"}, {"until_t_s": "inf"},
-                    {"severity": "BAD"}, {"sensor": "x" * 201}):
+                    {"severity": "BAD"}, {"sensor": "x" * 201}, {"satellite": "sat\x00-1"},
+                    {"model": "\x00"}):
             assert status(**bad) == 422, bad
         last = httpx.get(f"{base}/alerts", params={"offset": 2**63 - 1}).json()
         assert last["items"] == [] and last["total"] == 4
         page = httpx.get(f"{base}/alerts", params={"limit": 2, "offset": 1}).json()
         assert [a["id"] for a in page["items"]] == ["sat-1-2", "sat-2-1"]
         assert httpx.get(f"{base}/alerts/{'x' * 201}").status_code == 422
+        assert httpx.get(f"{base}/alerts/sat-1-1%00").status_code == 422
+        nul_by = httpx.post(f"{base}/alerts/sat-1-1/ack", json={"by": "a\x00"}, headers=AUTH)
+        assert nul_by.status_code == 422
         # every stored alert was raised by the detector "test"
         assert httpx.get(f"{base}/alerts", params={"model": "test"}).json()["total"] == 4
         assert httpx.get(f"{base}/alerts", params={"model": "rf@1"}).json()["total"] == 0
         assert status(model="x" * 201) == 422
 
 
-def test_every_error_status_is_declared_with_its_model(db):
-    with serving(create_app(db, token=TOKEN)) as base:
+def test_every_error_status_is_declared_with_its_model(sqlite_db):
+    with serving(create_app(sqlite_db, token=TOKEN)) as base:
         spec = httpx.get(f"{base}/openapi.json").json()
     declared = {(path, method): set(op["responses"])
                 for path, ops in spec["paths"].items() for method, op in ops.items()}
@@ -205,8 +246,8 @@ def test_every_error_status_is_declared_with_its_model(db):
     assert spec["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
 
 
-def test_swagger_ui_loads_from_local_files_only(db):
-    with serving(create_app(db, token=TOKEN)) as base:
+def test_swagger_ui_loads_from_local_files_only(sqlite_db):
+    with serving(create_app(sqlite_db, token=TOKEN)) as base:
         page = httpx.get(f"{base}/docs")
         assert page.status_code == 200
         urls = set(re.findall(r"""(?:src|href)=["']([^"']+)["']""", page.text))
@@ -246,11 +287,9 @@ def test_health_follows_the_diagnosis_snapshot(db):
         assert 0.5 <= body["satellites"]["sat-1"]["last_sample_age_s"] < 5.5
         assert body["processes"] == {"satellite": {"alive": True}, "estimator": {"alive": True}}
 
-        aged = sqlite3.connect(db)
-        with aged:
+        with writer.transaction() as aged:
             aged.execute("UPDATE health SET updated_at = updated_at - 60"
                          " WHERE component = 'diagnose'")
-        aged.close()
         stale = httpx.get(f"{base}/health")
         assert stale.status_code == 503 and not stale.json()["diagnose"]["fresh"]
         assert [p for p in stale.json()["problems"] if "last reported" in p
@@ -283,17 +322,12 @@ def test_health_is_degraded_while_another_writer_holds_the_store(db):
     with serving(create_app(db, token=TOKEN)) as base:
         writer.write_health("diagnose", snapshot())
         assert httpx.get(f"{base}/health").status_code == 200
-        blocker = sqlite3.connect(db, isolation_level=None)
-        blocker.execute("BEGIN EXCLUSIVE")
-        try:
+        with another_writer(db) as refusal:
             started = time.monotonic()
             blocked = httpx.get(f"{base}/health", timeout=10.0)
             waited_s = time.monotonic() - started
-        finally:
-            blocker.execute("ROLLBACK")
-            blocker.close()
         assert blocked.status_code == 503 and blocked.json()["store"]["writable"] is False
-        assert "cannot be written: database is locked" in " ".join(blocked.json()["problems"])
+        assert f"cannot be written: {refusal}" in " ".join(blocked.json()["problems"])
         assert waited_s < 5.0
         assert httpx.get(f"{base}/health").status_code == 200
     writer.close()
@@ -307,7 +341,8 @@ uvicorn.run(create_app(sys.argv[1], token="t"), host="127.0.0.1", port=int(sys.a
 """
 
 
-def test_health_of_a_read_only_store_file_is_degraded(tmp_path, db):
+def test_health_of_a_read_only_store_file_is_degraded(tmp_path, sqlite_db):
+    db = sqlite_db
     store = AlertStore(db, create=False)
     store.write_health("diagnose", snapshot())
     store.close()

@@ -1,8 +1,9 @@
-"""The model registry on real files and a real SQLite store: every kind of refused bundle
-leaves it exactly as it was; versions are numbered and immutable; aliases move with a
-history of who, when, from, to and why, and a rollback serves the version before bit for
-bit; a version-3 store migrates to the current schema; the /models endpoints through a real uvicorn server; and
-`fdir models` through subprocesses, on the folder and through the API."""
+"""The model registry on real files, its index on a real SQLite store and on a real
+PostgreSQL server alike: every kind of refused bundle leaves it exactly as it was; versions
+are numbered and immutable; aliases move with a history of who, when, from, to and why, and a
+rollback serves the version before bit for bit; a version-3 SQLite store migrates to the
+current schema; the /models endpoints through a real uvicorn server; and `fdir models`
+through subprocesses, on the folder and through the API."""
 
 from __future__ import annotations
 
@@ -54,9 +55,16 @@ def bundles(dataset, tmp_path_factory):
 
 
 @pytest.fixture
-def registry(tmp_path):
-    with Registry.open(tmp_path / "alerts.db", create=True) as opened:
+def registry(db):
+    with Registry.open(db, create=True) as opened:
         yield opened
+
+
+def refuses(store: AlertStore, statement: str, match: str) -> None:
+    """The store's database refuses `statement` (a trigger), and it changes nothing."""
+    with pytest.raises(store.errors, match=match):
+        with store.transaction() as tx:
+            tx.execute(statement)
 
 
 def predictions(loaded, X) -> list[np.ndarray]:
@@ -225,12 +233,9 @@ def test_versions_are_numbered_immutable_and_their_files_stored_once(bundles, re
     card = json.loads((root / "deep" / bundle.CARD).read_text())
     assert registry.card("nis-tree", 3) == card
     assert first["bundle"] == f"{card['name']}@{card['version']}"
-    raw = sqlite3.connect(registry.store.path)
     for statement in ("UPDATE model_versions SET registered_by = 'x'",
                       "DELETE FROM model_versions"):
-        with pytest.raises(sqlite3.DatabaseError, match="immutable"):
-            raw.execute(statement)
-    raw.close()
+        refuses(registry.store, statement, "immutable")
     assert registry.versions("nis-tree")[0] == first
     with pytest.raises(RegistryError) as unknown:
         registry.card("nis-tree", 4)
@@ -240,10 +245,8 @@ def test_versions_are_numbered_immutable_and_their_files_stored_once(bundles, re
     assert unknown.value.reason == "unknown_model"
 
 
-def test_registrations_at_once_from_separate_connections_get_distinct_numbers(bundles,
-                                                                             tmp_path):
+def test_registrations_at_once_from_separate_connections_get_distinct_numbers(bundles, db):
     root, _ = bundles
-    db = tmp_path / "alerts.db"
     AlertStore(db).close()
     registries = [Registry.open(db) for _ in range(4)]
     start = threading.Barrier(len(registries))
@@ -332,10 +335,7 @@ def test_aliases_move_with_their_history_and_rollback_serves_the_version_before(
     assert all(m["at"].endswith("Z") for m in history)
     assert [m["at"] for m in history] == sorted(m["at"] for m in history)
     assert registry.history("nis-tree", "shadow") == history[3:]
-    raw = sqlite3.connect(registry.store.path)
-    with pytest.raises(sqlite3.DatabaseError, match="append-only"):
-        raw.execute("UPDATE alias_moves SET reason = 'nothing happened'")
-    raw.close()
+    refuses(registry.store, "UPDATE alias_moves SET reason = 'nothing happened'", "append-only")
     for call, reason in (
             (lambda: registry.move("nis-tree", "production", 9, "x", "y"), "unknown_version"),
             (lambda: registry.move("nope", "production", 1, "x", "y"), "unknown_model"),
@@ -396,9 +396,8 @@ def archive(folder, kind="tar", extra=()) -> bytes:
     return buffer.getvalue()
 
 
-def test_the_models_api_over_a_real_server(bundles, tmp_path):
+def test_the_models_api_over_a_real_server(bundles, db, tmp_path):
     root, _ = bundles
-    db = tmp_path / "alerts.db"
     AlertStore(db).close()
     models_root = default_root(db)
     tar = {"Content-Type": "application/x-tar"}
@@ -507,9 +506,8 @@ def test_the_models_api_over_a_real_server(bundles, tmp_path):
     assert models_root.is_dir()
 
 
-def test_fdir_models_on_the_folder_and_through_the_api(bundles, tmp_path, monkeypatch):
+def test_fdir_models_on_the_folder_and_through_the_api(bundles, db, tmp_path, monkeypatch):
     root, _ = bundles
-    db = tmp_path / "alerts.db"
     on_folder = ["--db", db, "--registry", tmp_path / "reg"]
 
     def ok(*args):
