@@ -436,14 +436,16 @@ def _api(args) -> int:
     url = f"http://127.0.0.1:{port}"
     version = logs.package_version()
     shown = check_url(args.db)[0] if is_url(args.db) else args.db
-    _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version, url,
-                    url, shown, extra={"version": version, "url": url, "store": shown})
     try:
         try:
             app = create_app(args.db, create=args.create_db, token_file=args.token_file,
                              stale_after_s=args.stale_after_s)
         except TokenError as exc:
             raise UsageError(f"API token: {exc}") from exc
+        # logged once the store is open: a store that cannot be used is the only line
+        _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version,
+                        url, url, shown, extra={"version": version, "url": url,
+                                                "store": shown})
         server = uvicorn.Server(uvicorn.Config(app, log_level="warning", log_config=None))
         server.run(sockets=[sock])
     finally:

@@ -134,6 +134,25 @@ def test_a_store_that_does_not_exist_is_refused_unless_created(tmp_path, command
     assert not db.exists()
 
 
+@pytest.mark.parametrize("problem", ["malformed", "no database", "unreachable"])
+@pytest.mark.parametrize("command", [("diagnose",), ("api", "--port", "0"), ("models", "list")])
+def test_a_postgresql_store_that_cannot_be_used_is_one_line(command, problem):
+    port = _free_port()  # nothing listens there
+    url = {"malformed": "postgresql://fdir:hunter2@127.0.0.1:port/alerts",
+           "no database": f"postgresql://fdir:hunter2@127.0.0.1:{port}",
+           "unreachable": f"postgresql://fdir:hunter2@127.0.0.1:{port}/alerts"}[problem]
+    words = ["cannot connect to the PostgreSQL store", f"127.0.0.1:{port}/alerts"] \
+        if problem == "unreachable" else ["postgresql://user@host:port/dbname"]
+    line = one_line_error(fdir(*command, "--db", url), *words)
+    assert "hunter2" not in line
+
+
+@pytest.mark.parametrize("command", [("diagnose",), ("api", "--port", "0"), ("models", "list")])
+def test_a_postgresql_database_without_the_store_is_refused_unless_created(postgres, command):
+    url = postgres.new_database()
+    one_line_error(fdir(*command, "--db", url), url.rsplit("/", 1)[1], "--create-db")
+
+
 @pytest.mark.parametrize("problem", ["missing", "json5"])
 @pytest.mark.parametrize("command", [("satellite",), ("diagnose", "--create-db")])
 def test_a_zenoh_config_file_that_cannot_be_used_is_refused(tmp_path, command, problem):
