@@ -45,6 +45,12 @@ class Migration:
     steps: tuple
 
 
+TALLY_COLUMNS = ("satellite", "sensor", "severity", "status", "kind", "detector")
+TALLIES_REBUILT = (
+    "DELETE FROM alert_tallies",
+    f"INSERT INTO alert_tallies SELECT {', '.join(TALLY_COLUMNS)}, COUNT(*) FROM alerts"
+    f" GROUP BY {', '.join(TALLY_COLUMNS)}")
+
 MIGRATIONS = (
     Migration(1, "alerts, their events, commands, counters", (
         """CREATE TABLE IF NOT EXISTS alerts (
@@ -129,6 +135,29 @@ MIGRATIONS = (
             carried TEXT NOT NULL, rebuilt TEXT NOT NULL, at TEXT NOT NULL,
             diagnosis_session TEXT NOT NULL)""",
         "CREATE INDEX IF NOT EXISTS model_swaps_by_name ON model_swaps (name, id)",
+    )),
+    # GET /alerts on a million alerts: a page walks one of these in time order, and the
+    # count of matches without a time range sums the tallies (a few thousand rows at most)
+    # instead of counting the alerts
+    Migration(7, "indexes and tallies for alert queries", (
+        "CREATE INDEX IF NOT EXISTS alerts_by_opened ON alerts (opened_t_s, id)",
+        *(f"CREATE INDEX IF NOT EXISTS alerts_by_{column} ON alerts ({column}, opened_t_s)"
+          for column in ("severity", "status", "sensor", "kind", "detector")),
+        # pairs that are rare together, which a walk of either alone would take long to
+        # find; the first (what is open on this satellite, the operator's first question)
+        # also holds the other filters, for counting and filtering in the index alone
+        """CREATE INDEX IF NOT EXISTS alerts_by_status_satellite
+            ON alerts (status, satellite, opened_t_s, severity, sensor, kind)""",
+        """CREATE INDEX IF NOT EXISTS alerts_by_severity_status
+            ON alerts (severity, status, opened_t_s)""",
+        """CREATE INDEX IF NOT EXISTS alerts_by_sensor_severity
+            ON alerts (sensor, severity, opened_t_s)""",
+        """CREATE TABLE IF NOT EXISTS alert_tallies (
+            satellite TEXT NOT NULL, sensor TEXT NOT NULL, severity TEXT NOT NULL,
+            status TEXT NOT NULL, kind TEXT NOT NULL, detector TEXT NOT NULL,
+            n BIGINT NOT NULL,
+            PRIMARY KEY (satellite, sensor, severity, status, kind, detector))""",
+        *TALLIES_REBUILT,
     )),
 )
 SCHEMA_VERSION = MIGRATIONS[-1].version

@@ -24,7 +24,7 @@ from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .migrations import SCHEMA_VERSION
+from .migrations import SCHEMA_VERSION, TALLIES_REBUILT, TALLY_COLUMNS
 from .store_backends import (BadStoreUrl, StoreMissing, StoreUnavailable, is_url, local_name,
                              migrate, open_backend)
 
@@ -87,13 +87,15 @@ class AlertStore:
 
     def record_event(self, event: dict):
         """One alert event. An alert row is created once, by its `opened` event, and never
-        replaced (alert ids are unique), so its acknowledgement is never lost."""
-        with self._write():
-            self._db.execute("INSERT INTO alert_events VALUES (?, ?, ?, ?)",
-                             (event["alert_id"], event["event"], event["t_s"],
-                              json.dumps(event)))
+        replaced (alert ids are unique), so its acknowledgement is never lost. The tallies
+        follow the alert's severity and status in the same transaction."""
+        with self._write() as db:
+            db.execute("INSERT INTO alert_events (alert_id, event, t_s, payload)"
+                       " VALUES (?, ?, ?, ?)",
+                       (event["alert_id"], event["event"], event["t_s"], json.dumps(event)))
             if event["event"] == "opened":
-                self._db.execute(
+                kind = event.get("kind", "sensor")
+                created = db.execute(
                     "INSERT INTO alerts (id, satellite, sensor, severity, status, detector,"
                     " opened_t_s, updated_t_s, opened_time, updated_time, opened_sequence,"
                     " source_session, source_sequence, peak_statistic, threshold, reason,"
@@ -103,20 +105,38 @@ class AlertStore:
                      "open", event["detector"], event["t_s"], event["t_s"], event["time"],
                      event["time"], event["source"]["sequence"], event["source"]["session"],
                      event["source"]["sequence"], event["statistic"], event["threshold"],
-                     event["reason"], utc_now(), event.get("kind", "sensor")))
+                     event["reason"], utc_now(), kind)).rowcount
+                if created:
+                    _tally(db, (event["satellite"], event["sensor"], event["severity"], "open",
+                                kind, event["detector"]), 1)
             else:
+                before = db.execute(f"SELECT {', '.join(TALLY_COLUMNS)} FROM alerts"
+                                    " WHERE id = ?", (event["alert_id"],)).fetchone()
                 closed = event["event"] == "closed"
-                self._db.execute(
+                db.execute(
                     "UPDATE alerts SET severity = ?, status = ?, updated_t_s = ?,"
                     " updated_time = ?, source_session = ?, source_sequence = ?,"
-                    " peak_statistic = CASE WHEN ? > peak_statistic THEN ? ELSE peak_statistic END,"
+                    " peak_statistic = CASE WHEN ? > peak_statistic THEN ?"
+                    " ELSE peak_statistic END,"
                     " closed_t_s = CASE WHEN ? THEN ? ELSE closed_t_s END,"
                     " close_reason = CASE WHEN ? THEN ? ELSE close_reason END WHERE id = ?",
                     (event["severity"], event["status"], event["t_s"], event["time"],
                      event["source"]["session"], event["source"]["sequence"],
                      event["statistic"], event["statistic"], closed, event["t_s"], closed,
-                     event["reason"],
-                     event["alert_id"]))
+                     event["reason"], event["alert_id"]))
+                if before is not None:
+                    was = tuple(before[c] for c in TALLY_COLUMNS)
+                    now = (*was[:2], event["severity"], event["status"], *was[4:])
+                    if now != was:
+                        _tally(db, was, -1)
+                        _tally(db, now, 1)
+
+    def rebuild_tallies(self):
+        """Count the alerts into the tallies again (after alerts were written around
+        record_event, as a bulk load does)."""
+        with self._write() as db:
+            for sql in TALLIES_REBUILT:
+                db.execute(sql)
 
     def record_command(self, command: dict):
         """A command as sent; sending it again (same id) changes nothing here."""
@@ -200,8 +220,9 @@ class AlertStore:
     def alert_counts(self) -> dict[tuple[str, str], int]:
         """{(severity, status): number of alerts}."""
         with self._lock:
-            rows = self._db.execute("SELECT severity, status, COUNT(*) AS n FROM alerts"
-                                    " GROUP BY severity, status").fetchall()
+            rows = self._db.execute("SELECT severity, status, CAST(SUM(n) AS BIGINT) AS n"
+                                    " FROM alert_tallies GROUP BY severity, status"
+                                    " HAVING SUM(n) > 0").fetchall()
         return {(r["severity"], r["status"]): r["n"] for r in rows}
 
     def command_counts(self) -> dict[str | None, int]:
@@ -240,9 +261,15 @@ class AlertStore:
             where.append("opened_t_s <= ?")
             args.append(until_t_s)
         clause = (" WHERE " + " AND ".join(where)) if where else ""
+        # the tallies have every column filtered on but the time
+        counted = "alert_tallies" if since_t_s is None and until_t_s is None else "alerts"
+        summed = "CAST(COALESCE(SUM(n), 0) AS BIGINT)" if counted == "alert_tallies" \
+            else "COUNT(*)"
         with self._lock:
-            total = self._db.execute(f"SELECT COUNT(*) AS n FROM alerts{clause}",
+            total = self._db.execute(f"SELECT {summed} AS n FROM {counted}{clause}",
                                      args).fetchone()["n"]
+            if offset >= total:
+                return [], total
             rows = self._db.execute(
                 f"SELECT * FROM alerts{clause} ORDER BY opened_t_s, id LIMIT ? OFFSET ?",
                 args + [limit, offset]).fetchall()
@@ -295,3 +322,9 @@ def _alert(row) -> dict:
 def _command(row) -> dict:
     """A command row without its payload nor PostgreSQL's ordering column."""
     return {k: row[k] for k in row.keys() if k not in ("payload", "rowid")}
+
+
+def _tally(db, key: tuple, change: int) -> None:
+    db.execute(f"INSERT INTO alert_tallies ({', '.join(TALLY_COLUMNS)}, n)"
+               f" VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT ({', '.join(TALLY_COLUMNS)})"
+               " DO UPDATE SET n = alert_tallies.n + excluded.n", (*key, change))

@@ -137,13 +137,16 @@ class Sqlite:
             self.db.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1e3)}")
 
     def close(self) -> None:
-        """Checkpoint the write-ahead log into the main file, then close. SQLite does this by
-        itself only when the last connection to the file closes, and the API or a second
-        process often still holds one."""
+        """Refresh the query planner's statistics where they are missing or the tables grew
+        much (PRAGMA optimize: without them a filter of GET /alerts can walk the wrong
+        index), checkpoint the write-ahead log into the main file, then close. SQLite
+        checkpoints by itself only when the last connection to the file closes, and the
+        API or a second process often still holds one."""
         try:
+            self.db.execute("PRAGMA optimize")
             self.db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
         except sqlite3.Error as e:
-            log.warning("store %s: checkpoint on close failed: %s", self.where, e)
+            log.warning("store %s: optimize or checkpoint on close failed: %s", self.where, e)
         self.db.close()
 
 

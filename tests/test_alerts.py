@@ -305,6 +305,13 @@ def test_filters_pages_acknowledgements_and_order_are_the_same_on_both_backends(
     assert ids(sensor="magnetometer", status="open") == ["sat-1-2"]
     assert ids(severity="WATCH") == ["sat-2-1"] and ids(kind="telemetry_gap") == []
     assert ids(since_t_s=120.0, until_t_s=180.0) == ["sat-1-2", "sat-2-1"]
+    for filters in ({}, {"satellite": "sat-1"}, {"severity": "CRITICAL"}, {"status": "open"},
+                    {"sensor": "magnetometer", "severity": "WARNING"}, {"model": "test"},
+                    {"status": "closed", "satellite": "sat-2"}, {"since_t_s": 100.0}):
+        # the tallies count what an alert is now, as the rows say
+        items, total = store.alerts(**filters, limit=1000)
+        assert total == len(items), filters
+    assert store.alerts(severity="CRITICAL")[1] == 1 and store.alerts(status="open")[1] == 2
     page, total = store.alerts(limit=2, offset=1)
     assert [a["id"] for a in page] == ["sat-1-2", "sat-2-1"] and total == 4
     assert store.alerts(offset=2**63 - 1) == ([], 4)

@@ -1,9 +1,10 @@
 """The HTTP API served by a real uvicorn server on a free loopback port, over real SQLite
 files and, for what reads and writes the store (acknowledgements, queries, /health, metrics,
-schemathesis), over a real PostgreSQL server alike: bearer-token auth of the acknowledgement (token from the caller, the environment or a
-0600 token file), bounded query parameters, every answered status declared in the OpenAPI
-document, Swagger UI with no external URL, /health from the store and the diagnosis snapshot,
-Prometheus metrics matching the store, and schemathesis over the whole document."""
+schemathesis), over a real PostgreSQL server alike: bearer-token auth of the acknowledgement
+(token from the caller, the environment or a 0600 token file), bounded query parameters,
+every answered status declared in the OpenAPI document, Swagger UI with no external URL,
+/health from the store and the diagnosis snapshot, Prometheus metrics matching the store,
+and schemathesis over the whole document."""
 
 from __future__ import annotations
 
