@@ -136,22 +136,24 @@ MIGRATIONS = (
             diagnosis_session TEXT NOT NULL)""",
         "CREATE INDEX IF NOT EXISTS model_swaps_by_name ON model_swaps (name, id)",
     )),
-    # GET /alerts on a million alerts: a page walks one of these in time order, and the
-    # count of matches without a time range sums the tallies (a few thousand rows at most)
-    # instead of counting the alerts
+    # GET /alerts on a million alerts: a page walks one of these in its order (time, then
+    # id) and reads the rows of its page only, and the count of matches without a time
+    # range sums the tallies (a few thousand rows at most) instead of counting the alerts
     Migration(7, "indexes and tallies for alert queries", (
+        "DROP INDEX IF EXISTS alerts_by_time",  # alerts_by_satellite has the id too
         "CREATE INDEX IF NOT EXISTS alerts_by_opened ON alerts (opened_t_s, id)",
-        *(f"CREATE INDEX IF NOT EXISTS alerts_by_{column} ON alerts ({column}, opened_t_s)"
-          for column in ("severity", "status", "sensor", "kind", "detector")),
+        *(f"CREATE INDEX IF NOT EXISTS alerts_by_{column} ON alerts ({column}, opened_t_s,"
+          " id)" for column in ("satellite", "severity", "status", "sensor", "kind",
+                                "detector")),
         # pairs that are rare together, which a walk of either alone would take long to
         # find; the first (what is open on this satellite, the operator's first question)
         # also holds the other filters, for counting and filtering in the index alone
         """CREATE INDEX IF NOT EXISTS alerts_by_status_satellite
-            ON alerts (status, satellite, opened_t_s, severity, sensor, kind)""",
+            ON alerts (status, satellite, opened_t_s, id, severity, sensor, kind)""",
         """CREATE INDEX IF NOT EXISTS alerts_by_severity_status
-            ON alerts (severity, status, opened_t_s)""",
+            ON alerts (severity, status, opened_t_s, id)""",
         """CREATE INDEX IF NOT EXISTS alerts_by_sensor_severity
-            ON alerts (sensor, severity, opened_t_s)""",
+            ON alerts (sensor, severity, opened_t_s, id)""",
         """CREATE TABLE IF NOT EXISTS alert_tallies (
             satellite TEXT NOT NULL, sensor TEXT NOT NULL, severity TEXT NOT NULL,
             status TEXT NOT NULL, kind TEXT NOT NULL, detector TEXT NOT NULL,

@@ -270,8 +270,11 @@ class AlertStore:
                                      args).fetchone()["n"]
             if offset >= total:
                 return [], total
+            # the ids first, from an index alone, then only the page's rows: the rows
+            # skipped by the offset are never read
             rows = self._db.execute(
-                f"SELECT * FROM alerts{clause} ORDER BY opened_t_s, id LIMIT ? OFFSET ?",
+                f"SELECT * FROM alerts WHERE id IN (SELECT id FROM alerts{clause}"
+                " ORDER BY opened_t_s, id LIMIT ? OFFSET ?) ORDER BY opened_t_s, id",
                 args + [limit, offset]).fetchall()
         return [_alert(r) for r in rows], total
 
