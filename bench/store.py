@@ -7,8 +7,10 @@ one page, every filter the endpoint takes, with offset and limit), timed in proc
     python bench/store.py [--alerts 1000000] [--queries 1200] [--backends sqlite,postgresql]
                           [--postgresql URL] [--seed 1] [--summary-json FILE]
 
-Prints, per backend and per kind of query, the number timed and p50/p99 in ms, and the load
-time; the goal is p99 <= 20 ms for every kind on both backends (docs/performance.md).
+Prints, per backend and per kind of query, the number timed, p50/p99/max of the wall time
+and of the CPU time (this thread's and the PostgreSQL backend's: on a shared machine the wall
+time also holds the waits for a CPU), and the load time; the goal is p99 <= 20 ms for every
+kind on both backends (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -151,28 +153,51 @@ def queries(n: int, seed: int) -> list[tuple[str, dict]]:
     return [out[i] for i in rng.permutation(len(out))]
 
 
-def time_queries(store: AlertStore, planned) -> dict[str, list[float]]:
-    """{kind: each query's milliseconds}, after one untimed round of every kind."""
+def _cpu_ns(server_pid: int | None) -> int:
+    """CPU time so far of this thread and of the PostgreSQL backend serving it (its
+    schedstat: nanoseconds on a CPU, waiting for one not counted)."""
+    ns = time.thread_time_ns()
+    if server_pid is not None:
+        with open(f"/proc/{server_pid}/schedstat") as f:
+            ns += int(f.read().split()[0])
+    return ns
+
+
+def time_queries(store: AlertStore, planned) -> dict[str, dict[str, list[float]]]:
+    """{kind: {"wall": each query's milliseconds, "cpu": the CPU milliseconds it took, here
+    and in the PostgreSQL backend}}, after one untimed round of every kind. The machine is
+    shared: the wall time includes waiting for a CPU, the CPU time does not."""
+    server_pid = store.query("SELECT pg_backend_pid() AS pid")[0]["pid"] \
+        if store.dialect == "postgresql" else None
     seen = set()
     for kind, args in planned:
         if kind not in seen:
             seen.add(kind)
             store.alerts(**args)
-    timings: dict[str, list[float]] = {}
+    timings: dict[str, dict[str, list[float]]] = {}
     for kind, args in planned:
-        started = time.perf_counter()
+        cpu, started = _cpu_ns(server_pid), time.perf_counter()
         store.alerts(**args)
-        timings.setdefault(kind, []).append((time.perf_counter() - started) * 1e3)
+        wall_ms = (time.perf_counter() - started) * 1e3
+        cpu_ms = (_cpu_ns(server_pid) - cpu) / 1e6
+        timings.setdefault(kind, {"wall": [], "cpu": []})
+        timings[kind]["wall"].append(wall_ms)
+        timings[kind]["cpu"].append(cpu_ms)
     return timings
 
 
-def figures(timings: dict[str, list[float]]) -> dict:
-    every = [ms for values in timings.values() for ms in values]
-    out = {kind: {"queries": len(v), "p50_ms": float(np.percentile(v, 50)),
-                  "p99_ms": float(np.percentile(v, 99)), "max_ms": float(np.max(v))}
-           for kind, v in timings.items()}
-    out["all"] = {"queries": len(every), "p50_ms": float(np.percentile(every, 50)),
-                  "p99_ms": float(np.percentile(every, 99)), "max_ms": float(np.max(every))}
+def _percentiles(values: list[float]) -> dict:
+    return {"p50_ms": float(np.percentile(values, 50)),
+            "p99_ms": float(np.percentile(values, 99)), "max_ms": float(np.max(values))}
+
+
+def figures(timings: dict[str, dict[str, list[float]]]) -> dict:
+    out = {kind: {"queries": len(t["wall"]), "wall": _percentiles(t["wall"]),
+                  "cpu": _percentiles(t["cpu"])} for kind, t in timings.items()}
+    every = {clock: [ms for t in timings.values() for ms in t[clock]]
+             for clock in ("wall", "cpu")}
+    out["all"] = {"queries": len(every["wall"]), "wall": _percentiles(every["wall"]),
+                  "cpu": _percentiles(every["cpu"])}
     return out
 
 
@@ -218,6 +243,7 @@ def main() -> int:
     parser.add_argument("--summary-json")
     args = parser.parse_args()
     summary = {"alerts": args.alerts, "queries_per_backend": args.queries,
+               "load_average_at_start": os.getloadavg(),
                "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
                           f"{platform.python_implementation()} {platform.python_version()}",
                "backends": {}}
@@ -226,9 +252,14 @@ def main() -> int:
             result = run_backend(backend, args, Path(folder))
             summary["backends"][backend] = result
             print(f"{backend}: {result['alerts']} alerts loaded in {result['load_s']:.1f} s")
+            print(f"  {'':28s} {'':13s}  {'wall p50':>9s} {'p99':>7s} {'max':>7s}"
+                  f"  {'CPU p50':>8s} {'p99':>7s} {'max':>7s}  (ms)")
             for kind, f in result["queries"].items():
-                print(f"  {kind:28s} {f['queries']:5d} queries  p50 {f['p50_ms']:7.2f} ms"
-                      f"  p99 {f['p99_ms']:7.2f} ms  max {f['max_ms']:7.2f} ms")
+                w, c = f["wall"], f["cpu"]
+                print(f"  {kind:28s} {f['queries']:5d} queries  {w['p50_ms']:9.2f}"
+                      f" {w['p99_ms']:7.2f} {w['max_ms']:7.2f}  {c['p50_ms']:8.2f}"
+                      f" {c['p99_ms']:7.2f} {c['max_ms']:7.2f}")
+    summary["load_average_at_end"] = os.getloadavg()
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     return 0

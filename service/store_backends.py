@@ -107,9 +107,6 @@ class Sqlite:
     def columns(self, table: str) -> set[str]:
         return {r["name"] for r in self.db.execute(f"PRAGMA table_info({table})")}
 
-    def exists(self) -> bool:
-        return True  # the file was checked (or created) on opening
-
     @contextmanager
     def write(self):
         with self.db:
