@@ -259,6 +259,7 @@ def test_a_file_of_the_first_schema_gains_the_newer_columns_and_tables(tmp_path)
     assert kept["acked"] and kept["acked_by"] == "someone" and kept["close_reason"] is None
     assert store.alert("sat-1-1")["status"] == "closed" and len(store.commands()) == 4
     store.write_health("diagnose", {"status": "ok"})
+    assert store.alerts()[1] == 5 and store.alerts(status="open")[1] == 3  # tallied too
     store.close()
     version = sqlite3.connect(path)
     assert version.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
@@ -375,3 +376,19 @@ def test_a_bad_or_unreachable_postgresql_url_is_one_clear_error(postgres):
     with pytest.raises(StoreUnavailable, match="cannot connect") as unreachable:
         AlertStore(f"postgresql://fdir:secret@127.0.0.1:{postgres.port}/no_such_db")
     assert "no_such_db" in str(unreachable.value) and "secret" not in str(unreachable.value)
+
+
+def test_a_postgresql_store_connects_again_after_its_connection_is_lost(postgres):
+    import psycopg
+
+    url = postgres.new_database()
+    store = AlertStore(url)
+    fill(store)
+    pid = store.query("SELECT pg_backend_pid() AS pid")[0]["pid"]
+    with psycopg.connect(url, autocommit=True) as admin:
+        assert admin.execute("SELECT pg_terminate_backend(%s)", (pid,)).fetchone()[0]
+    with pytest.raises(store.errors):
+        store.alerts()
+    assert store.alerts()[1] == 4  # the next call connected again
+    assert store.query("SELECT pg_backend_pid() AS pid")[0]["pid"] != pid
+    store.close()
