@@ -95,7 +95,13 @@ def _started(args, what: str, **fields) -> None:
 
 
 def _require_db(args) -> None:
-    if not args.create_db and not Path(args.db).exists():
+    """A SQLite store that does not exist is refused here; a PostgreSQL one is checked when
+    it is opened (the server tells)."""
+    from .store_backends import check_url, is_url
+
+    if is_url(args.db):
+        check_url(args.db)
+    elif not args.create_db and not Path(args.db).exists():
         raise UsageError(f"alert store {args.db} does not exist: give the path of an existing "
                          "store, or add --create-db to start a new one there")
 
@@ -322,7 +328,7 @@ def _diagnose(args) -> int:
 
         _require_db(args)
         with ExitStack() as cleanup:  # closed in reverse: watcher, bus, session, store
-            store = AlertStore(args.db)
+            store = AlertStore(args.db, create=args.create_db)
             cleanup.callback(store.close)
             resolve = None
             if args.serve_model is not None:
@@ -386,8 +392,8 @@ def _diagnose(args) -> int:
                 if args.shard is not None:
                     where += (f", shard {args.shard} (takeover after {args.takeover_s:g} s "
                               "of a shard's absence)")
-                _started(args, f"alert store {args.db}, gap limit {args.gap_s:g} s{where}",
-                         store=args.db)
+                _started(args, f"alert store {store.path}, gap limit {args.gap_s:g} s{where}",
+                         store=store.path)
                 # a tick writes the health snapshot /health ages: often enough that an outage
                 # shows within a second of the gap limit
                 while not stop.wait(TICK_S):
@@ -419,6 +425,8 @@ def _api(args) -> int:
     from fdir.api.app import create_app
     from fdir.api.auth import TokenError
 
+    from .store_backends import check_url, is_url
+
     _require_db(args)
     # bound and listening here, so that a port in use is one line, --port 0 gets its real
     # port logged, and the URL logged takes connections from then on (they wait in the
@@ -435,8 +443,7 @@ def _api(args) -> int:
     port = sock.getsockname()[1]
     url = f"http://{args.host}:{port}"
     version = logs.package_version()
-    _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version, url,
-                    url, args.db, extra={"version": version, "url": url, "store": args.db})
+    shown = check_url(args.db)[0] if is_url(args.db) else args.db
     with ExitStack() as cleanup:  # closed in reverse: bus, session, socket
         cleanup.callback(sock.close)
         bus = None
@@ -447,13 +454,18 @@ def _api(args) -> int:
             cleanup.callback(session.close)
             bus = zenoh_io.ZenohBus(session)
             cleanup.callback(bus.close)
-            _log(args).info("live feed for the dashboard from Zenoh (%s %s)", args.mode,
-                            " ".join(args.connect + args.listen) or args.zenoh_config)
         try:
             app = create_app(args.db, create=args.create_db, token_file=args.token_file,
                              stale_after_s=args.stale_after_s, bus=bus)
         except TokenError as exc:
             raise UsageError(f"API token: {exc}") from exc
+        # logged once the store is open: a store that cannot be used is the only line
+        _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version,
+                        url, url, shown, extra={"version": version, "url": url,
+                                                "store": shown})
+        if bus is not None:
+            _log(args).info("live feed for the dashboard from Zenoh (%s %s)", args.mode,
+                            " ".join(args.connect + args.listen) or args.zenoh_config)
 
         class Server(uvicorn.Server):
             # the dashboard's event streams never end by themselves, and a stop waits for
@@ -792,7 +804,9 @@ def build_parser() -> argparse.ArgumentParser:
     node.set_defaults(handler=_estimator)
 
     node = command("diagnose", "diagnosis pipeline, alerts and commands")
-    node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")
+    node.add_argument("--db", default="alerts.db",
+                      help="alert store (must exist): a SQLite file, or "
+                           "postgresql://user@host:port/dbname")
     node.add_argument("--create-db", action="store_true",
                       help="create the alert store if --db does not exist")
     node.add_argument("--from", dest="from_mcap",
@@ -851,7 +865,9 @@ def build_parser() -> argparse.ArgumentParser:
     node.set_defaults(handler=_router)
 
     node = command("api", "HTTP API over the alert store (127.0.0.1 unless --host)")
-    node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")
+    node.add_argument("--db", default="alerts.db",
+                      help="alert store (must exist): a SQLite file, or "
+                           "postgresql://user@host:port/dbname")
     node.add_argument("--create-db", action="store_true",
                       help="create the alert store if --db does not exist")
     node.add_argument("--port", type=_port, default=8000,
@@ -998,7 +1014,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"),
         ("fdir.models.bundle", "BundleError"), ("fdir.service.passes", "PassError"),
         ("fdir.service.train", "TrainError"), ("fdir.service.evaluate", "EvaluateError"),
-        ("fdir.models.vetting", "RegistryError"))
+        ("fdir.models.vetting", "RegistryError"), ("fdir.service.store_backends", "BadStoreUrl"))
 
 
 def main(argv: list[str] | None = None) -> int:
