@@ -211,7 +211,9 @@ def test_the_api_listens_on_the_host_it_is_given(tmp_path):
                             "127.0.0.2", "--port", "0", "--log-format", "json"],
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        started = json.loads(api.stderr.readline())  # the first line: bound and listening
+        # the store's migrations log first; the started line says where it listens
+        started = next(line for line in map(json.loads, api.stderr)
+                       if line["message"].startswith("fdir ") and "url" in line)
         url = started["url"]
         assert url.startswith("http://127.0.0.2:")
         until(lambda: httpx.get(f"{url}/health", timeout=5).status_code in (200, 503), 30,
