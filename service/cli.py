@@ -223,17 +223,30 @@ def _report(args) -> int:
     return 0
 
 
-def _scenarios(paths):
-    from fdir.simulator.scenario import load
+def _scenarios(paths, fleet: int | None = None):
+    """The scenarios of the satellites to fly: each file's, or its fleet's ([fleet], or
+    `fleet` satellites spread along its orbit)."""
+    from fdir.simulator.scenario import fleet as expand, load
 
-    return [load(p) for p in (paths or [None])]
+    scenarios = [member for p in (paths or [None]) for member in expand(load(p), fleet)]
+    ids = [s.satellite_id for s in scenarios]
+    if len(set(ids)) != len(ids):
+        twice = sorted({x for x in ids if ids.count(x) > 1})[0]
+        raise UsageError(f"satellite id {twice} is flown twice: give each scenario its own "
+                         "[satellite] id (or its fleet its own [fleet] id_prefix)")
+    return scenarios
+
+
+def _ids(scenarios, shown: int = 5) -> str:
+    ids = [s.satellite_id for s in scenarios]
+    return ", ".join(ids) if len(ids) <= shown else f"{', '.join(ids[:shown])}, ..., {ids[-1]}"
 
 
 def _satellite(args) -> int:
     from . import zenoh_io
     from .satellite import SatelliteService
 
-    scenarios = _scenarios(args.scenario)
+    scenarios = _scenarios(args.scenario, args.fleet)
     duration = None
     if args.duration_s is not None or args.orbits is not None:
         duration = _run_length(scenarios[0], args.orbits, args.duration_s)
@@ -245,8 +258,7 @@ def _satellite(args) -> int:
                                     wait_for=tuple(args.wait_for))
         try:
             stop = _Stop(node.stop.set)
-            _started(args, f"{len(scenarios)} satellite(s) "
-                           f"({', '.join(s.satellite_id for s in scenarios)}), speed {args.speed}")
+            _started(args, f"{len(scenarios)} satellite(s) ({_ids(scenarios)}), speed {args.speed}")
             node.start()
             while not node.finished and not stop.wait(0.2):
                 pass
@@ -263,7 +275,7 @@ def _estimator(args) -> int:
     from . import zenoh_io
     from .estimator import EstimatorService
 
-    scenarios = _scenarios(args.scenario)
+    scenarios = _scenarios(args.scenario, args.fleet)
     session = zenoh_io.session_from_args(args)
     bus = zenoh_io.ZenohBus(session)
     try:
@@ -273,7 +285,7 @@ def _estimator(args) -> int:
                                     log_interval_s=args.log_interval_s)
         try:
             stop = _Stop()
-            _started(args, f"flight software of {', '.join(s.satellite_id for s in scenarios)}, "
+            _started(args, f"flight software of {len(scenarios)} satellite(s) ({_ids(scenarios)}), "
                            f"recovery {args.recovery}")
             while not stop.wait(1.0):
                 node.log_counters()
@@ -700,6 +712,9 @@ def build_parser() -> argparse.ArgumentParser:
     node = command("satellite", "plant, sensors and anomalies over Zenoh")
     node.add_argument("--scenario", action="append",
                       help="scenario file (repeat per satellite; default: the thesis satellite)")
+    node.add_argument("--fleet", type=_POSITIVE_INT, metavar="N",
+                      help="fly N satellites of each scenario, spread along its orbit (ids "
+                           "<id>-000.., seeds seed+index; docs/scenarios.md, [fleet])")
     run_length(node)
     node.add_argument("--speed", default="max", type=_speed,
                       help="factor of real time (> 0), or max (lock-step with the estimator)")
@@ -712,6 +727,9 @@ def build_parser() -> argparse.ArgumentParser:
     node = command("estimator", "flight software (EKF, control) over Zenoh")
     node.add_argument("--scenario", action="append",
                       help="scenario file (repeat per satellite; default: the thesis satellite)")
+    node.add_argument("--fleet", type=_POSITIVE_INT, metavar="N",
+                      help="fly N satellites of each scenario, spread along its orbit (ids "
+                           "<id>-000.., seeds seed+index; docs/scenarios.md, [fleet])")
     node.add_argument("--recovery", default="ignore", choices=("ignore", "reset", "combination"),
                       help="what the EKF does when a sensor is excluded (thesis chapter 7)")
     node.add_argument("--buffer-steps", type=_POSITIVE_INT, default=30,

@@ -1,5 +1,5 @@
 """The estimator process's logic (`fdir estimator`, and in-process runs): the flight software
-of one or more satellites behind a bus.
+of one satellite or of a fleet behind a bus.
 
 It takes every satellite's sensors; for the satellites it has a scenario for, it runs the
 flight software on each sample and publishes the estimate and the actuator commands, both
@@ -29,6 +29,7 @@ import time
 from collections import Counter, OrderedDict
 
 from fdir import telemetry
+from fdir.simulator.environment import BLOCK_STEPS
 from fdir.simulator.satellite import FlightSoftware
 from fdir.streams import DUPLICATE, StreamGuard
 
@@ -43,8 +44,10 @@ REPLIES_KEPT = 10_000
 class _Onboard:
     """The estimator's state for one satellite."""
 
-    def __init__(self, scenario, recovery: str, buffer_steps: int, environment=None):
+    def __init__(self, scenario, recovery: str, buffer_steps: int, environment=None,
+                 lookahead_steps: int = BLOCK_STEPS // 2):
         self.scenario = scenario
+        self.lookahead_steps = lookahead_steps
         self.recovery = recovery
         self.buffer_steps = buffer_steps
         self.fsw = FlightSoftware(scenario, environment, recovery, buffer_steps)
@@ -73,9 +76,13 @@ class EstimatorService:
         self.sender = sender or telemetry.Sender()
         self.observer = observer
         environments = environments or {}
+        # a fleet's boards compute their next environment block at staggered steps, not all
+        # on the same sample
+        lead = BLOCK_STEPS // 2
         self.boards = {s.satellite_id: _Onboard(s, recovery, buffer_steps,
-                                                environments.get(s.satellite_id))
-                       for s in scenarios}
+                                                environments.get(s.satellite_id),
+                                                lead + i * lead // len(scenarios))
+                       for i, s in enumerate(scenarios)}
         self.lock = threading.Lock()
         self.replies: OrderedDict = OrderedDict()
         self.dropped: Counter = Counter()
@@ -147,6 +154,7 @@ class EstimatorService:
             log.warning("%s: %s back in, or the attitude would be unobservable", satellite,
                         sensor)
         fsw.step(k, sample)
+        fsw.env.prefetch(k + board.lookahead_steps)
         if self.observer is not None:
             self.observer(satellite, k, fsw)
         s, o = fsw.state, fsw.out

@@ -1,12 +1,13 @@
-"""The satellite process's logic (`fdir satellite`, and in-process runs): the plant of one or
-more satellites behind a bus.
+"""The satellite process's logic (`fdir satellite`, and in-process runs): the plant of one
+satellite or of a fleet behind a bus.
 
 Each satellite publishes its truth and sensors every step, under a session drawn at start
 (so a restarted satellite is a new pass to everyone else) and numbered by step, and applies
 actuator commands.
 `speed` is a factor of real time (1: one 1 s step per second; the latest command for a step
-up to the current one is held between arrivals) or "max": lock-step, where each step waits
-for the actuator command of that very step (`source` = this session and step: no other
+up to the current one is held between arrivals; a fleet is stepped on one thread, its
+satellites' ticks spread over the step) or "max": lock-step, where each step waits for the
+actuator command of that very step (`source` = this session and step: no other
 command is ever applied) and, while a diagnosis process is alive, for its `diagnosed`
 watermark of that step, which it publishes once the step's exclusion commands have been
 answered. So a command issued on step k's estimate takes effect at step k + 1, whatever the
@@ -17,6 +18,7 @@ and logged: from then on the run is no longer reproducible).
 
 from __future__ import annotations
 
+import heapq
 import logging
 import threading
 import time
@@ -25,6 +27,7 @@ from collections import Counter
 import numpy as np
 
 from fdir import telemetry
+from fdir.simulator.environment import BLOCK_STEPS
 from fdir.simulator.satellite import Plant
 
 from .messages import sensors_message, truth_message, utc
@@ -46,7 +49,10 @@ class Flight:
         self.diagnosed_step = -1
         self.estimator_alive = False
         self.held = 0  # real time: steps flown in a row on an older command than their own
+        self.phase_s = 0.0  # real time: when in a step this satellite ticks
         self.dropped: Counter = Counter()
+        self._truth_key = telemetry.key(self.satellite, "truth")
+        self._sensors_key = telemetry.key(self.satellite, "sensors")
         bus = service.bus
         self._handles = [
             bus.subscribe(telemetry.key(self.satellite, "actuators"), self._on_actuators),
@@ -82,8 +88,10 @@ class Flight:
             elif step > self.k:
                 self.dropped["future_step"] += 1
                 return
-            elif self.latest is None or step >= self.latest[0]:
-                self.latest = (step, wheel, dipole)
+            else:
+                if self.latest is None or step >= self.latest[0]:
+                    self.latest = (step, wheel, dipole)
+                return  # in real time nobody waits for a command: the clock paces the steps
             self.service.cond.notify_all()
 
     def _on_diagnosed(self, key: str, message: dict):
@@ -99,39 +107,49 @@ class Flight:
 
     def step(self) -> bool:
         """Fly one step; False when the run is over or stopped."""
-        service, plant = self.service, self.plant
-        if self.k >= plant.n_steps or service.stop.is_set():
+        if self.k >= self.plant.n_steps or self.service.stop.is_set():
             return False
+        sample, truth, active, sensors_key, sensors_msg = self.publish()
+        if self.service.lockstep:
+            wheel, dipole = self._wait_for_step(sensors_key, sensors_msg)
+        else:
+            self.service.stop.wait(max(0.0, self.due() - time.monotonic()))
+            wheel, dipole = self.held_command()
+        if self.service.stop.is_set() and wheel is None:
+            return False
+        self.finish(sample, truth, active, wheel, dipole)
+        return True
+
+    def publish(self):
+        """Sense step k and publish its truth and sensors; returns what `finish` needs and
+        the sensors message (a lock-step wait sends it again)."""
+        service, plant = self.service, self.plant
         k = self.k
         sample, active, truth = plant.sense()
         t_s = k * plant.step_s
-        truth_key = telemetry.key(self.satellite, "truth")
-        sensors_key = telemetry.key(self.satellite, "sensors")
         # both keys are numbered by step, so a truth message and the sample it describes
         # share their sequence (and truth nobody listens to need not be written)
         head = {"satellite": self.satellite, "time": utc(plant.epoch, t_s), "t_s": t_s,
                 "session": self.session, "sequence": k}
-        if service.bus.wants(truth_key):
+        if service.bus.wants(self._truth_key):
             labels = [{"kind": lab.kind, "affects": list(lab.affects)}
                       for lab in plant.labels if active[lab.slot]]
-            service.bus.publish(truth_key, truth_message(head, truth["q"], truth["w"],
-                                                         truth["h"], truth["eclipse"], labels))
+            service.bus.publish(self._truth_key, truth_message(
+                head, truth["q"], truth["w"], truth["h"], truth["eclipse"], labels))
         sensors_msg = sensors_message(head, sample)
-        service.bus.publish(sensors_key, sensors_msg)
-        if service.lockstep:
-            wheel, dipole = self._wait_for_step(sensors_key, sensors_msg)
-        else:
-            wheel, dipole = self._hold_until_tick(k)
-        if service.stop.is_set() and wheel is None:
-            return False
-        applied = plant.advance(wheel, dipole)
+        service.bus.publish(self._sensors_key, sensors_msg)
+        return sample, truth, active, self._sensors_key, sensors_msg
+
+    def finish(self, sample, truth, active, wheel, dipole):
+        """Apply step k's commands and move on to step k + 1."""
+        service, k = self.service, self.k
+        applied = self.plant.advance(wheel, dipole)
         if service.observer is not None:
             service.observer(self, k, sample, truth, active, wheel, dipole, applied)
         with service.cond:
             self.command = None
             self.k = k + 1
         self.done = k + 1
-        return True
 
     def _wait_for_step(self, sensors_key: str, sensors_msg: dict):
         service = self.service
@@ -158,15 +176,16 @@ class Flight:
             return None, None
         return command
 
-    def _hold_until_tick(self, k: int):
-        service, plant = self.service, self.plant
-        due = service.started + (k + 1) * plant.step_s / float(service.speed)
+    def due(self) -> float:
+        """Real time: the monotonic time at which step k ends."""
+        speed = float(self.service.speed)
+        return self.service.started + self.phase_s + (self.k + 1) * self.plant.step_s / speed
+
+    def held_command(self):
+        """Real time, at the end of step k: the latest command for a step up to k (held, and
+        said so, when it is not k's own)."""
+        service, k = self.service, self.k
         with service.cond:
-            while not service.stop.is_set():
-                left = due - time.monotonic()
-                if left <= 0:
-                    break
-                service.cond.wait(timeout=left)
             latest = self.latest
         if latest is None or latest[0] != k:
             if self.held == 0:
@@ -255,10 +274,7 @@ class SatelliteService:
         try:
             while flight.step():
                 pass
-            if not self.stop.is_set():
-                # Tells the ground that the silence that follows is the end of the pass.
-                self._handles.append(self.bus.declare_alive(
-                    telemetry.liveliness_key(flight.satellite, "ended")))
+            self._ended(flight)
         except Exception:
             log.exception("%s: the flight failed", flight.satellite)
             self.events["failed"] += 1
@@ -266,12 +282,65 @@ class SatelliteService:
         log.info("%s: %d steps flown in %.2f s (%.0f steps/s)", flight.satellite, flight.done,
                  wall, flight.done / wall if wall > 0 else 0.0)
 
+    def _fly_together(self):
+        """Real time: every satellite on this one thread. At a satellite's tick (the end of
+        its step k) the latest command for it is applied and step k + 1 is sensed and
+        published at once, so each satellite is stepped as in a process of its own. The
+        satellites' ticks are spread evenly over a step (satellite i of N ticks i / N of a
+        step after the first), as a constellation's clocks would be, so the ground gets a
+        steady flow rather than every satellite's sample in one burst; and each computes its
+        next environment block at its own step, not all at the tick that needs it."""
+        started = time.monotonic()
+        n = len(self.flights)
+        lead = BLOCK_STEPS // 2
+        due = []
+        for i, flight in enumerate(self.flights):
+            flight.phase_s = i / n * flight.plant.step_s / float(self.speed)
+            if flight.k < flight.plant.n_steps:  # its first sample, at its first tick
+                heapq.heappush(due, (self.started + flight.phase_s, i, flight, None))
+            else:
+                self._ended(flight)
+        while due and not self.stop.is_set():
+            left = due[0][0] - time.monotonic()
+            if left > 0 and self.stop.wait(timeout=left):
+                break
+            now = time.monotonic()
+            while due and due[0][0] <= now:
+                _, i, flight, sensed = heapq.heappop(due)
+                try:
+                    if sensed is not None:
+                        flight.finish(*sensed, *flight.held_command())
+                        if flight.k >= flight.plant.n_steps:
+                            self._ended(flight)
+                            continue
+                        flight.plant.env.prefetch(flight.k + lead + i * lead // n)
+                    heapq.heappush(due, (flight.due(), i, flight, flight.publish()[:3]))
+                except Exception:
+                    log.exception("%s: the flight failed", flight.satellite)
+                    self.events["failed"] += 1
+        wall = time.monotonic() - started
+        steps = sum(f.done for f in self.flights)
+        log.info("%d satellite(s): %d steps flown in %.2f s (%.0f steps/s)", n, steps, wall,
+                 steps / wall if wall > 0 else 0.0)
+
+    def _ended(self, flight: Flight):
+        if not self.stop.is_set():
+            # Tells the ground that the silence that follows is the end of the pass.
+            self._handles.append(self.bus.declare_alive(
+                telemetry.liveliness_key(flight.satellite, "ended")))
+
     def start(self):
-        """Fly every satellite on a thread of its own (processes)."""
+        """Fly the satellites: in lock-step each on a thread of its own (each waits for its
+        own commands), in real time all together on one thread (the clock paces them)."""
         self.wait_until_ready()
         self.started = time.monotonic()
-        self._threads = [threading.Thread(target=self._fly, args=(f,), daemon=True,
-                                          name=f"satellite-{f.satellite}") for f in self.flights]
+        if self.lockstep:
+            self._threads = [threading.Thread(target=self._fly, args=(f,), daemon=True,
+                                              name=f"satellite-{f.satellite}")
+                             for f in self.flights]
+        else:
+            self._threads = [threading.Thread(target=self._fly_together, daemon=True,
+                                              name="satellites")]
         for t in self._threads:
             t.start()
 

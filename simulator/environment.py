@@ -3,9 +3,12 @@ position and velocity (SGP4), air velocity and density, geomagnetic field, sun a
 eclipse, the orbit frame and orbital rate. The plant evaluates it on its true orbit; the flight
 software evaluates the same models on the orbit of its uploaded TLE (its reference models).
 
-Tables are built in chunks of `CHUNK_STEPS` steps aligned on the absolute step index, so a
+Tables are built in blocks of `BLOCK_STEPS` steps aligned on the absolute step index, so a
 step's row is the same whether a run computes it in one pass or a live process asks for it
-on its own.
+on its own (the field's evaluation is exact per block, not across block sizes). Blocks are
+short so that a process flying a fleet holds about 1 MB of tables a satellite and pays for
+no more of the orbit than it flies. `CHUNK_STEPS` is the longer span the sensor noise is
+seeded by (satellite.NoiseStream) and batch runs record in.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ R, VREL, V, RHO, B, SUN, ECLIPSE, MOON, A_IO, OMEGA_O = (
     slice(17, 20), slice(20, 29), 29)
 COLUMNS = 30
 CHUNK_STEPS = 32768
+BLOCK_STEPS = 2048
 
 
 def environment_table(orbit: Orbit, epoch: datetime, elapsed_s: np.ndarray) -> np.ndarray:
@@ -52,22 +56,23 @@ def environment_table(orbit: Orbit, epoch: datetime, elapsed_s: np.ndarray) -> n
 
 
 class Environment:
-    """Chunked, cached environment of one orbit from a fixed epoch and step."""
+    """Environment of one orbit from a fixed epoch and step, computed and cached a block at a
+    time."""
 
     def __init__(self, orbit: Orbit, epoch: datetime, step_s: float = 1.0):
         self.orbit = orbit
         self.epoch = epoch
         self.step_s = float(step_s)
-        self._chunk = lru_cache(maxsize=4)(self._compute_chunk)
-        self._current = (-1, None)  # (chunk index, table) of the last row asked for
+        self._chunk = lru_cache(maxsize=2)(self._compute_chunk)
+        self._current = (-1, None)  # (block index, table) of the last row asked for
 
     def _compute_chunk(self, index: int) -> np.ndarray:
-        steps = np.arange(index * CHUNK_STEPS, (index + 1) * CHUNK_STEPS)
+        steps = np.arange(index * BLOCK_STEPS, (index + 1) * BLOCK_STEPS)
         return environment_table(self.orbit, self.epoch, steps * self.step_s)
 
     def row(self, step: int) -> np.ndarray:
-        """The row of one step (a view into the cached chunk: read it, do not write it)."""
-        index, offset = divmod(step, CHUNK_STEPS)
+        """The row of one step (a view into the cached block: read it, do not write it)."""
+        index, offset = divmod(step, BLOCK_STEPS)
         if index != self._current[0]:
             self._current = (index, self._chunk(index))
         return self._current[1][offset]
@@ -77,8 +82,14 @@ class Environment:
         out = np.empty((count, COLUMNS))
         step = first_step
         while step < first_step + count:
-            index, offset = divmod(step, CHUNK_STEPS)
-            take = min(CHUNK_STEPS - offset, first_step + count - step)
+            index, offset = divmod(step, BLOCK_STEPS)
+            take = min(BLOCK_STEPS - offset, first_step + count - step)
             out[step - first_step: step - first_step + take] = self._chunk(index)[offset: offset + take]
             step += take
         return out
+
+    def prefetch(self, step: int) -> None:
+        """Compute the block of `step` now, if it is not cached (a live fleet spreads the
+        next blocks over the steps before they are needed, rather than stall on all of them
+        at once)."""
+        self._chunk(step // BLOCK_STEPS)

@@ -13,15 +13,53 @@ numbers.
 from __future__ import annotations
 
 from datetime import datetime, timedelta
+from functools import lru_cache
 
 import numpy as np
 import ppigrf
+from ppigrf import ppigrf as _ppigrf
 
 from .frames import eci_to_ecef_dcm
 from .orbit import Orbit
 from .time import gmst_rad, julian_dates
 
 NODE_SPACING_S = 20.0
+
+
+@lru_cache(maxsize=16)
+def _coefficients(date: datetime):
+    """ppigrf's Gauss coefficients at `date`, as igrf_gc computes them (reading the
+    coefficient file and interpolating in time with pandas: 40 ms, against 1 ms for the field
+    at 100 points, so they are kept per date): (g and h side by side (1, K), the (n, m) keys,
+    n and m as (1, K/2) rows)."""
+    g, h = _ppigrf.read_shc(_ppigrf.shc_fn)
+    dates = np.array([date])
+    index = g.index.union(dates)
+    g = g.reindex(index).groupby(index).first().interpolate(method="time").loc[dates, :]
+    h = h.reindex(index).groupby(index).first().interpolate(method="time").loc[dates, :]
+    n, m = np.array([k for k in g.columns]).T
+    return np.hstack((g.values, h.values)), list(g.keys()), n.reshape((1, -1)), m.reshape((1, -1))
+
+
+def _igrf_gc(r_km, theta_deg, phi_deg, date: datetime):
+    """ppigrf.igrf_gc (degrees 1 to 13) on coefficients kept per date: the same operations
+    in the same order, so the same bits (tests/test_orbit_and_field.py checks it)."""
+    gh, keys, n, m = _coefficients(date)
+    r, theta, phi = (np.asarray(x, dtype=float).reshape((-1, 1)) for x in (r_km, theta_deg, phi_deg))
+    P, dP = _ppigrf.get_legendre(theta, keys)
+    phi_rad = np.radians(phi)
+    cosmphi, sinmphi = np.cos(phi_rad * m), np.sin(phi_rad * m)
+    nn, mm = np.tile(n, 2), np.tile(m, 2)
+    n_map = ((nn >= 1) & (nn <= 13)).astype(int)
+    re = _ppigrf.RE
+    G = n_map * (re / r) ** (nn + 2) * (nn + 1) * np.hstack((P * cosmphi, P * sinmphi))
+    br = G.dot(gh.T).T
+    G = - n_map * (re / r) ** (nn + 1) * np.hstack((dP * cosmphi, dP * sinmphi)) * re / r
+    btheta = G.dot(gh.T).T
+    G = (- n_map * (re / r) ** (nn + 1) * mm * np.hstack((-P * sinmphi, P * cosmphi))
+         * re / r / np.sin(np.radians(theta)))
+    bphi = G.dot(gh.T).T
+    return br, btheta, bphi
 
 
 def igrf_ecef_T(r_ecef_m: np.ndarray, date: datetime) -> np.ndarray:
@@ -31,9 +69,7 @@ def igrf_ecef_T(r_ecef_m: np.ndarray, date: datetime) -> np.ndarray:
     r_km = np.linalg.norm(r_ecef_m, axis=1) / 1e3
     colat = np.arccos(z / (r_km * 1e3))
     lon = np.arctan2(y, x)
-    br, btheta, bphi = ppigrf.igrf_gc(
-        r_km, np.rad2deg(colat), np.rad2deg(lon), date.replace(tzinfo=None)
-    )
+    br, btheta, bphi = _igrf_gc(r_km, np.rad2deg(colat), np.rad2deg(lon), date.replace(tzinfo=None))
     br, btheta, bphi = br[0], btheta[0], bphi[0]
     st, ct, sp, cp = np.sin(colat), np.cos(colat), np.sin(lon), np.cos(lon)
     b_nt = np.stack(

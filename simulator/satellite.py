@@ -6,8 +6,6 @@ of them over Zenoh, a step at a time, through the same compiled kernels.
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 
 from . import anomalies
@@ -28,27 +26,59 @@ from .triad import triad
 STAR_REFERENCE_ECI = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
-@lru_cache(maxsize=4)
-def _noise_chunk(seed: int, index: int) -> np.ndarray:
-    return np.random.default_rng([seed, index]).standard_normal((env.CHUNK_STEPS, NOISE_WIDTH))
+NOISE_BLOCK_STEPS = 1024  # rows drawn at a time: a satellite holds 120 KB of noise, not 4 MB
+
+
+class NoiseStream:
+    """The standard normals of one seed, step by step: one generator per chunk of
+    `CHUNK_STEPS` absolute steps, seeded [seed, chunk index], drawn `NOISE_BLOCK_STEPS` rows
+    at a time. A generator's draws in pieces are the very numbers of one draw of the whole
+    chunk, so this is the same noise whatever the access pattern; going back in a chunk
+    draws it again from its start."""
+
+    def __init__(self, seed: int):
+        self.seed = int(seed)
+        self._chunk = -1
+        self._rng: np.random.Generator | None = None
+        self._first = 0  # chunk row of _block's first row
+        self._block = np.empty((0, NOISE_WIDTH))
+
+    def _seek(self, index: int, offset: int):
+        if index != self._chunk or offset < self._first:
+            self._chunk, self._first = index, 0
+            self._rng = np.random.default_rng([self.seed, index])
+            self._block = self._draw(0)
+        while offset >= self._first + len(self._block):
+            self._first += len(self._block)
+            self._block = self._draw(self._first)
+
+    def _draw(self, first: int) -> np.ndarray:
+        return self._rng.standard_normal((min(NOISE_BLOCK_STEPS, env.CHUNK_STEPS - first),
+                                          NOISE_WIDTH))
+
+    def row(self, step: int) -> np.ndarray:
+        """The normals of one step (a view: read it, do not write it)."""
+        index, offset = divmod(step, env.CHUNK_STEPS)
+        self._seek(index, offset)
+        return self._block[offset - self._first]
+
+    def rows(self, first_step: int, count: int) -> np.ndarray:
+        """The normals of steps first_step .. first_step + count - 1."""
+        out = np.empty((count, NOISE_WIDTH))
+        done = 0
+        while done < count:
+            index, offset = divmod(first_step + done, env.CHUNK_STEPS)
+            self._seek(index, offset)
+            start = offset - self._first
+            take = min(len(self._block) - start, count - done)
+            out[done: done + take] = self._block[start: start + take]
+            done += take
+        return out
 
 
 def noise_rows(seed: int, first_step: int, count: int) -> np.ndarray:
     """Standard normals for steps first_step.., from one generator per chunk of steps."""
-    out = np.empty((count, NOISE_WIDTH))
-    step = first_step
-    while step < first_step + count:
-        index, offset = divmod(step, env.CHUNK_STEPS)
-        take = min(env.CHUNK_STEPS - offset, first_step + count - step)
-        out[step - first_step: step - first_step + take] = _noise_chunk(seed, index)[offset: offset + take]
-        step += take
-    return out
-
-
-def noise_row(seed: int, step: int) -> np.ndarray:
-    """The standard normals of one step (a view of the cached chunk)."""
-    index, offset = divmod(step, env.CHUNK_STEPS)
-    return _noise_chunk(seed, index)[offset]
+    return NoiseStream(seed).rows(first_step, count)
 
 
 def _random_axis(rng: np.random.Generator) -> np.ndarray:
@@ -106,10 +136,10 @@ class Plant:
         self.k = 0
         self._context = plant_context(self.sensor_params, self.anomaly_params, self.plant_params,
                                       self.frozen, self.max_dipole, self.step_s, self.substeps)
-        self._noise = (-1, None)  # (chunk index, table) of the last step's noise
+        self.noise = NoiseStream(self.seed)
         self._row = row  # the environment row of the step sensed last
         self._pending_dipole = np.zeros(3)  # and the panel dipole its advance adds
-        self._observe = bind(observe, self._context, self.state, row, noise_row(self.seed, 0), 0)
+        self._observe = bind(observe, self._context, self.state, row, self.noise.row(0), 0)
         self._actuate = bind(actuate, self._context, self.state, np.zeros(3), np.zeros(3), row,
                              0, self._pending_dipole)
 
@@ -117,10 +147,7 @@ class Plant:
         """Step k's sample and truth: (sample, active anomaly slots, truth dict)."""
         k = self.k
         row = self.env.row(k)
-        index, offset = divmod(k, env.CHUNK_STEPS)
-        if index != self._noise[0]:
-            self._noise = (index, _noise_chunk(self.seed, index))
-        reading, active = self._observe(self._context, self.state, row, self._noise[1][offset], k)
+        reading, active = self._observe(self._context, self.state, row, self.noise.row(k), k)
         self._row, self._pending_dipole = row, reading[READ_DIPOLE]
         truth = {"q": reading[READ_Q], "q_eci": reading[READ_Q_ECI], "w": reading[READ_W],
                  "h": reading[READ_H], "eclipse": row[env.ECLIPSE] != 0.0}

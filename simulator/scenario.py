@@ -15,7 +15,7 @@ from datetime import datetime
 from importlib import resources
 from pathlib import Path
 
-from . import anomalies
+from . import anomalies, fleet as fleets
 from .flight_software import ControlConfig, EstimatorConfig
 from .orbit import MeanElements, Orbit
 from .spacecraft import Spacecraft
@@ -56,6 +56,7 @@ class Scenario:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     anomalies: list = field(default_factory=list)
+    fleet: fleets.FleetConfig | None = None
     source: str = "<defaults>"
 
     def orbit(self) -> Orbit:
@@ -111,17 +112,13 @@ def _fill(target, table: dict, where: str):
 
 def from_dict(data: dict, source: str = "<dict>") -> Scenario:
     scenario = Scenario(source=source)
-    allowed = {"satellite", "orbit", "run", "initial", "estimator", "control", "anomaly"}
+    allowed = {"satellite", "orbit", "run", "initial", "estimator", "control", "anomaly", "fleet"}
     for table in data:
         if table not in allowed:
             raise ScenarioError(f"{source}: unknown table [{table}] (known: {', '.join(sorted(allowed))})")
     satellite = dict(data.get("satellite", {}))
     if "id" in satellite:
-        sat_id = satellite.pop("id")
-        if not isinstance(sat_id, str) or not sat_id or not all(
-                c.islower() or c.isdigit() or c == "-" for c in sat_id):
-            raise ScenarioError(f"{source}: satellite.id must match [a-z0-9-]+, got {sat_id!r}")
-        scenario.satellite_id = sat_id
+        scenario.satellite_id = _satellite_id(satellite.pop("id"), source)
     _fill(scenario.spacecraft, satellite, f"{source} [satellite]")
 
     orbit = dict(data.get("orbit", {}))
@@ -165,7 +162,29 @@ def from_dict(data: dict, source: str = "<dict>") -> Scenario:
         anomalies.check_unique(scenario.anomalies, source)
     except anomalies.AnomalyError as exc:
         raise ScenarioError(str(exc)) from exc
+    if "fleet" in data:
+        try:
+            scenario.fleet = fleets.parse(data["fleet"], source,
+                                          lambda text, key: _satellite_id(text, source, key))
+        except (fleets.FleetError, anomalies.AnomalyError) as exc:
+            raise ScenarioError(str(exc)) from exc
     return scenario
+
+
+def _satellite_id(text, source: str, key: str = "satellite.id") -> str:
+    if not isinstance(text, str) or not text or not all(
+            c.islower() or c.isdigit() or c == "-" for c in text):
+        raise ScenarioError(f"{source}: {key} must match [a-z0-9-]+, got {text!r}")
+    return text
+
+
+def fleet(scenario: Scenario, count: int | None = None) -> list[Scenario]:
+    """The scenarios of the satellites `scenario` flies (fleet.expand): itself alone unless
+    it has a [fleet] table or `count` is given."""
+    try:
+        return fleets.expand(scenario, count)
+    except fleets.FleetError as exc:
+        raise ScenarioError(str(exc)) from exc
 
 
 def shipped() -> list[str]:

@@ -18,7 +18,7 @@ from ._jit import njit
 from .flight_software import fsw_step
 from .plant import advance, orbit_attitude, sense
 from .records import Records
-from .satellite import FlightSoftware, Plant, noise_rows
+from .satellite import FlightSoftware, Plant, noise_rows  # noqa: F401 (tests import it here)
 from .scenario import Scenario
 
 
@@ -123,7 +123,7 @@ class Simulation:
             p, f = self.plant, self.flight
             rows = p.env.rows(self.k, take)
             refs = rows if f.env is p.env else f.env.rows(self.k, take)
-            noise = noise_rows(p.seed, self.k, take)
+            noise = p.noise.rows(self.k, take)
             sl = slice(done, done + take)
             rec.eclipse[sl] = rows[:, env.ECLIPSE] != 0.0
             rec.sun_orbit[sl] = np.einsum("nij,nj->ni", rows[:, env.A_IO].reshape(-1, 3, 3),

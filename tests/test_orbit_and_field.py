@@ -101,7 +101,7 @@ def test_environment_rows_are_the_same_however_they_are_asked_for():
     o = orbit.Orbit.from_elements(orbit.MeanElements(epoch=epoch))
     first = environment.Environment(o, epoch)
     second = environment.Environment(o, epoch)
-    start = environment.CHUNK_STEPS - 50  # across a chunk boundary
+    start = environment.BLOCK_STEPS - 50  # across a block boundary
     whole = first.rows(start, 100)
     one_by_one = np.concatenate([second.rows(start + i, 1) for i in range(100)])
     assert np.array_equal(whole, one_by_one)
