@@ -10,7 +10,9 @@ commands are answered), so both legs cross the router once, as the sample does o
 the diagnosis. `samples_published` counts the distinct samples seen, `samples_decided` those
 whose watermark came, `lost` the difference, `samples_flown` what the satellite process says
 it flew (its log). `cpu_percent` is each process's CPU time (user + system) over the flying
-time, in percent of one core, from /proc; `startup_s` the time from launch to the first sample.
+time, in percent of one core, from /proc; `ground_startup_s` the time from launch until the
+estimator and the diagnosis are up (the satellite process is started then: in real time it
+waits for nobody), `satellite_startup_s` from then to the first sample.
 
 With `--shards N` the diagnosis runs as N processes `--shard I/N` when `fdir diagnose` has that
 option (the summary's `shards` says which); otherwise as one process, and the summary says so.
@@ -65,8 +67,23 @@ class Observer:
         self.published: dict[tuple, float] = {}
         self.decided: dict[tuple, float] = {}
         self.first = None
+        self.alive: set[str] = set()
         self._subs = [session.declare_subscriber("fdir/@v1/*/sensors", self._on_sensors),
                       session.declare_subscriber("fdir/@v1/*/diagnosed", self._on_diagnosed)]
+        for expr in ("fdir/@v1/*/alive/estimator", "fdir/@v1/alive/diagnose/*"):
+            self._subs.append(session.liveliness().declare_subscriber(
+                expr, self._on_alive, history=True))
+
+    def _on_alive(self, sample):
+        with self.lock:
+            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(
+                str(sample.key_expr))
+
+    def ready(self, estimators: int, diagnoses: int) -> bool:
+        with self.lock:
+            keys = list(self.alive)
+        return (sum(k.endswith("/alive/estimator") for k in keys) >= estimators
+                and sum("/alive/diagnose/" in k for k in keys) >= diagnoses)
 
     def _on_sensors(self, sample):
         now = time.perf_counter()
@@ -135,6 +152,11 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
             start(name, CLI + ["diagnose", "--db", str(work / f"{name}.db"), "--create-db",
                                *shard, *client])
         launched = time.monotonic()
+        # in real time a satellite does not wait for the ground: start it once the ground is up
+        diagnoses = shards if sharded else 1
+        _wait_for(lambda: observer.ready(satellites, diagnoses), startup_timeout_s,
+                  f"{satellites} estimator tokens and {diagnoses} diagnosis token(s)", procs)
+        ground_ready = time.monotonic()
         start("satellite", CLI + ["satellite", *fleet, "--speed", "1",
                                   "--duration-s", str(duration_s), *client])
         watched = {n: p for n, p in procs.items() if n != "satellite"}
@@ -194,7 +216,8 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
                        "p99": round(float(np.percentile(latencies, 99)), 2),
                        "max": round(float(latencies.max()), 2)} if len(latencies) else None,
         "cpu_percent": cpu_percent,
-        "startup_s": round(flying - launched, 1),
+        "ground_startup_s": round(ground_ready - launched, 1),
+        "satellite_startup_s": round(flying - ground_ready, 1),
         "flying_s": round(wall, 1),
         "held_commands": len(re.findall(r"no command for step", satellite_log)),
         "workdir": str(work),

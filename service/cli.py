@@ -28,6 +28,7 @@ EXIT_STATUS = ("exit status: 0 done, 1 the run failed, 2 bad input, 130/143 stop
                "SIGINT/SIGTERM after a clean stop")
 COMPILING = "compiling kernels (first run, about a minute)…"
 TICK_S = 0.25
+FLEET_SWITCH_INTERVAL_S = 0.0005
 
 
 class UsageError(Exception):
@@ -242,11 +243,19 @@ def _ids(scenarios, shown: int = 5) -> str:
     return ", ".join(ids) if len(ids) <= shown else f"{', '.join(ids[:shown])}, ..., {ids[-1]}"
 
 
+def _fleet_switch_interval() -> None:
+    """A fleet's process hands a burst of messages from Zenoh's threads to its dispatcher
+    thread one by one; at Python's default 5 ms switch interval each handover of the GIL may
+    wait that long, which a burst of 50 samples turns into tens of milliseconds."""
+    sys.setswitchinterval(FLEET_SWITCH_INTERVAL_S)
+
+
 def _satellite(args) -> int:
     from . import zenoh_io
     from .satellite import SatelliteService
 
     scenarios = _scenarios(args.scenario, args.fleet)
+    _fleet_switch_interval()
     duration = None
     if args.duration_s is not None or args.orbits is not None:
         duration = _run_length(scenarios[0], args.orbits, args.duration_s)
@@ -276,6 +285,7 @@ def _estimator(args) -> int:
     from .estimator import EstimatorService
 
     scenarios = _scenarios(args.scenario, args.fleet)
+    _fleet_switch_interval()
     session = zenoh_io.session_from_args(args)
     bus = zenoh_io.ZenohBus(session)
     try:

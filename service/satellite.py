@@ -33,6 +33,8 @@ from fdir.simulator.satellite import Plant
 from .messages import sensors_message, truth_message, utc
 
 log = logging.getLogger("fdir.satellite")
+TICK_GROUP_SIZE = 50  # satellites of a real-time fleet that tick together
+MAX_TICK_GROUPS = 20  # at most this many ticks a step (every 50 ms at 1 Hz)
 
 
 class Flight:
@@ -56,9 +58,11 @@ class Flight:
         bus = service.bus
         self._handles = [
             bus.subscribe(telemetry.key(self.satellite, "actuators"), self._on_actuators),
-            bus.subscribe(telemetry.key(self.satellite, "diagnosed"), self._on_diagnosed),
             bus.watch_alive(telemetry.liveliness_key(self.satellite, "estimator"),
                             self._on_estimator)]
+        if service.lockstep:  # only lock-step waits for the diagnosis's watermark
+            self._handles.append(bus.subscribe(telemetry.key(self.satellite, "diagnosed"),
+                                               self._on_diagnosed))
 
     @property
     def session(self) -> str:
@@ -286,16 +290,19 @@ class SatelliteService:
         """Real time: every satellite on this one thread. At a satellite's tick (the end of
         its step k) the latest command for it is applied and step k + 1 is sensed and
         published at once, so each satellite is stepped as in a process of its own. The
-        satellites' ticks are spread evenly over a step (satellite i of N ticks i / N of a
-        step after the first), as a constellation's clocks would be, so the ground gets a
-        steady flow rather than every satellite's sample in one burst; and each computes its
-        next environment block at its own step, not all at the tick that needs it."""
+        satellites tick in groups of about TICK_GROUP_SIZE spread evenly over a step, as a
+        constellation's clocks would be: the ground gets a steady flow of small bursts
+        rather than every satellite's sample at once, and Zenoh sends each burst in a few
+        frames (one frame a message costs it about ten times more CPU). Each satellite
+        computes its next environment block at its own step, not all at the tick that needs
+        it."""
         started = time.monotonic()
         n = len(self.flights)
         lead = BLOCK_STEPS // 2
+        groups = min(MAX_TICK_GROUPS, -(-n // TICK_GROUP_SIZE))
         due = []
         for i, flight in enumerate(self.flights):
-            flight.phase_s = i / n * flight.plant.step_s / float(self.speed)
+            flight.phase_s = (i * groups // n) / groups * flight.plant.step_s / float(self.speed)
             if flight.k < flight.plant.n_steps:  # its first sample, at its first tick
                 heapq.heappush(due, (self.started + flight.phase_s, i, flight, None))
             else:
