@@ -24,6 +24,7 @@ from fdir.models.detectors import DETECTORS
 from fdir.models.features import FeatureSpec, FittedFeatures, targets
 from fdir.models.isolators import ISOLATORS
 from fdir.models.scoring import EventCounts, event_counts, event_scores
+from fdir.models.served import persistent
 from fdir.telemetry import SENSORS
 
 from .passes import read_dataset
@@ -71,12 +72,6 @@ def sample_metrics(truth: np.ndarray, predicted: np.ndarray) -> dict:
     tp = int((truth & predicted).sum())
     return {"samples": int(truth.size), "accuracy": _ratio((truth == predicted).sum(), truth.size),
             "precision": _ratio(tp, predicted.sum()), "recall": _ratio(tp, truth.sum())}
-
-
-def persistent(verdicts: np.ndarray, k: int, n: int) -> np.ndarray:
-    """(T,) bool: at least k of the last n verdicts anomalous (models/served.py's rule)."""
-    window = np.convolve(np.asarray(verdicts, int), np.ones(n, int))[:len(verdicts)]
-    return window >= k
 
 
 CALIBRATION_QUANTILES = (0.9, 0.95, 0.99, 0.995, 0.999, 0.9995, 0.9999)
@@ -163,7 +158,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
           detector_params: dict | None = None, isolator_params: dict | None = None,
           persistence: tuple[int, int] = (1, 1), seeds=None,
           max_error_deg: float | None = None, calibrated: bool = True,
-          quiet: bool = False) -> dict:
+          quiet: bool = False, jobs: int = 1) -> dict:
     """Fit features, detector and isolator on a dataset (its passes of `seeds`, default all)
     and write a bundle that alarms on `persistence` = (k, n): k anomalous verdicts of the
     last n; returns its card. With `max_error_deg`, the detector and the isolator learn from
@@ -171,7 +166,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
     the estimate diverge (a pass flown without FDIR), every innovation is large, the anomaly
     active or not, and those steps describe a lost filter rather than the anomaly. With
     `calibrated`, the detector's threshold is then chosen for the best event-wise F0.5 on the
-    validation passes (`calibrate`)."""
+    validation passes (`calibrate`). `jobs` processes read the passes."""
     if detector not in DETECTORS:
         raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
     if isolator not in ISOLATORS:
@@ -204,7 +199,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
             bar.update(1)
 
         stage("read")
-        passes = read_dataset(dataset_dir, seeds=seeds)
+        passes = read_dataset(dataset_dir, seeds=seeds, jobs=jobs)
         if not passes:
             raise TrainError(f"{dataset_dir}: no pass with seeds {sorted(seeds)}")
         index_sha256 = hashlib.sha256((dataset_dir / "index.json").read_bytes()).hexdigest()
