@@ -53,6 +53,9 @@ class Bus(Protocol):
     def wants(self, key: str) -> bool:
         """Might anyone receive a message on `key`? (False only when certainly nobody.)"""
 
+    def prepare(self, keys) -> None:
+        """Get ready to publish on `keys` (before a fleet's first step)."""
+
     def subscribe(self, key_expr: str, handler: Handler) -> Handle: ...
 
     def serve(self, key_expr: str, server: Server) -> Handle: ...
@@ -123,6 +126,9 @@ class InMemoryBus:
 
     def wants(self, key: str) -> bool:
         return bool(self._route(key))
+
+    def prepare(self, keys) -> None:
+        pass  # nothing is declared in memory
 
     def subscribe(self, key_expr: str, handler: Handler) -> _Entry:
         return _Entry(self._subscribers, key_expr, handler, self._changed)

@@ -295,8 +295,9 @@ class DiagnoseService:
         dropped = Counter(self.pipeline.dropped) + Counter(self.bus.dropped)
         self._rate_log.maybe(self.pipeline.samples, "dropped {}, commands {}, alerts open {}".format(
             counts(dropped), counts(self.replies),
-            sum(len(s.machine.open) for s in self.pipeline.satellites.values())
-            + sum(len(s.open) for s in self.watch.streams.values())))
+            # snapshots: the dispatcher thread adds satellites while this (main) thread counts
+            sum(len(s.machine.open) for s in list(self.pipeline.satellites.values()))
+            + sum(len(s.open) for s in list(self.watch.streams.values()))))
 
     def health(self, now: float | None = None) -> dict:
         """What `/health` reports of this process: ok, or degraded with the problems."""

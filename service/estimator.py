@@ -89,6 +89,8 @@ class EstimatorService:
         self.events: Counter = Counter()
         self.processed = 0
         self._rate_log = RateLog(log, log_interval_s, time.monotonic)
+        bus.prepare([telemetry.key(sat, kind) for sat in self.boards
+                     for kind in ("estimate", "actuators")])
         self._handles = [bus.declare_alive(telemetry.liveliness_key(sat, "estimator"))
                          for sat in self.boards]
         self._handles += [

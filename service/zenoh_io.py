@@ -167,9 +167,20 @@ class ZenohBus:
     def publish(self, key: str, message: dict) -> None:
         publisher = self._publishers.get(key)
         if publisher is None:
-            publisher = self._publishers[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK)
+            publisher = self._publisher(key)
         publisher.put(telemetry.encode(message))
+
+    def _publisher(self, key: str):
+        publisher = self._publishers[key] = self.session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.BLOCK)
+        return publisher
+
+    def prepare(self, keys) -> None:
+        """Declare the publishers of `keys` now: a fleet's thousands of keys declared on
+        their first messages would hold those messages back by seconds."""
+        for key in keys:
+            if key not in self._publishers:
+                self._publisher(key)
 
     def wants(self, key: str) -> bool:
         return True  # a subscriber anywhere on the network may want it (a recorder, say)
