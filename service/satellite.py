@@ -33,8 +33,7 @@ from fdir.simulator.satellite import Plant
 from .messages import sensors_message, truth_message, utc
 
 log = logging.getLogger("fdir.satellite")
-TICK_GROUP_SIZE = 50  # satellites of a real-time fleet that tick together
-MAX_TICK_GROUPS = 20  # at most this many ticks a step (every 50 ms at 1 Hz)
+TICK_GROUPS = 20  # a real-time fleet ticks in this many groups a step (every 50 ms at 1 Hz)
 
 
 class Flight:
@@ -291,7 +290,7 @@ class SatelliteService:
         """Real time: every satellite on this one thread. At a satellite's tick (the end of
         its step k) the latest command for it is applied and step k + 1 is sensed and
         published at once, so each satellite is stepped as in a process of its own. The
-        satellites tick in groups of about TICK_GROUP_SIZE spread evenly over a step, as a
+        satellites tick in TICK_GROUPS groups spread evenly over a step, as a
         constellation's clocks would be: the ground gets a steady flow of small bursts
         rather than every satellite's sample at once, and Zenoh sends each burst in a few
         frames (one frame a message costs it about ten times more CPU). Each satellite
@@ -300,7 +299,7 @@ class SatelliteService:
         started = time.monotonic()
         n = len(self.flights)
         lead = BLOCK_STEPS // 2
-        groups = min(MAX_TICK_GROUPS, -(-n // TICK_GROUP_SIZE))
+        groups = min(TICK_GROUPS, n)
         due = []
         for i, flight in enumerate(self.flights):
             flight.phase_s = (i * groups // n) / groups * flight.plant.step_s / float(self.speed)
