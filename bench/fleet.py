@@ -27,6 +27,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -51,6 +52,12 @@ CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 def _has(args: list[str], text: str) -> bool:
     done = subprocess.run(CLI + args + ["--help"], capture_output=True, text=True)
     return done.returncode == 0 and text in done.stdout
+
+
+def _listening(endpoint: str) -> bool:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    with socket.socket() as s:
+        return s.connect_ex((host, int(port))) == 0
 
 
 def _cpu_s(pid: int) -> float:
@@ -141,7 +148,7 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
             start("router", CLI + ["router", "--listen", hub])
         else:
             start("router", [sys.executable, "-c", ROUTER_CHILD, hub])
-        time.sleep(1.0)
+        _wait_for(lambda: _listening(hub), 60.0, f"router listening on {hub}", procs)
         session = zenoh_io.open_session(connect=[hub], mode="client")
         observer = Observer(session)
         fleet = ["--scenario", scenario, "--fleet", str(satellites)]
