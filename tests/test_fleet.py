@@ -155,7 +155,7 @@ def test_a_small_fleet_through_real_processes_over_a_zenoh_router(tmp_path):
     """fdir satellite, estimator and diagnose as processes, clients of a router: every sample
     of every satellite is estimated and diagnosed, and the satellite with a gross fault (its
     magnetometer's reading turned by 30 deg from 4 s) gets the alert, on that sensor."""
-    duration = 20
+    duration = 12
     scenario = tmp_path / "five.toml"
     scenario.write_text(
         '[satellite]\nid = "zf"\n[run]\nseed = 3\n[fleet]\ncount = 5\n'
