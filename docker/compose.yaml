@@ -35,8 +35,9 @@ services:
     # published for processes on other machines (the README's "Deploying")
     ports: ["7447:7447"]
 
-  # The fleet: one process flies every satellite at real speed (each scenario a satellite).
-  # When `fdir satellite --fleet N` exists, it replaces the --scenario list here and below.
+  # The fleet: one process flies every satellite at real speed, five of each scenario spread
+  # along its orbit (`--fleet 5`: 20 satellites; a scenario's [fleet] table says more, see
+  # docs/scenarios.md); the estimator is given the same scenarios and fleet.
   satellite:
     <<: *fdir
     command:
@@ -50,6 +51,8 @@ services:
       - /opt/fdir/scenarios/panel_dipole.toml
       - --scenario
       - /opt/fdir/scenarios/bias.toml
+      - --fleet
+      - "5"
       - --speed
       - "1"
       - --mode
@@ -74,6 +77,8 @@ services:
       - /opt/fdir/scenarios/panel_dipole.toml
       - --scenario
       - /opt/fdir/scenarios/bias.toml
+      - --fleet
+      - "5"
       - --recovery
       - reset
       - --mode
