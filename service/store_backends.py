@@ -271,8 +271,10 @@ def migrate(backend) -> None:
                 for sql in migrations.statements(step, backend.dialect, columns):
                     db.execute(sql)
             backend.set_version(migration.version, migration.about)
-            log.info("store %s: schema migrated to version %d (%s)", backend.where,
-                     migration.version, migration.about)
+            # a new store is made by the same steps, but only an upgrade is news
+            (log.info if done else log.debug)(
+                "store %s: schema migrated to version %d (%s)", backend.where,
+                migration.version, migration.about)
 
 
 def _one_line(error: Exception) -> str:
