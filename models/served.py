@@ -56,6 +56,7 @@ class ServedBundle:
         self.k, n = persistence(bundle.card)
         self._recent = deque(maxlen=n)
         self.verdict = None  # the detector's verdict of the last step
+        self.alarmed = False  # whether the last step met the persistence rule
         bundle.detector.reset()
 
     @classmethod
@@ -88,7 +89,8 @@ class ServedBundle:
         self._recent.append(verdict.anomalous)
         tested = [s for s in SENSORS
                   if s in estimate["innovations"] and estimate["innovations"][s]["valid"]]
-        if sum(self._recent) < self.k:
+        self.alarmed = sum(self._recent) >= self.k
+        if not self.alarmed:
             return Decision(statistic={s: 0.0 for s in tested}, failing=set(), isolated=None,
                             threshold=THRESHOLD)
         scores, implicated, _ = self.bundle.isolator.assess_one(row)

@@ -223,6 +223,18 @@ def _report(args) -> int:
     return 0
 
 
+def _experiments(args) -> int:
+    from .experiments import Config, experiments_report
+
+    cfg = Config(orbits=args.orbits, learned_orbits=args.learned_orbits, seeds=args.seeds,
+                 train_orbits=args.train_orbits, features_orbits=min(2.0, args.orbits),
+                 timing_samples=args.timing_samples)
+    with logging_redirect_tqdm():
+        path = experiments_report(args.out, cfg, jobs=args.jobs, quiet=args.quiet)
+    print(f"report written to {path}")
+    return 0
+
+
 def _scenarios(paths):
     from fdir.simulator.scenario import load
 
@@ -821,6 +833,31 @@ def build_parser() -> argparse.ArgumentParser:
     anomalies.add_argument("--seed", type=int, default=1, help="noise seed of every pass")
     anomalies.add_argument("--quiet", action="store_true", help="no progress bars")
     anomalies.set_defaults(handler=_report)
+    experiments = which.add_parser(
+        "experiments", help="the thesis's chapters 6 to 10, reproduced and finished",
+        description="the thesis's chapters 6 to 10, reproduced and finished: features, "
+                    "recovery, detection, isolation, combined, run times, beyond the thesis "
+                    "and a claims table; every run is cached in OUT/cache, so an interrupted "
+                    "report resumes", formatter_class=_Formatter)
+    experiments.add_argument("--out", default="docs/reports/experiments",
+                             help="folder the report, its figures and its cache are written to")
+    experiments.add_argument("--orbits", type=_POSITIVE_FLOAT, default=30.0,
+                             help="length of the recovery passes in orbits (> 0)")
+    experiments.add_argument("--learned-orbits", type=_POSITIVE_FLOAT, default=10.0,
+                             help="length of the passes with a learned model in the loop "
+                                  "(detection, isolation, combined) in orbits (> 0)")
+    experiments.add_argument("--seeds", type=_POSITIVE_INT, default=3,
+                             help="seeds of each training scenario (the largest "
+                                  "validates; with 1 the training passes calibrate too)")
+    experiments.add_argument("--train-orbits", type=_POSITIVE_FLOAT, default=1.0,
+                             help="length of each training pass in orbits (> 0)")
+    experiments.add_argument("--timing-samples", type=_POSITIVE_INT, default=500,
+                             help="rows each model's per-sample prediction time is measured "
+                                  "on")
+    experiments.add_argument("--jobs", type=_POSITIVE_INT, default=1,
+                             help="passes flown at a time")
+    experiments.add_argument("--quiet", action="store_true", help="no progress bar")
+    experiments.set_defaults(handler=_experiments)
 
     node = command("train", "train a detector and an isolator into a model bundle")
     node.add_argument("--dataset", required=True, help="a dataset written by `fdir dataset`")

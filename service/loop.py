@@ -20,6 +20,7 @@ import numpy as np
 
 from fdir import telemetry
 from fdir.models import DETECTORS, IN_PROCESS_DETECTORS, ORACLE
+from fdir.models.degraded import DegradedDiagnosis, TruthActivity
 from fdir.models.oracle import TruthLabels, TruthOracle
 from fdir.models.served import ServedBundle, is_bundle
 from fdir.simulator import environment as env
@@ -95,18 +96,31 @@ def _recorder(records: Records):
     return on_flight, on_estimate
 
 
+def _degraded_factory(bus, satellite_id: str, inner: Callable, degraded: dict) -> Callable:
+    activity = TruthActivity()
+    bus.subscribe(telemetry.key(satellite_id, "truth"), lambda k, m: activity.observe(m))
+    return lambda: DegradedDiagnosis(inner(), activity,
+                                     detection_accuracy=degraded.get("detection"),
+                                     isolation_accuracy=degraded.get("isolation"),
+                                     seed=int(degraded.get("seed", 0)))
+
+
 def fly(scenario: Scenario, detector: str | None = "innovation-chi2", recovery: str = "ignore",
         duration_s: float | None = None, buffer_steps: int = 30,
         progress: Callable[[int, int], None] | None = None,
-        oracle_delay_steps: int = 0) -> LoopResult:
+        oracle_delay_steps: int = 0, degraded: dict | None = None) -> LoopResult:
     """One satellite's pass with FDIR in the loop (detector None: without FDIR, through the
-    same services); the oracle detects `oracle_delay_steps` late."""
+    same services); the oracle detects `oracle_delay_steps` late. With `degraded`
+    ({"detection": X} or {"isolation": X}, and "seed"), the detector's half named is read off
+    the truth labels, right with probability X (models/degraded.py)."""
     if detector is not None and detector not in DETECTOR_CHOICES and not is_bundle(detector):
         raise ValueError(f"detector must be one of {', '.join(DETECTOR_CHOICES)}, or a "
                          f"bundle folder (written by fdir train)")
     bus = InMemoryBus()
     satellite_id = scenario.satellite_id
     diagnose = None
+    if degraded is not None and (detector is None or detector == ORACLE):
+        raise ValueError("a degraded diagnosis wraps a detector or a bundle, not the oracle")
     if detector is not None:
         if detector == ORACLE:
             labels = TruthLabels()
@@ -116,6 +130,8 @@ def fly(scenario: Scenario, detector: str | None = "innovation-chi2", recovery: 
             factory = DETECTORS[detector]
         else:
             factory = ServedBundle.factory(detector)
+        if degraded is not None:
+            factory = _degraded_factory(bus, satellite_id, factory, degraded)
         diagnose = DiagnoseService(bus, pipeline=DiagnosisPipeline(factory),
                                    measure_latency=False)
     satellite = SatelliteService(bus, [scenario], speed="max", duration_s=duration_s,

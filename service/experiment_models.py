@@ -1,0 +1,168 @@
+"""The learned models of `fdir report experiments`: every detector and isolator the report
+flies, trained once on one dataset, and their run times.
+
+The dataset's passes are read once. A *group* is one feature specification on one subset of
+the training scenarios; for each group the features are fitted and the feature table is built
+once (service/train.py's split by seed and epoch: the largest seed validates; with one seed
+the training passes calibrate too), each detector
+it needs is fitted and calibrated (train.calibrate, with the persistence rule) and each
+isolator fitted once, and a bundle (models/bundle.py, what `fdir train` writes) is saved for
+every (detector, isolator) pair flown. A group whose bundles are all on disk is not trained
+again; its timings are kept beside them.
+
+Run times: training seconds of each detector (fit and calibration) and isolator on this
+machine, and the per-sample prediction time of each, one row at a time as the service feeds
+it: in process (the fitted scikit-learn / isotree object) and as served (the bundle read
+back, its models run through ONNX where it exports them).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fdir.models import bundle as bundles
+from fdir.models.detectors import DETECTORS
+from fdir.models.features import FeatureSpec, FittedFeatures, targets
+from fdir.models.isolators import ISOLATORS
+
+from .passes import read_dataset
+from .train import calibrate, split
+
+log = logging.getLogger(__name__)
+
+TIMINGS = "timings.json"
+
+
+@dataclass(frozen=True)
+class Group:
+    """A feature specification on a subset of the training scenarios (None: all), and the
+    (detector, isolator) pairs to save as bundles."""
+
+    name: str
+    features: tuple
+    pairs: tuple
+    scenarios: tuple | None = None
+
+    def bundle(self, root: Path, detector: str, isolator: str) -> Path:
+        return root / self.name / f"{detector}+{isolator}"
+
+
+def _done(group: Group, root: Path) -> bool:
+    return (root / group.name / TIMINGS).exists() and all(
+        (group.bundle(root, d, i) / bundles.CARD).exists() for d, i in group.pairs)
+
+
+def _timed(fn):
+    started = time.perf_counter()
+    value = fn()
+    return value, time.perf_counter() - started
+
+
+def _per_sample_ms(fn, rows) -> dict:
+    elapsed = []
+    clock = time.perf_counter
+    for row in rows:
+        started = clock()
+        fn(row)
+        elapsed.append(clock() - started)
+    ms = 1e3 * np.asarray(elapsed)
+    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+            "samples": int(ms.size)}
+
+
+def _step_timer(detector):
+    detector.reset()
+    return detector.step
+
+
+def _export_once(model):
+    """The model's export (its ONNX conversion the costly part) computed on the first bundle
+    it is saved in and reused for the others."""
+    exported = model.export()
+    model.export = lambda: exported
+    return model
+
+
+def _serves_onnx(model) -> bool:
+    return hasattr(model, "to_onnx") or hasattr(model, "sensor_outputs_")
+
+
+def train_group(group: Group, passes, root: Path, persistence: tuple, timing_rows: int) -> dict:
+    """Fit and save one group's bundles (module docstring); returns its timings."""
+    chosen = [p for p in passes if group.scenarios is None
+              or Path(p.scenario).stem in group.scenarios]
+    if len({p.seed for p in chosen}) > 1:
+        training, validation, _ = split(chosen)
+    else:  # one seed (a tiny report): the thresholds are calibrated on the training passes
+        training = validation = chosen
+    spec = FeatureSpec(features=group.features)
+    fitted, features_s = _timed(lambda: FittedFeatures.fit(spec, training))
+    (X, names), table_s = _timed(lambda: fitted.table(training))
+    y, sensors, kinds = targets(training)
+    detectors, isolators, timings = {}, {}, {"features_fit_s": features_s, "table_s": table_s,
+                                             "samples": int(len(y)),
+                                             "training_passes": len(training),
+                                             "validation_passes": len(validation),
+                                             "detectors": {}, "isolators": {}}
+    for name in sorted({d for d, _ in group.pairs}):
+        model = DETECTORS[name]()
+        _, fit_s = _timed(lambda: model.fit(X, y, feature_names=names))
+        _, calibrate_s = _timed(lambda: calibrate(fitted, model, validation, persistence))
+        detectors[name] = _export_once(model)
+        timings["detectors"][name] = {"fit_s": fit_s, "calibrate_s": calibrate_s,
+                                      "training_s": fit_s + calibrate_s}
+        log.info("report: %s %s trained in %.1f s", group.name, name, fit_s + calibrate_s)
+    for name in sorted({i for _, i in group.pairs}):
+        model = ISOLATORS[name]()
+        _, fit_s = _timed(lambda: model.fit(X, sensors, kinds, feature_names=names))
+        isolators[name] = _export_once(model)
+        timings["isolators"][name] = {"training_s": fit_s}
+        log.info("report: %s %s isolator trained in %.1f s", group.name, name, fit_s)
+    for d, i in group.pairs:
+        bundles.save(group.bundle(root, d, i), fitted, detectors[d], isolators[i],
+                     training={"report": group.name, "features": list(group.features),
+                               "scenarios": sorted({Path(p.scenario).stem for p in training}),
+                               "seeds": sorted({p.seed for p in training}),
+                               "samples_fitted": int(len(y))},
+                     validation={}, decision={"persistence": list(persistence)})
+    rows = fitted.table(validation[0])[0][:timing_rows]
+    prediction = {"detectors": {}, "isolators": {}}
+    for d, i in group.pairs:
+        if d in prediction["detectors"] and i in prediction["isolators"]:
+            continue
+        served = bundles.load(group.bundle(root, d, i))
+        if d not in prediction["detectors"]:
+            prediction["detectors"][d] = {
+                "in_process": _per_sample_ms(_step_timer(detectors[d]), rows),
+                "served": _per_sample_ms(_step_timer(served.detector), rows),
+                "served_onnx": _serves_onnx(detectors[d])}
+        if i not in prediction["isolators"]:
+            prediction["isolators"][i] = {
+                "in_process": _per_sample_ms(isolators[i].assess_one, rows),
+                "served": _per_sample_ms(served.isolator.assess_one, rows),
+                "served_onnx": _serves_onnx(isolators[i])}
+    timings["prediction"] = prediction
+    (root / group.name / TIMINGS).write_text(json.dumps(timings, indent=1) + "\n")
+    return timings
+
+
+def train_groups(dataset_dir, groups, root, persistence=(3, 5), timing_rows: int = 2000,
+                 progress=None) -> dict:
+    """Every group's bundles under `root` (trained where missing); {group: timings}."""
+    root = Path(root)
+    out, passes = {}, None
+    for group in groups:
+        if not _done(group, root):
+            if passes is None:
+                passes = read_dataset(dataset_dir)
+            train_group(group, passes, root, persistence, timing_rows)
+        out[group.name] = json.loads((root / group.name / TIMINGS).read_text())
+        if progress is not None:
+            progress(group.name)
+    return out
