@@ -842,10 +842,11 @@ def build_parser() -> argparse.ArgumentParser:
     experiments.add_argument("--out", default="docs/reports/experiments",
                              help="folder the report, its figures and its cache are written to")
     experiments.add_argument("--orbits", type=_POSITIVE_FLOAT, default=30.0,
-                             help="length of the recovery passes in orbits (> 0)")
-    experiments.add_argument("--learned-orbits", type=_POSITIVE_FLOAT, default=10.0,
-                             help="length of the passes with a learned model in the loop "
-                                  "(detection, isolation, combined) in orbits (> 0)")
+                             help="length of the recovery passes without a learned model in "
+                                  "orbits (> 0)")
+    experiments.add_argument("--learned-orbits", type=_POSITIVE_FLOAT, default=5.0,
+                             help="length of the passes with a learned model or the "
+                                  "degraded oracle in the loop in orbits (> 0)")
     experiments.add_argument("--seeds", type=_POSITIVE_INT, default=3,
                              help="seeds of each training scenario (the largest "
                                   "validates; with 1 the training passes calibrate too)")

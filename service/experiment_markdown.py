@@ -51,9 +51,10 @@ def _features(r: dict) -> list[str]:
 def _recovery(r: dict) -> list[str]:
     s = r["recovery"]
     lines = ["## 2. Recovery (thesis chapter 7)", ""] + _thesis(s)
-    lines += [f"Ours: {s['orbits']:g} orbits per pass; the per-orbit mean of the estimation "
-              "error (left: perfect detection and isolation, the in-process oracle; right: "
-              "the χ² baseline and the best learned pair of section 5 instead).", ""]
+    lines += [f"Ours: {s['orbits']:g} orbits per pass ({s['learned_orbits']:g} for the best "
+              "learned pair); the per-orbit mean of the estimation error (left: perfect "
+              "detection and isolation, the in-process oracle; right: the χ² baseline and the "
+              "best learned pair of section 5 instead).", ""]
     for title, block in s["scenarios"].items():
         lines += [f"### {title}", "", f"![{title}]({block['png']})", ""]
         rows = [["none", "-", *_run_row(block["none"])]]
@@ -101,7 +102,7 @@ def _combined(r: dict) -> list[str]:
     lines += _table(["diagnosis", *RUN_HEADER],
                     [[n, *_run_row(run)] for n, run in s["reaction_wheel"].items()])
     lines += ["### 10.4: generic against practical anomalies as training data (SVM + SVM)",
-              "", "Practical: the sun reflection; generic: the 6 deg magnetometer bias.", ""]
+              "", "Practical: the sun reflection; generic: the 2 deg sun-sensor bias.", ""]
     lines += _table(["trained on", "tested on", *RUN_HEADER],
                     [[t if t != "main" else "both", e, *_run_row(run)]
                      for t, by in s["training_data"].items() for e, run in by.items()])

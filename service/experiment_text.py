@@ -140,7 +140,7 @@ def _sections(done: dict, timings: dict, best: tuple, cfg, recovery_names, accur
     """The sections' numbers from the runs (no text yet)."""
     learned, isolators, chi2 = names["learned"], names["isolators"], names["chi2"]
     acc_keys = [f"{a:g}" for a in accuracies]
-    recovery = {"orbits": cfg.orbits, "scenarios": {},
+    recovery = {"orbits": cfg.orbits, "learned_orbits": cfg.learned_orbits, "scenarios": {},
                 "anomaly_free": summary(done["recovery/anomaly-free"], True),
                 "best_model": f"{best[0]}+{best[1]}"}
     for title in recovery_names:

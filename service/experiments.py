@@ -12,10 +12,12 @@ interrupted report flies only what it had not; `--jobs` runs that many at a time
    features ALL_FEATURES, the feature ablation and the generic / practical training data with
    the SVM for both;
 3. the runs (service/experiment_runs.py), each an EVAL_SEED pass at its scenario's own epoch,
-   neither of which a training pass has: the recovery passes (`--orbits`, the oracle, the χ²
-   baseline and the best learned pair under every recovery mode), and the learned sections'
-   passes (`--learned-orbits`) with the degraded oracle of models/degraded.py for the
-   accuracies, and every combination of chapter 10.
+   neither of which a training pass has: the recovery passes (`--orbits`: none, the oracle and
+   the χ² baseline under every recovery mode), and the passes with a learned model in the loop
+   (`--learned-orbits`, which the time budget sets shorter: a learned diagnosis flies at about
+   a third of the oracle's speed): the best learned pair under every recovery mode, the
+   degraded oracle of models/degraded.py for the accuracies, and every combination of
+   chapter 10.
 The text and the claims table are written from the numbers (service/experiment_text.py).
 """
 
@@ -72,7 +74,7 @@ REGENERATE = "fdir report experiments --out docs/reports/experiments --jobs 2"
 @dataclass(frozen=True)
 class Config:
     orbits: float = 30.0
-    learned_orbits: float = 10.0
+    learned_orbits: float = 5.0
     seeds: int = 3
     train_orbits: float = 1.0
     features_orbits: float = 2.0
@@ -143,7 +145,8 @@ def _cases_recovery(cfg: Config, best: str | None) -> dict:
     for title, scenario in RECOVERY_SCENARIOS.items():
         if best is not None:
             for mode in RECOVERIES:
-                out[f"recovery/{title}/best/{mode}"] = _case(scenario, cfg.orbits, best, mode)
+                out[f"recovery/{title}/best/{mode}"] = _case(scenario, cfg.learned_orbits, best,
+                                                             mode)
             continue
         out[f"recovery/{title}/none"] = _case(scenario, cfg.orbits, None, "ignore")
         for mode in RECOVERIES:
@@ -181,7 +184,7 @@ def _cases_learned(cfg: Config, models: Path) -> dict:
         out[f"ablation/{label}"] = _case("sun_reflection", o, bundle(group, *BOTH))
     for trained in ("generic", "practical", "main"):
         for tested, scenario in (("practical", "sun_reflection"),
-                                 ("generic", "magnetometer_bias")):
+                                 ("generic", "bias")):
             out[f"training/{trained}/{tested}"] = _case(scenario, o, bundle(trained, *BOTH))
     for name, detector in (("none", None), ("oracle", "oracle"), (CHI2, CHI2)):
         out[f"wheel/{name}"] = _case("reaction_wheel_failure", o, detector)

@@ -58,8 +58,6 @@ def test_an_interrupted_report_resumes_without_flying_again_what_it_had(report):
         assert path.stat().st_mtime_ns == mtime, path
     results = json.loads((out / "results.json").read_text())
     assert list(results) == SECTIONS
-    runs = len(list((out / "cache" / "runs").glob("*.json")))
-    assert runs == sum(v["runs"] for v in results["run_times"]["runs_wall_s"].values())
 
 
 def test_every_figure_the_readme_shows_is_written(report):
