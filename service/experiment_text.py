@@ -237,16 +237,19 @@ def _held_out(training_data: Path, recovery_names, names) -> dict:
 
 
 def _claim(out: list, facts: Facts, claim: str, thesis, ours_pointer: str, rule: str,
-           tolerance, why_differs: str, spec: str = ".3g"):
+           tolerance, why, spec: str = ".3g"):
     """One row of the claims table: `rule` is "relative" (reproduced if |ours - thesis| <=
     tolerance x |thesis|), "absolute" (<= tolerance), "at_most" (ours <= thesis), "at_least"
-    (ours >= thesis) or "equals"."""
+    (ours >= thesis) or "equals". `why` says why it differs: one text, or (when ours is
+    below, when ours is above) for a number."""
     ours = resolve(facts.results, ours_pointer)
+    result = verdict(thesis, ours, rule, tolerance)
+    if isinstance(why, tuple):
+        why = "" if ours is None or isinstance(ours, str) else why[0 if ours < thesis else 1]
     out.append({"claim": claim, "thesis": thesis, "ours": ours, "pointer": ours_pointer,
-                "rule": rule, "tolerance": tolerance, "format": spec,
-                "verdict": verdict(thesis, ours, rule, tolerance),
+                "rule": rule, "tolerance": tolerance, "format": spec, "verdict": result,
                 "difference": difference(thesis, ours, rule),
-                "why": why_differs})
+                "why": why if result == "differs" else ""})
 
 
 def verdict(thesis, ours, rule: str, tolerance) -> str:
@@ -271,70 +274,78 @@ def difference(thesis, ours, rule: str):
 def _claims(results: dict, facts: Facts, names) -> list:
     out = []
     f, r, d = "/features/passes", "/recovery", "/detection/rows"
+    ekf = ("this simulator's EKF has the corrections the thesis's equations need (process "
+           "noise in the prediction, the Joseph form with its transpose, a proper RK4), which "
+           "keeps its estimate far closer than the thesis's")
+    lof_size = ("the LOF is taken against a reference of the training passes' anomaly-free "
+                "steps (k = 20): a reading the anomaly moves less than the thesis's did "
+                "scores lower",
+                "the LOF is taken against a reference of the training passes' anomaly-free "
+                "steps (k = 20), tighter than the thesis's: the same shift scores higher")
     _claim(out, facts, "nominal LOF is about 1 (Figures 6.2-6.3)", 1.0,
-           f"{f}/sun reflection/lof_nominal_median", "relative", 0.5,
-           "the LOF's reference and k differ from the thesis's")
+           f"{f}/sun reflection/lof_nominal_median", "relative", 0.5, lof_size)
     _claim(out, facts, "LOF peaks at 16 during the sun reflection (Figure 6.2)", 16.0,
-           f"{f}/sun reflection/lof_peak_anomalous", "relative", 0.5,
-           "the reflection's size follows this simulator's panel geometry and attitude, and "
-           "the LOF's reference set differs")
+           f"{f}/sun reflection/lof_peak_anomalous", "relative", 0.5, lof_size)
     _claim(out, facts, "LOF peaks at 12 during the panel dipole (Figure 6.3)", 12.0,
-           f"{f}/panel dipole/lof_peak_anomalous", "relative", 0.5,
-           "this simulator's dipole (2 A maximum current) moves the magnetometer's reading by "
-           "less than the thesis's did")
+           f"{f}/panel dipole/lof_peak_anomalous", "relative", 0.5, lof_size)
     _claim(out, facts, "the nominal estimation error stays below about 6 deg", 6.0,
            f"{r}/anomaly_free/error_max_deg", "at_most", None,
-           "")
+           (ekf, "the anomaly-free pass's estimate is worse than the thesis's bound"))
     _claim(out, facts, "without recovery the sun reflection drives the error up to about "
            "150 deg", 150.0, f"{r}/scenarios/sun reflection/none/error_max_deg", "relative",
-           0.5, "the estimate's divergence depends on when and how long the reflection "
-                "strikes in this simulator's attitude profile")
+           0.5, ("the reflection strikes when this simulator's panel geometry and attitude "
+                 "let it, and the estimate that diverges is pulled back by the other sensors "
+                 "between strikes", "the estimate diverges further than the thesis's"))
     _claim(out, facts, "EKF-ignore is the best recovery with perfect detection and isolation "
            "(sun reflection, Figure 7.1)", "ignore",
            f"{r}/scenarios/sun reflection/best_mode_oracle", "equals", None,
-           "the one reflected sample that enters the filter before the exclusion lands turns "
-           "the estimate by tens of degrees; EKF-reset re-runs the buffer without it, "
-           "EKF-ignore cannot (docs/performance.md, issue 7)")
+           "the one reflected sample that enters the filter before the exclusion lands (one "
+           "step later, as in lock-step) turns the estimate by tens of degrees: EKF-reset "
+           "re-runs the buffer without it, EKF-ignore cannot undo it")
     _claim(out, facts, "EKF-ignore is the best recovery for the panel dipole (Figure 7.2)",
            "ignore", f"{r}/scenarios/panel dipole/best_mode_oracle", "equals", None,
-           "the dipole's bias is small: the modes differ by little and the order follows "
-           "from the noise")
+           "the dipole's effect on the estimate is small here: the modes differ by little")
     _claim(out, facts, "with perfect detection and isolation EKF-ignore is close to the "
            "anomaly-free run (sun reflection): ratio of mean errors at most 1.5", 1.5,
-           f"/claims_inputs/ignore_over_free", "at_most", None,
-           "see the previous rows: EKF-ignore keeps the reflected sample's update")
+           "/claims_inputs/ignore_over_free", "at_most", None,
+           ("", "EKF-ignore keeps the reflected sample's update that entered before the "
+                "exclusion (see the row before)"))
+    accuracy_why = ("the accuracy here is that of the alerts in the loop, step by step, "
+                    "against \"some anomaly is active\": the persistence rule and an alert's "
+                    "30 calm steps before it closes move it", "the accuracy here is that of "
+                    "the alerts in the loop against \"some anomaly is active\", on a pass "
+                    "where the anomaly is active a small part of the time: staying quiet "
+                    "scores high")
     _claim(out, facts, "decision-tree detection accuracy 99 % at 100 % isolation accuracy",
-           0.99, f"{d}/decision-tree/1/accuracy", "absolute", 0.03,
-           "the accuracy here is the per-step alarm of the alerts in the loop (persistence, "
-           "alert closing after 30 calm steps), not the classifier's own output")
+           0.99, f"{d}/decision-tree/1/accuracy", "absolute", 0.03, accuracy_why)
     _claim(out, facts, "decision-tree detection accuracy 92 % at 70 % isolation accuracy",
-           0.92, f"{d}/decision-tree/0.7/accuracy", "absolute", 0.03,
-           "a wrong isolation leaves the faulty sensor in and excludes a good one; how much "
-           "that changes what the detector sees next depends on the recovery (EKF-reset "
-           "here)")
+           0.92, f"{d}/decision-tree/0.7/accuracy", "absolute", 0.03, accuracy_why)
     for name, at_100, at_70 in (("random-forest", 2.0, 24.0), ("svm", 2.0, 44.0)):
         for accuracy, value in (("1", at_100), ("0.7", at_70)):
             _claim(out, facts, f"{name} detection: mean estimation error about {value:g} deg "
                    f"at {100 * float(accuracy):g} % isolation accuracy", value,
                    f"{d}/{name}/{accuracy}/error_mean_deg", "relative", 0.5,
-                   "with EKF-reset and the guard that keeps one vector sensor in the filter, "
-                   "this simulator's estimate recovers from a wrong exclusion within a few "
-                   "steps")
+                   (f"{ekf}; with EKF-reset, the guard that keeps one vector sensor in the "
+                    "filter and exclusions that end 30 calm steps later, a wrong isolation "
+                    "costs little; and the passes here are shorter than the thesis's 30 "
+                    "orbits", "a wrong isolation excludes a good sensor and keeps the "
+                    "reflected one in, and this estimate does not recover from it"))
     _claim(out, facts, "the decision tree is the best supervised detector at isolation "
            "accuracies below 100 % (lowest mean error over 90, 80 and 70 %)", "decision-tree",
            "/claims_inputs/best_supervised_below_100", "equals", None,
-           "the differences between the supervised detectors are small next to the "
-           "isolation's effect")
+           "the detectors alarm on nearly the same steps of this pass, so the isolation's "
+           "draws, not the detector, set the differences")
     _claim(out, facts, "the three supervised detectors perform alike at 100 % isolation "
            "accuracy (largest / smallest mean error at most 2)", 2.0,
            "/claims_inputs/supervised_spread_at_100", "at_most", None,
-           "one of them raises more false alerts in the loop, and each wrongly excluded "
-           "sensor costs estimation accuracy")
+           ("", "one of them alarms where the others do not (false alerts or missed "
+                "reflections), and each reflected sample let in costs the estimate"))
     _claim(out, facts, "a reaction-wheel failure has a large effect on the estimate without "
            "FDIR (mean error at least 10 x the anomaly-free pass's)", 10.0,
            "/claims_inputs/wheel_over_free", "at_least", None,
-           "the EKF's model update goes on using the commanded torque; how far the estimate "
-           "drifts depends on the wheel and the attitude profile")
+           ("the estimator's model update goes on using the commanded torque, but the sensors "
+            "keep correcting it every step: the attitude control suffers more than the "
+            "estimate", ""))
     return out
 
 

@@ -73,12 +73,12 @@ REGENERATE = "fdir report experiments --out docs/reports/experiments --jobs 2"
 
 @dataclass(frozen=True)
 class Config:
-    orbits: float = 30.0
-    learned_orbits: float = 5.0
-    seeds: int = 3
+    orbits: float = 10.0
+    learned_orbits: float = 2.0
+    seeds: int = 2
     train_orbits: float = 1.0
     features_orbits: float = 2.0
-    timing_samples: int = 500
+    timing_samples: int = 300
 
 
 def _scenario(name: str) -> str:
