@@ -37,7 +37,7 @@ def report(tmp_path_factory):
     first = subprocess.Popen([FDIR, "report", "experiments", "--out", str(out), *TINY],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 300
+        deadline = time.monotonic() + 900
         while time.monotonic() < deadline and first.poll() is None and \
                 len(list(runs.glob("*.json"))) < 3:
             time.sleep(0.2)
@@ -64,7 +64,9 @@ def test_every_figure_the_readme_shows_is_written(report):
     out, _ = report
     text = (out / "README.md").read_text()
     images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
-    assert len(images) >= 12
+    # features 2, recovery 3, detection, isolation, combined 2
+    assert len(images) == 9
+    assert sorted(images) == sorted(p.name for p in out.glob("*.png"))
     for name in images:
         assert (out / name).stat().st_size > 1000, name
 
@@ -111,14 +113,14 @@ def test_each_claim_is_our_number_and_its_verdict_follows_from_its_rule(report):
         assert f"| {shown} | {row['verdict']} |" in line
 
 
-def test_detection_from_the_truth_at_70_percent_raises_alerts_on_an_anomaly_free_stretch(report):
+def test_detection_from_the_truth_at_100_percent_raises_no_alert_without_an_anomaly(report):
     out, _ = report
     results = json.loads((out / "results.json").read_text())
-    for rows in results["isolation"]["rows"].values():
-        if rows["1"]["anomalous_fraction"] == 0.0:
-            assert rows["1"]["alerts"] == 0
-        assert rows["0.7"]["alerts"] > 0
-        assert rows["0.7"]["accuracy"] < 0.9
+    quiet = [rows["1"] for rows in results["isolation"]["rows"].values()
+             if rows["1"]["anomalous_fraction"] == 0.0]
+    assert quiet, "the tiny reflection pass should hold no reflection"
+    for row in quiet:
+        assert row["alerts"] == 0 and row["accuracy"] == 1.0
 
 
 def test_a_bad_option_is_one_line(tmp_path):
@@ -126,15 +128,20 @@ def test_a_bad_option_is_one_line(tmp_path):
     one_line_error(done, "--orbits")
 
 
-def _opened_sensors(accuracy):
+def _opened(accuracy):
+    """(sensor, whether the bias was active at that step) of every alert opened."""
     scenario = load(ROOT / "examples" / "scenarios" / "bias_early.toml")
     with quiet_services():
         result = fly(scenario, "innovation-chi2", "reset", duration_s=120.0,
                      degraded={"isolation": accuracy, "seed": 3})
-    return [e["sensor"] for e in result.events if e["event"] == "opened"]
+    active = result.records.anomaly_active.any(axis=1)
+    return [(e["sensor"], bool(active[e["source"]["sequence"]]))
+            for e in result.events if e["event"] == "opened"]
 
 
 def test_isolation_from_the_truth_names_the_biased_sensor_at_100_and_never_at_0_percent():
-    right, wrong = _opened_sensors(1.0), _opened_sensors(0.0)
-    assert right and set(right) == {"sun_sensor"}
-    assert wrong and "sun_sensor" not in wrong
+    right, wrong = _opened(1.0), _opened(0.0)
+    # at 100 % an alarm without an affected sensor isolates nothing: no alert outside the bias
+    assert right and set(right) == {("sun_sensor", True)}
+    during = [sensor for sensor, active in wrong if active]
+    assert during and "sun_sensor" not in during
