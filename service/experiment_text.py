@@ -131,6 +131,15 @@ def summary(run: dict, per_orbit: bool = False) -> dict:
     return out
 
 
+TIE = 0.01  # modes within 1 % of the least error count as equally good
+
+
+def best_mode(by_mode: dict, order) -> str:
+    """The first mode in `order` whose mean error is within TIE of the least."""
+    least = min(by_mode[m]["error_mean_deg"] for m in order)
+    return next(m for m in order if by_mode[m]["error_mean_deg"] <= (1 + TIE) * least)
+
+
 def _slug(text: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")
 
@@ -149,8 +158,7 @@ def _sections(done: dict, timings: dict, best: tuple, cfg, recovery_names, accur
         for who in ("oracle", chi2, "best"):
             block[who] = {m: summary(done[f"recovery/{title}/{who}/{m}"], True)
                           for m in names["recoveries"]}
-        block["best_mode_oracle"] = min(names["recoveries"],
-                                        key=lambda m: block["oracle"][m]["error_mean_deg"])
+        block["best_mode_oracle"] = best_mode(block["oracle"], names["recoveries"])
         recovery["scenarios"][title] = block
     detection = {"orbits": cfg.learned_orbits, "scenario": "sun_reflection",
                  "recovery": names["loop_recovery"], "png": "detection.png",
@@ -277,11 +285,12 @@ def _claims(results: dict, facts: Facts, names) -> list:
     ekf = ("this simulator's EKF has the corrections the thesis's equations need (process "
            "noise in the prediction, the Joseph form with its transpose, a proper RK4), which "
            "keeps its estimate far closer than the thesis's")
-    lof_size = ("the LOF is taken against a reference of the training passes' anomaly-free "
-                "steps (k = 20): a reading the anomaly moves less than the thesis's did "
-                "scores lower",
-                "the LOF is taken against a reference of the training passes' anomaly-free "
-                "steps (k = 20), tighter than the thesis's: the same shift scores higher")
+    lof_size = ("the LOF reference holds the anomaly-free steps of the training passes, "
+                "flown at other epochs: a held-out pass's nominal LOF is already above 1 "
+                "there, and the anomaly stands out less against it",
+                "the LOF reference holds the anomaly-free steps of the training passes, "
+                "flown at other epochs: part of a held-out pass's nominal readings lie "
+                "outside it")
     _claim(out, facts, "nominal LOF is about 1 (Figures 6.2-6.3)", 1.0,
            f"{f}/sun reflection/lof_nominal_median", "relative", 0.5, lof_size)
     _claim(out, facts, "LOF peaks at 16 during the sun reflection (Figure 6.2)", 16.0,
@@ -297,22 +306,26 @@ def _claims(results: dict, facts: Facts, names) -> list:
                  "let it, and the estimate that diverges is pulled back by the other sensors "
                  "between strikes", "the estimate diverges further than the thesis's"))
     _claim(out, facts, "EKF-ignore is the best recovery with perfect detection and isolation "
-           "(sun reflection, Figure 7.1)", "ignore",
+           "(sun reflection, Figure 7.1; a mode within 1 % of the least error counts as best, "
+           "ignore first)", "ignore",
            f"{r}/scenarios/sun reflection/best_mode_oracle", "equals", None,
            "the one reflected sample that enters the filter before the exclusion lands (one "
            "step later, as in lock-step) turns the estimate by tens of degrees: EKF-reset "
            "re-runs the buffer without it, EKF-ignore cannot undo it")
-    _claim(out, facts, "EKF-ignore is the best recovery for the panel dipole (Figure 7.2)",
+    _claim(out, facts, "EKF-ignore is the best recovery for the panel dipole (Figure 7.2; "
+           "likewise)",
            "ignore", f"{r}/scenarios/panel dipole/best_mode_oracle", "equals", None,
-           "the dipole's effect on the estimate is small here: the modes differ by little")
+           "with perfect isolation the magnetometer is out whenever the dipole acts, and "
+           "the modes differ only in the steps before the exclusion lands")
     _claim(out, facts, "with perfect detection and isolation EKF-ignore is close to the "
            "anomaly-free run (sun reflection): ratio of mean errors at most 1.5", 1.5,
            "/claims_inputs/ignore_over_free", "at_most", None,
            ("", "EKF-ignore keeps the reflected sample's update that entered before the "
                 "exclusion (see the row before)"))
     accuracy_why = ("the accuracy here is that of the alerts in the loop, step by step, "
-                    "against \"some anomaly is active\": the persistence rule and an alert's "
-                    "30 calm steps before it closes move it", "the accuracy here is that of "
+                    "against \"some anomaly is active\": a wrong isolation lets reflected "
+                    "samples into the filter, and once the estimate has diverged the alerts on "
+                    "its innovations no longer follow the anomaly", "the accuracy here is that of "
                     "the alerts in the loop against \"some anomaly is active\", on a pass "
                     "where the anomaly is active a small part of the time: staying quiet "
                     "scores high")
@@ -328,8 +341,10 @@ def _claims(results: dict, facts: Facts, names) -> list:
                    (f"{ekf}; with EKF-reset, the guard that keeps one vector sensor in the "
                     "filter and exclusions that end 30 calm steps later, a wrong isolation "
                     "costs little; and the passes here are shorter than the thesis's 30 "
-                    "orbits", "a wrong isolation excludes a good sensor and keeps the "
-                    "reflected one in, and this estimate does not recover from it"))
+                    "orbits", "this detector misses reflected samples in the loop (its "
+                    "prediction accuracy in the table), and each one let into the filter "
+                    "turns the estimate by tens of degrees: the pass's error is that of the "
+                    "diverged estimate, as without FDIR"))
     _claim(out, facts, "the decision tree is the best supervised detector at isolation "
            "accuracies below 100 % (lowest mean error over 90, 80 and 70 %)", "decision-tree",
            "/claims_inputs/best_supervised_below_100", "equals", None,
@@ -414,10 +429,12 @@ def _write_facts(results: dict, facts: Facts, names):
         max=("/recovery/anomaly_free/error_max_deg", ".3f"))
     for title, block in results["recovery"]["scenarios"].items():
         p = pointer("recovery", "scenarios", title)
-        best_mode = block["best_mode_oracle"]
+        errors = [block["oracle"][m]["error_mean_deg"] for m in names["recoveries"]]
+        verdict_text = "the three agree within 1 %" if max(errors) <= (1 + TIE) * min(errors) \
+            else f"EKF-{block['best_mode_oracle']} is the lowest"
         say(out, f"{title}: without FDIR the mean error is {{none}} deg (max {{nmax}}); with "
                  f"perfect detection and isolation EKF-ignore gives {{ig}}, EKF-reset {{re}}, "
-                 f"EKF-combination {{co}} deg: EKF-{best_mode} is the lowest.",
+                 f"EKF-combination {{co}} deg: {verdict_text}.",
             none=(f"{p}/none/error_mean_deg", ".3f"), nmax=(f"{p}/none/error_max_deg", ".1f"),
             ig=(f"{p}/oracle/ignore/error_mean_deg", ".3f"),
             re=(f"{p}/oracle/reset/error_mean_deg", ".3f"),
