@@ -148,8 +148,9 @@ def _beyond(r: dict) -> list[str]:
              f"Evaluation epochs: {', '.join(f'{k} {v}' for k, v in h['eval_epochs'].items())}; "
              f"training epochs: {len(h['training_epochs'])} ("
              f"{', '.join(h['training_epochs'][:3])}, ...); evaluation epochs also in training: "
-             f"{', '.join(h['eval_epochs_in_training']) or 'none'} (the training passes there "
-             "have other seeds).", ""]
+             f"{', '.join(h['eval_epochs_in_training']) or 'none'}; "
+             f"{'a' if h['eval_seed_in_training'] else 'no'} training pass has the "
+             f"evaluation seed {h['eval_seed']}.", ""]
     lines += _table(["run", "events", "event F0.5", "isolation F0.5", "delay median [s]",
                      "delay p95 [s]"],
                     [[c["run"], c["events"], _f(c["event_f05"]), _f(c["isolation_f05"]),

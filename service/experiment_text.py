@@ -235,8 +235,8 @@ def _held_out(training_data: Path, recovery_names, names) -> dict:
     epochs = {s: load(names["scenario_path"](s)).epoch.isoformat().replace("+00:00", "Z")
               for s in sorted(evaluated)}
     training = [(p["seed"], p["epoch"]) for p in index]
-    shared = sorted({f"{s} at {e}" for s, e in epochs.items()
-                     if e in {ep for _, ep in training}})
+    shared = sorted({f"{s} at {e} (training: {Path(p['scenario']).stem} seed {p['seed']})"
+                     for s, e in epochs.items() for p in index if p["epoch"] == e})
     return {"eval_seed": names["eval_seed"], "eval_epochs": epochs,
             "training_seeds": sorted({s for s, _ in training}),
             "training_epochs": sorted({e for _, e in training}),
@@ -481,13 +481,16 @@ def _write_facts(results: dict, facts: Facts, names):
         a=("/combined/unsupervised_detection/lof/svm/accuracy", ".3f"),
         f=("/combined/unsupervised_detection/lof/svm/event_f05", ".3f"))
     best_features = _best_of(c["ablation"])
-    say(out, f"Feature ablation (SVM + SVM): the least error with {best_features} "
-             f"({{e}} deg); all features {{a}} deg.",
+    least = c["ablation"][best_features]["error_mean_deg"]
+    tied = [label for label, run in c["ablation"].items()
+            if run["error_mean_deg"] <= (1 + TIE) * least]
+    say(out, f"Feature ablation (SVM + SVM): the least error with {' and '.join(tied)} "
+             f"({{e}} deg{' within 1 %' if len(tied) > 1 else ''}); all features {{a}} deg.",
         e=(pointer("combined", "ablation", best_features, "error_mean_deg"), ".3f"),
         a=(pointer("combined", "ablation", "all", "error_mean_deg"), ".3f"))
     say(out, "Reaction-wheel failure: mean error without FDIR {n} deg, with the oracle {o}, the "
-             "χ² baseline {c}, the best pair {b} deg (no sensor is at fault: exclusions can "
-             "only hurt).",
+             "χ² baseline {c}, the best pair {b} deg (no sensor is at fault: the oracle excludes "
+             "nothing).",
         n=("/combined/reaction_wheel/none/error_mean_deg", ".3f"),
         o=("/combined/reaction_wheel/oracle/error_mean_deg", ".3f"),
         c=(pointer("combined", "reaction_wheel", names["chi2"], "error_mean_deg"), ".3f"),

@@ -293,7 +293,7 @@ def _names() -> dict:
             "unsupervised": UNSUPERVISED, "supervised": SUPERVISED, "ablation": list(ABLATION),
             "loop_recovery": LOOP_RECOVERY, "recovery_scenarios": list(RECOVERY_SCENARIOS),
             "accuracies": ACCURACIES, "eval_seed": EVAL_SEED, "scenario_path": _scenario,
-            "evaluated": ["sun_reflection", "panel_dipole", "magnetometer_bias",
+            "evaluated": ["sun_reflection", "panel_dipole", "magnetometer_bias", "bias",
                           "reaction_wheel_failure"]}
 
 
