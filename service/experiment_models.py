@@ -81,6 +81,22 @@ def _step_timer(detector):
     return detector.step
 
 
+def _tables_once(fitted: FittedFeatures) -> FittedFeatures:
+    """`fitted.table` of one pass computed once for the group: calibrating each detector
+    reads the validation passes' tables again, and the LOF's neighbours are the costly part."""
+    compute, tables = fitted.table, {}
+
+    def table(pass_or_passes):
+        if not hasattr(pass_or_passes, "t_s"):
+            return compute(pass_or_passes)
+        if id(pass_or_passes) not in tables:
+            tables[id(pass_or_passes)] = compute(pass_or_passes)
+        return tables[id(pass_or_passes)]
+
+    fitted.table = table
+    return fitted
+
+
 def _export_once(model):
     """The model's export (its ONNX conversion the costly part) computed on the first bundle
     it is saved in and reused for the others."""
@@ -102,7 +118,7 @@ def train_group(group: Group, passes, root: Path, persistence: tuple, timing_row
     else:  # one seed (a tiny report): the thresholds are calibrated on the training passes
         training = validation = chosen
     spec = FeatureSpec(features=group.features)
-    fitted, features_s = _timed(lambda: FittedFeatures.fit(spec, training))
+    fitted, features_s = _timed(lambda: _tables_once(FittedFeatures.fit(spec, training)))
     (X, names), table_s = _timed(lambda: fitted.table(training))
     y, sensors, kinds = targets(training)
     detectors, isolators, timings = {}, {}, {"features_fit_s": features_s, "table_s": table_s,
