@@ -28,6 +28,8 @@ EXIT_STATUS = ("exit status: 0 done, 1 the run failed, 2 bad input, 130/143 stop
                "SIGINT/SIGTERM after a clean stop")
 COMPILING = "compiling kernels (first run, about a minute)…"
 TICK_S = 0.25
+FLEET_SWITCH_INTERVAL_S = 0.0005
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
 
 class UsageError(Exception):
@@ -94,7 +96,13 @@ def _started(args, what: str, **fields) -> None:
 
 
 def _require_db(args) -> None:
-    if not args.create_db and not Path(args.db).exists():
+    """A SQLite store that does not exist is refused here; a PostgreSQL one is checked when
+    it is opened (the server tells)."""
+    from .store_backends import check_url, is_url
+
+    if is_url(args.db):
+        check_url(args.db)
+    elif not args.create_db and not Path(args.db).exists():
         raise UsageError(f"alert store {args.db} does not exist: give the path of an existing "
                          "store, or add --create-db to start a new one there")
 
@@ -235,17 +243,38 @@ def _experiments(args) -> int:
     return 0
 
 
-def _scenarios(paths):
-    from fdir.simulator.scenario import load
+def _scenarios(paths, fleet: int | None = None):
+    """The scenarios of the satellites to fly: each file's, or its fleet's ([fleet], or
+    `fleet` satellites spread along its orbit)."""
+    from fdir.simulator.scenario import fleet as expand, load
 
-    return [load(p) for p in (paths or [None])]
+    scenarios = [member for p in (paths or [None]) for member in expand(load(p), fleet)]
+    ids = [s.satellite_id for s in scenarios]
+    if len(set(ids)) != len(ids):
+        twice = sorted({x for x in ids if ids.count(x) > 1})[0]
+        raise UsageError(f"satellite id {twice} is flown twice: give each scenario its own "
+                         "[satellite] id (or its fleet its own [fleet] id_prefix)")
+    return scenarios
+
+
+def _ids(scenarios, shown: int = 5) -> str:
+    ids = [s.satellite_id for s in scenarios]
+    return ", ".join(ids) if len(ids) <= shown else f"{', '.join(ids[:shown])}, ..., {ids[-1]}"
+
+
+def _fleet_switch_interval() -> None:
+    """A fleet's process hands a burst of messages from Zenoh's threads to its dispatcher
+    thread one by one; at Python's default 5 ms switch interval each handover of the GIL may
+    wait that long, which a burst of 50 samples turns into tens of milliseconds."""
+    sys.setswitchinterval(FLEET_SWITCH_INTERVAL_S)
 
 
 def _satellite(args) -> int:
     from . import zenoh_io
     from .satellite import SatelliteService
 
-    scenarios = _scenarios(args.scenario)
+    scenarios = _scenarios(args.scenario, args.fleet)
+    _fleet_switch_interval()
     duration = None
     if args.duration_s is not None or args.orbits is not None:
         duration = _run_length(scenarios[0], args.orbits, args.duration_s)
@@ -257,8 +286,7 @@ def _satellite(args) -> int:
                                     wait_for=tuple(args.wait_for))
         try:
             stop = _Stop(node.stop.set)
-            _started(args, f"{len(scenarios)} satellite(s) "
-                           f"({', '.join(s.satellite_id for s in scenarios)}), speed {args.speed}")
+            _started(args, f"{len(scenarios)} satellite(s) ({_ids(scenarios)}), speed {args.speed}")
             node.start()
             while not node.finished and not stop.wait(0.2):
                 pass
@@ -275,7 +303,8 @@ def _estimator(args) -> int:
     from . import zenoh_io
     from .estimator import EstimatorService
 
-    scenarios = _scenarios(args.scenario)
+    scenarios = _scenarios(args.scenario, args.fleet)
+    _fleet_switch_interval()
     session = zenoh_io.session_from_args(args)
     bus = zenoh_io.ZenohBus(session)
     try:
@@ -285,7 +314,7 @@ def _estimator(args) -> int:
                                     log_interval_s=args.log_interval_s)
         try:
             stop = _Stop()
-            _started(args, f"flight software of {', '.join(s.satellite_id for s in scenarios)}, "
+            _started(args, f"flight software of {len(scenarios)} satellite(s) ({_ids(scenarios)}), "
                            f"recovery {args.recovery}")
             while not stop.wait(1.0):
                 node.log_counters()
@@ -307,6 +336,9 @@ def _diagnose(args) -> int:
         from fdir.models.served import ServedBundle
 
         options["detector_factory"] = ServedBundle.factory(args.model)
+    if args.shard is not None and args.from_mcap:
+        raise UsageError("--shard splits the satellites of a live fleet between workers; "
+                         "offline (--from), leave it out")
     if args.serve_model is not None and args.from_mcap:
         raise UsageError("--serve-model serves the registry's production alias live; offline "
                          "(--from), give the version's folder with --model")
@@ -330,7 +362,7 @@ def _diagnose(args) -> int:
 
         _require_db(args)
         with ExitStack() as cleanup:  # closed in reverse: watcher, bus, session, store
-            store = AlertStore(args.db)
+            store = AlertStore(args.db, create=args.create_db)
             cleanup.callback(store.close)
             resolve = None
             if args.serve_model is not None:
@@ -371,7 +403,8 @@ def _diagnose(args) -> int:
             node = DiagnoseService(bus, store, DiagnosisPipeline(**options),
                                    command_timeout_s=args.command_timeout_s, gap_s=args.gap_s,
                                    log_interval_s=args.log_interval_s, metrics=metrics,
-                                   shadow=shadow)
+                                   shadow=shadow, shard=args.shard,
+                                   takeover_s=args.takeover_s)
             if resolve is not None:
                 from .model_watch import ModelWatcher
 
@@ -390,8 +423,11 @@ def _diagnose(args) -> int:
                 stop = _Stop()
                 where = "" if metrics is None else \
                     f", metrics http://127.0.0.1:{metrics_port}/metrics"
-                _started(args, f"alert store {args.db}, gap limit {args.gap_s:g} s{where}",
-                         store=args.db)
+                if args.shard is not None:
+                    where += (f", shard {args.shard} (takeover after {args.takeover_s:g} s "
+                              "of a shard's absence)")
+                _started(args, f"alert store {store.path}, gap limit {args.gap_s:g} s{where}",
+                         store=store.path)
                 # a tick writes the health snapshot /health ages: often enough that an outage
                 # shows within a second of the gap limit
                 while not stop.wait(TICK_S):
@@ -423,6 +459,8 @@ def _api(args) -> int:
     from fdir.api.app import create_app
     from fdir.api.auth import TokenError
 
+    from .store_backends import check_url, is_url
+
     _require_db(args)
     # bound and listening here, so that a port in use is one line, --port 0 gets its real
     # port logged, and the URL logged takes connections from then on (they wait in the
@@ -430,28 +468,81 @@ def _api(args) -> int:
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
-        sock.bind(("127.0.0.1", args.port))
+        sock.bind((args.host, args.port))
         sock.listen(2048)
     except OSError as exc:
         sock.close()
-        raise UsageError(f"cannot listen on 127.0.0.1:{args.port}: {exc.strerror}; "
+        raise UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}; "
                          "give another --port (0 picks a free one)") from exc
     port = sock.getsockname()[1]
-    url = f"http://127.0.0.1:{port}"
+    url = f"http://{args.host}:{port}"
     version = logs.package_version()
-    _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version, url,
-                    url, args.db, extra={"version": version, "url": url, "store": args.db})
-    try:
+    shown = check_url(args.db)[0] if is_url(args.db) else args.db
+    with ExitStack() as cleanup:  # closed in reverse: bus, session, socket
+        cleanup.callback(sock.close)
+        bus = None
+        if args.connect or args.listen or args.zenoh_config:
+            from . import zenoh_io
+
+            session = zenoh_io.session_from_args(args)
+            cleanup.callback(session.close)
+            bus = zenoh_io.ZenohBus(session)
+            cleanup.callback(bus.close)
         try:
             app = create_app(args.db, create=args.create_db, token_file=args.token_file,
-                             stale_after_s=args.stale_after_s)
+                             stale_after_s=args.stale_after_s, bus=bus)
         except TokenError as exc:
             raise UsageError(f"API token: {exc}") from exc
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", log_config=None))
-        server.run(sockets=[sock])
-    finally:
-        sock.close()
+        # logged once the store is open: a store that cannot be used is the only line
+        _log(args).info("fdir %s api started: %s (docs %s/docs), alert store %s", version,
+                        url, url, shown, extra={"version": version, "url": url,
+                                                "store": shown})
+        if bus is not None:
+            _log(args).info("live feed for the dashboard from Zenoh (%s %s)", args.mode,
+                            " ".join(args.connect + args.listen) or args.zenoh_config)
+
+        class Server(uvicorn.Server):
+            # the dashboard's event streams never end by themselves, and a stop waits for
+            # the responses under way
+            def handle_exit(self, sig, frame):
+                app.state.stop_streams()
+                super().handle_exit(sig, frame)
+
+        Server(uvicorn.Config(app, log_level="warning", log_config=None)).run(sockets=[sock])
     return 0
+
+
+def _router(args) -> int:
+    import zenoh
+
+    from . import zenoh_io
+
+    config = zenoh_io.config(args.listen, args.connect, "router", args.config)
+    if args.config is None and not args.listen:
+        config.insert_json5("listen/endpoints", json.dumps([DEFAULT_ROUTER]))
+    for setting in args.cfg:
+        path, _, value = setting.partition(":")
+        try:
+            config.insert_json5(path, value)
+        except zenoh.ZError as exc:
+            why = ("VALUE is not JSON5" if "Json5Err" in str(exc) else
+                   f"no key {path} in a Zenoh config" if "unknown key" in str(exc) else
+                   str(exc).split(" at /")[0])
+            raise UsageError(f"--cfg {setting}: {why}; give KEY:VALUE with VALUE in JSON5, "
+                             "e.g. --cfg 'transport/auth/usrpwd/dictionary_file:"
+                             "\"/run/credentials.txt\"'") from None
+    listen = ", ".join(json.loads(config.get_json("listen/endpoints")))
+    session = zenoh.open(config)
+    try:
+        stop = _Stop()
+        version = logs.package_version()
+        _log(args).info("fdir %s router started: zenoh router, listen %s, config %s", version,
+                        listen, args.config or "none",
+                        extra={"version": version, "listen": listen, "config": args.config})
+        stop.wait()
+    finally:
+        session.close()
+    return stop.code()
 
 
 def _record(args) -> int:
@@ -538,12 +629,14 @@ _NON_NEGATIVE_FLOAT = _number(float, zero=True)
 _NON_NEGATIVE_INT = _number(int, zero=True)
 
 
-def _persistence(text: str) -> tuple[int, int]:
-    """An argparse type: K/N with 1 <= K <= N."""
+def _persistence(text: str) -> tuple[int, int] | None:
+    """An argparse type: K/N with 1 <= K <= N, or auto (None)."""
+    if text == "auto":
+        return None
     try:
         k, n = (int(v) for v in text.split("/"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not K/N (e.g. 3/5)") from None
+        raise argparse.ArgumentTypeError(f"{text!r} is not K/N (e.g. 3/5) or auto") from None
     if not 1 <= k <= n:
         raise argparse.ArgumentTypeError(f"{text}: K/N needs 1 <= K <= N")
     return k, n
@@ -578,6 +671,12 @@ def _detector(choices):
         raise argparse.ArgumentTypeError(f"{text!r} is neither one of {', '.join(choices)} "
                                          "nor a model bundle folder (no model.json in it)")
     return parse
+
+
+def _shard(text: str):
+    from .shard import parse
+
+    return parse(text)
 
 
 def _speed(text: str):
@@ -624,7 +723,8 @@ def _train(args) -> int:
     card = train(args.dataset, args.detector, args.isolator, args.out,
                  features=[f.strip() for f in args.features.split(",") if f.strip()],
                  validation_seeds=args.validation_seeds, persistence=args.persistence,
-                 seeds=args.seeds, calibrated=not args.no_calibrate, quiet=args.quiet)
+                 seeds=args.seeds, calibrated=not args.no_calibrate, quiet=args.quiet,
+                 jobs=args.jobs)
     figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
                         for k, v in card["validation"]["detector"].items() if k != "samples")
     print(f"{card['name']} {card['version']} written to {args.out} in "
@@ -637,7 +737,8 @@ def _evaluate(args) -> int:
 
     summary = evaluate(args.model, args.dataset, seeds=args.seeds, baseline=args.baseline,
                        orbit_period_s=args.orbit_period_s, quiet=args.quiet,
-                       closed_loop_recovery=args.recovery if args.closed_loop else None)
+                       closed_loop_recovery=args.recovery if args.closed_loop else None,
+                       stream=args.stream, jobs=args.jobs)
     text = json.dumps(summary, indent=2)
     print(text)
     if args.summary_json:
@@ -656,6 +757,10 @@ def build_parser() -> argparse.ArgumentParser:
     def command(name, help):
         return commands.add_parser(name, help=help, description=help, epilog=EXIT_STATUS,
                                    formatter_class=_Formatter)
+
+    def reading_jobs(p):
+        p.add_argument("--jobs", type=_POSITIVE_INT, default=os.cpu_count() or 1,
+                       help="processes reading the dataset's passes (default: one a core)")
 
     def run_length(p, orbits_default=None, what="run length"):
         group = p.add_mutually_exclusive_group()
@@ -712,6 +817,9 @@ def build_parser() -> argparse.ArgumentParser:
     node = command("satellite", "plant, sensors and anomalies over Zenoh")
     node.add_argument("--scenario", action="append",
                       help="scenario file (repeat per satellite; default: the thesis satellite)")
+    node.add_argument("--fleet", type=_POSITIVE_INT, metavar="N",
+                      help="fly N satellites of each scenario, spread along its orbit (ids "
+                           "<id>-000.., seeds seed+index; docs/scenarios.md, [fleet])")
     run_length(node)
     node.add_argument("--speed", default="max", type=_speed,
                       help="factor of real time (> 0), or max (lock-step with the estimator)")
@@ -724,6 +832,9 @@ def build_parser() -> argparse.ArgumentParser:
     node = command("estimator", "flight software (EKF, control) over Zenoh")
     node.add_argument("--scenario", action="append",
                       help="scenario file (repeat per satellite; default: the thesis satellite)")
+    node.add_argument("--fleet", type=_POSITIVE_INT, metavar="N",
+                      help="fly N satellites of each scenario, spread along its orbit (ids "
+                           "<id>-000.., seeds seed+index; docs/scenarios.md, [fleet])")
     node.add_argument("--recovery", default="ignore", choices=("ignore", "reset", "combination"),
                       help="what the EKF does when a sensor is excluded (thesis chapter 7)")
     node.add_argument("--buffer-steps", type=_POSITIVE_INT, default=30,
@@ -733,7 +844,9 @@ def build_parser() -> argparse.ArgumentParser:
     node.set_defaults(handler=_estimator)
 
     node = command("diagnose", "diagnosis pipeline, alerts and commands")
-    node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")
+    node.add_argument("--db", default="alerts.db",
+                      help="alert store (must exist): a SQLite file, or "
+                           "postgresql://user@host:port/dbname")
     node.add_argument("--create-db", action="store_true",
                       help="create the alert store if --db does not exist")
     node.add_argument("--from", dest="from_mcap",
@@ -763,22 +876,55 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--metrics-port", type=_port, default=None,
                       help="serve Prometheus /metrics on this 127.0.0.1 port (0 picks a free "
                            "one; default: none)")
+    node.add_argument("--shard", type=_shard, metavar="I/N",
+                      help="serve only the satellites of shard I of N (1 <= I <= N; "
+                           "rendezvous hashing of the satellite id over the live shards), "
+                           "and take over those of a shard gone for --takeover-s; the "
+                           "README's 'Deploying'; default: every satellite")
+    node.add_argument("--takeover-s", type=_POSITIVE_FLOAT, default=3.0,
+                      help="with --shard: a shard whose liveliness token has been absent "
+                           "this long (since it went, or since this worker started) has its "
+                           "satellites taken over by the others")
     _log_interval(node)
     _zenoh_arguments(node)
     node.set_defaults(handler=_diagnose)
 
-    node = command("api", "HTTP API over the alert store (127.0.0.1)")
-    node.add_argument("--db", default="alerts.db", help="SQLite alert store (must exist)")
+    node = command("router", "a Zenoh router the processes connect to as clients")
+    node.add_argument("--config", metavar="FILE",
+                      help="Zenoh router config (JSON5), e.g. docker/zenoh-router.json5 "
+                           "(credentials, access control); default: none, multicast "
+                           f"scouting off, listening on {DEFAULT_ROUTER}")
+    node.add_argument("--listen", action="append", default=[],
+                      help="endpoint to listen on, instead of the config's (repeatable)")
+    node.add_argument("--connect", action="append", default=[],
+                      help="another router to connect to (repeatable)")
+    node.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                      help="set one config key on top of the file, VALUE in JSON5, as zenohd "
+                           "--cfg does (repeatable)")
+    logs.add_argument(node)
+    node.set_defaults(handler=_router)
+
+    node = command("api", "HTTP API over the alert store (127.0.0.1 unless --host)")
+    node.add_argument("--db", default="alerts.db",
+                      help="alert store (must exist): a SQLite file, or "
+                           "postgresql://user@host:port/dbname")
     node.add_argument("--create-db", action="store_true",
                       help="create the alert store if --db does not exist")
     node.add_argument("--port", type=_port, default=8000,
-                      help="TCP port on 127.0.0.1 (0..65535; 0 picks a free one)")
+                      help="TCP port (0..65535; 0 picks a free one)")
+    node.add_argument("--host", default="127.0.0.1",
+                      help="address to listen on; 0.0.0.0 in a container whose port is "
+                           "published (docker/compose.yaml), never on an open network "
+                           "without TLS in front")
     node.add_argument("--token-file",
                       help="bearer token for the mutating endpoints, created (mode 0600) if "
                            "missing; FDIR_API_TOKEN overrides it (default: <db>.token)")
     node.add_argument("--stale-after-s", type=_POSITIVE_FLOAT, default=3.0,
                       help="/health is degraded when the diagnosis's snapshot is older")
-    logs.add_argument(node)
+    _zenoh_arguments(node)
+    node._option_string_actions["--connect"].help += "; with it (or --listen, or "\
+        "--zenoh-config) the dashboard's live view is fed from Zenoh, without it the API "\
+        "opens no session"
     node.set_defaults(handler=_api)
 
     node = command("record", "record every fdir/@v1/** message to MCAP")
@@ -807,7 +953,8 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
                       help="the estimator's recovery mode (thesis chapter 7)")
     node.add_argument("--serve", action="store_true",
-                      help="keep the API up afterwards, until SIGINT or SIGTERM")
+                      help="print the live dashboard's URL before the run starts, and keep "
+                           "the API up afterwards, until SIGINT or SIGTERM")
     node.add_argument("--record", type=_output_file,
                       help="also record every message to this MCAP file")
     node.add_argument("--summary-json", type=_output_file,
@@ -872,13 +1019,16 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--seeds", type=int, nargs="+",
                       help="use the passes of these seeds only (default: every pass), so that "
                            "others stay held out for `fdir evaluate`")
-    node.add_argument("--persistence", type=_persistence, default=(3, 5), metavar="K/N",
+    node.add_argument("--persistence", type=_persistence, default="auto", metavar="K/N|auto",
                       help="the bundle alarms once its detector has found K of the last N "
-                           "samples anomalous")
+                           "samples anomalous; auto (the default): the calibration chooses "
+                           "1/1, 2/3 or 3/5 for the best event-wise F0.5 on the validation "
+                           "passes, then the shortest delay (3/5 without calibration)")
     node.add_argument("--no-calibrate", action="store_true",
                       help="keep the detector's fitted threshold (by default it is chosen "
                            "for the best event-wise F0.5 on the validation passes)")
     node.add_argument("--out", required=True, help="bundle directory to write")
+    reading_jobs(node)
     node.add_argument("--quiet", action="store_true", help="no progress bar")
     node.set_defaults(handler=_train)
 
@@ -898,8 +1048,14 @@ def build_parser() -> argparse.ArgumentParser:
                            "baseline, with --baseline): attitude_error_deg")
     node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
                       help="the estimator's recovery mode in the closed-loop runs")
+    node.add_argument("--stream", action="store_true",
+                      help="serve each pass one step at a time, as the diagnosis service "
+                           "does, rather than over its feature table at once (slower; the "
+                           "same decisions but where a score is within rounding of its "
+                           "threshold)")
     node.add_argument("--summary-json", type=_output_file,
                       help="also write the figures (printed as JSON) to this file")
+    reading_jobs(node)
     node.add_argument("--quiet", action="store_true", help="no progress bar")
     node.set_defaults(handler=_evaluate)
 
@@ -924,7 +1080,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"),
         ("fdir.models.bundle", "BundleError"), ("fdir.service.passes", "PassError"),
         ("fdir.service.train", "TrainError"), ("fdir.service.evaluate", "EvaluateError"),
-        ("fdir.models.vetting", "RegistryError"))
+        ("fdir.models.vetting", "RegistryError"), ("fdir.service.store_backends", "BadStoreUrl"))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,6 +17,8 @@ and covariance, where a batch run writes zeros.
 from __future__ import annotations
 
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -124,7 +126,8 @@ def read_pass(path: str | Path, entry: dict | None = None) -> Pass:
     by_kind: dict[str, dict] = {"sensors": {}, "actuators": {}, "estimate": {}, "truth": {}}
     satellite = None
     try:
-        for topic, _, payload, _ in read_messages(path):
+        # rows are keyed by sample, so the file's order will do
+        for topic, _, payload, _ in read_messages(path, log_time_order=False):
             parsed = parse_key(topic)
             if parsed is None or parsed[1] not in by_kind:
                 continue
@@ -206,12 +209,22 @@ def _matches(entry: dict, scenarios) -> bool:
     return any(s in (scenario, Path(scenario).name, Path(scenario).stem) for s in scenarios)
 
 
-def read_dataset(dataset_dir: str | Path, scenarios=None, seeds=None) -> list[Pass]:
+def read_dataset(dataset_dir: str | Path, scenarios=None, seeds=None,
+                 jobs: int = 1) -> list[Pass]:
     """Every pass of a dataset in index order, or those of the given scenarios (a path as
-    given to `fdir dataset`, a file name or its stem: `sun_reflection`) and seeds."""
+    given to `fdir dataset`, a file name or its stem: `sun_reflection`) and seeds; read by
+    `jobs` processes (the passes come back in index order whatever their number)."""
     dataset_dir = Path(dataset_dir)
     index = _load_index(dataset_dir)
     chosen = [e for e in index["passes"]
               if (scenarios is None or _matches(e, scenarios))
               and (seeds is None or e["seed"] in set(seeds))]
-    return [read_pass(dataset_dir / e["file"], e) for e in chosen]
+    files = [dataset_dir / e["file"] for e in chosen]
+    jobs = max(1, min(jobs, len(chosen)))
+    if jobs == 1:
+        return [read_pass(f, e) for f, e in zip(files, chosen)]
+    # forked: a spawned reader would import the caller's main module again, which a script
+    # without a __main__ guard cannot bear; a reader only parses files, so the threads the
+    # caller may hold (onnxruntime's, numba's) are never needed in it
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork")) as pool:
+        return list(pool.map(read_pass, files, chosen))
