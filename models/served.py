@@ -60,6 +60,7 @@ class ServedBundle:
         self.k, n = persistence(bundle.card)
         self._recent = deque(maxlen=n)
         self.verdict = None  # the detector's verdict of the last step
+        self.alarmed = False  # whether the last step met the persistence rule
         self._named = [(i, NAMED_FEATURES[c]) for i, c in enumerate(bundle.features.names)
                        if c in NAMED_FEATURES]
         self.features: dict[str, float] = {}
@@ -96,7 +97,8 @@ class ServedBundle:
         self._recent.append(verdict.anomalous)
         tested = [s for s in SENSORS
                   if s in estimate["innovations"] and estimate["innovations"][s]["valid"]]
-        if sum(self._recent) < self.k:
+        self.alarmed = sum(self._recent) >= self.k
+        if not self.alarmed:
             return decision(tested, verdict.implicated)
         scores, implicated, _ = self.bundle.isolator.assess_one(row)
         return decision(tested, verdict.implicated, scores, implicated)
