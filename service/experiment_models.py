@@ -129,7 +129,7 @@ def train_group(group: Group, passes, root: Path, persistence: tuple, timing_row
     for name in sorted({d for d, _ in group.pairs}):
         model = DETECTORS[name]()
         _, fit_s = _timed(lambda: model.fit(X, y, feature_names=names))
-        _, calibrate_s = _timed(lambda: calibrate(fitted, model, validation, persistence))
+        _, calibrate_s = _timed(lambda: calibrate(fitted, model, validation, (persistence,)))
         detectors[name] = _export_once(model)
         timings["detectors"][name] = {"fit_s": fit_s, "calibrate_s": calibrate_s,
                                       "training_s": fit_s + calibrate_s}

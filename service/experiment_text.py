@@ -53,7 +53,7 @@ THESIS = {
                 "orbits, due to an isolation accuracy change of 100% to 70%\" (8.1.2); the "
                 "random forest's error rises \"to an estimation error of ±24° at 70% "
                 "isolation accuracy from ±2° at 100%\" (8.1.4), the SVM's to about 44° "
-                "(ERRATA's summary); \"all three supervised learning methods have similar "
+                "(the thesis draft's list of headline figures); \"all three supervised learning methods have similar "
                 "performances at an isolation accuracy of 100% [...] the Decision Tree is "
                 "considered as the best supervised detection method of the three\". The "
                 "sections on LOF (8.3) and the comparison (8.4) are headings only.",
@@ -76,7 +76,7 @@ THESIS = {
                 "unsupervised learning algorithm from chapter Detection and the best "
                 "supervised learning algorithm from chapter Isolation\", reaction wheels, "
                 "\"compare the FIDR methods trained on general sensor anomalies vs the trained "
-                "on the practical anomalies\". ERRATA's summary: reaction wheel failure: large.",
+                "on the practical anomalies\". The thesis draft's list of headline figures: reaction wheel failure: large.",
     },
 }
 
