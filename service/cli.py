@@ -30,6 +30,9 @@ COMPILING = "compiling kernels (first run, about a minute)…"
 TICK_S = 0.25
 FLEET_SWITCH_INTERVAL_S = 0.0005
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+# a worker waits on one query at a time (idle meanwhile): eight satellites can have a command
+# unanswered at once before a ninth's commands queue behind them
+COMMAND_THREADS = 8
 
 
 class UsageError(Exception):
@@ -404,7 +407,8 @@ def _diagnose(args) -> int:
                                    command_timeout_s=args.command_timeout_s, gap_s=args.gap_s,
                                    log_interval_s=args.log_interval_s, metrics=metrics,
                                    shadow=shadow, shard=args.shard,
-                                   takeover_s=args.takeover_s)
+                                   takeover_s=args.takeover_s,
+                                   command_threads=args.command_threads)
             if resolve is not None:
                 from .model_watch import ModelWatcher
 
@@ -857,6 +861,11 @@ def build_parser() -> argparse.ArgumentParser:
                       help="exclusion lease in message time, renewed while the alert is open")
     node.add_argument("--command-timeout-s", type=_POSITIVE_FLOAT, default=1.0,
                       help="wait this long for the estimator's reply (then no_reply, retried)")
+    node.add_argument("--command-threads", type=_NON_NEGATIVE_INT, default=COMMAND_THREADS,
+                      help="send the exclusion commands from this many threads, in order per "
+                           "satellite, so that an unanswered one holds back only its own "
+                           "satellite's samples (0: on the thread that reads the samples, "
+                           "each command holding every satellite back until its reply)")
     node.add_argument("--model", metavar="BUNDLE",
                       help="diagnose with a trained model bundle (fdir train) instead of the "
                            "chi-square baseline")

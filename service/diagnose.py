@@ -3,10 +3,21 @@ pipeline over a bus for every satellite (`fdir/@v1/*/estimate`).
 
 Alerts are stored and published; exclusion commands go to the estimator (a query with one
 reply) and their outcome is stored: ack, refused (with the estimator's reason) or no_reply;
-then the sample's `diagnosed` watermark is published. At start it takes over the alerts a
+then the sample's `diagnosed` watermark is published, so a lock-step satellite, which waits for
+it, flies its next step with the command applied. At start it takes over the alerts a
 previous diagnosis left open in the store (`resumed`), and closes, with the reason, those
 whose satellite sends nothing for `resume_timeout_s`. The latency of a command is measured
 from the arrival here of the sensor sample it answers to its reply.
+
+Where the commands are sent (service/command_sender.py): with `command_threads=0` (the
+default, for in-memory runs) in line, on the thread that fed the message, so that when the
+in-memory bus's `publish` returns the commands are answered and `sent` holds them; with
+`command_threads` > 0 (`fdir diagnose` over Zenoh) on that many worker threads, in order per
+satellite, so that a command unanswered for `command_timeout_s` holds back its own
+satellite's watermarks only: its later samples are decided meanwhile and their watermarks
+published after the command's, while every other satellite's go out at once. Lock-step runs
+give the same numbers either way: the satellite waits for the watermark, which follows the
+reply. `close` stops the workers (what is queued gets `command_timeout_s` + 1 s to finish).
 
 Beside the data, it watches the data's flow (health.TelemetryWatch: telemetry gaps and lost
 satellite or estimator processes become operational alerts), logs the processes that appear
@@ -38,6 +49,7 @@ from collections import Counter, OrderedDict
 
 from fdir import telemetry
 
+from .command_sender import CommandSender
 from .health import RateLog, TelemetryWatch, counts
 from .pipeline import DiagnosisPipeline
 from .shadow import Shadow
@@ -53,7 +65,7 @@ class DiagnoseService:
                  resume_timeout_s: float = 60.0, gap_s: float = 3.0,
                  log_interval_s: float = 10.0, metrics=None, clock=time.monotonic,
                  shadow: Shadow | None = None, shard: Shard | None = None,
-                 takeover_s: float = 3.0):
+                 takeover_s: float = 3.0, command_threads: int = 0):
         self.bus = bus
         self.store = store
         self.pipeline = pipeline or DiagnosisPipeline()
@@ -63,6 +75,8 @@ class DiagnoseService:
         self.metrics = metrics
         self.clock = clock
         self.lock = threading.Lock()
+        self.command_sender = CommandSender(self._send, command_threads, command_timeout_s,
+                                            drain_s=command_timeout_s + 1.0)
         self.arrivals: OrderedDict = OrderedDict()
         self.latencies_ms: list[float] = []
         self.events: list[dict] = []
@@ -141,13 +155,9 @@ class DiagnoseService:
         if estimate:
             self.samples_by_satellite[message["satellite"]] += 1
         self._emit(taken + gap_events + out.events)
-        for command in out.commands:
-            self._send(command)
         if out.diagnosed is not None:
-            self.bus.publish(telemetry.key(out.diagnosed["satellite"], "diagnosed"),
-                             out.diagnosed)
-        if self.metrics is not None and out.diagnosed is not None:
-            self.metrics.decision_latency.observe(time.perf_counter() - arrived)
+            self.command_sender.submit(out.diagnosed["satellite"], out.commands,
+                                       lambda: self._diagnosed(out.diagnosed, arrived))
         if self.shadow is not None and self.shadow.pending:
             with self.lock:
                 self.shadow.drain(self.pipeline)
@@ -239,23 +249,30 @@ class DiagnoseService:
                 self.metrics.alert_events.labels(event.get("kind", "sensor"), event["event"],
                                                  event["severity"]).inc()
 
+    def _diagnosed(self, diagnosed: dict, arrived: float):
+        """The watermark of a sample decided, once its commands are answered."""
+        self.bus.publish(telemetry.key(diagnosed["satellite"], "diagnosed"), diagnosed)
+        if self.metrics is not None:
+            self.metrics.decision_latency.observe(time.perf_counter() - arrived)
+
     def _send(self, command: dict):
+        """One command: the query, then its reply (or its absence) processed."""
         if self.store is not None:
             self.store.record_command(command)
         reply = self.bus.request(telemetry.key(command["satellite"], "command/exclude"),
                                  command, self.command_timeout_s)
-        with self.lock:
-            self.pipeline.on_reply(command, reply)
         status = "no_reply" if reply is None else reply["status"]
         reason = (f"no reply within {self.command_timeout_s:g} s" if reply is None
                   else reply["reason"])
-        self.replies[status] += 1
-        self.sent.append((command, status))
         source = command["source"]
         arrived = self.arrivals.get((command["satellite"], source["session"], source["sequence"]))
         latency = (time.perf_counter() - arrived) * 1e3 if arrived is not None else None
-        if latency is not None and status == "ack":
-            self.latencies_ms.append(latency)
+        with self.lock:  # the sender's threads and the reading thread share these
+            self.pipeline.on_reply(command, reply)
+            self.replies[status] += 1
+            self.sent.append((command, status))
+            if latency is not None and status == "ack":
+                self.latencies_ms.append(latency)
         if self.metrics is not None:
             self.metrics.commands.labels(command["action"], status).inc()
             if latency is not None and status == "ack":
@@ -344,6 +361,7 @@ class DiagnoseService:
     def close(self):
         for handle in self._handles:
             handle.close()
+        self.command_sender.close()
         if self.shadow is not None:
             with self.lock:
                 self.shadow.stop(self.pipeline)

@@ -1,5 +1,5 @@
 """Synthetic estimate messages for the sharding tests: schema-valid, with every sensor's
-innovation zero (nothing to alert on) or, for a `faulty` sensor, far beyond any threshold
+innovation zero (nothing to alert on) or, for each `faulty` sensor, far beyond any threshold
 (the χ² baseline's gross rule opens an alert on the second such reading)."""
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ EPOCH = datetime(2026, 6, 21, tzinfo=timezone.utc)
 
 
 def estimate(satellite: str, k: int, session: str, source_session: str,
-             faulty: str | None = None) -> dict:
+             faulty: str | tuple[str, ...] | None = None) -> dict:
     innovation = np.zeros((len(SENSORS), 3))
-    if faulty is not None:
-        innovation[SENSORS.index(faulty)] = [0.5, 0.0, 0.0]
+    for sensor in (faulty,) if isinstance(faulty, str) else faulty or ():
+        innovation[SENSORS.index(sensor)] = [0.5, 0.0, 0.0]
     cov = np.tile(np.eye(3) * 1e-4, (len(SENSORS), 1, 1))
     x = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
     return estimate_message(header(satellite, EPOCH, float(k), session, k),
