@@ -15,9 +15,11 @@ in-memory bus's `publish` returns the commands are answered and `sent` holds the
 `command_threads` > 0 (`fdir diagnose` over Zenoh) on that many worker threads, in order per
 satellite, so that a command unanswered for `command_timeout_s` holds back its own
 satellite's watermarks only: its later samples are decided meanwhile and their watermarks
-published after the command's, while every other satellite's go out at once. Lock-step runs
-give the same numbers either way: the satellite waits for the watermark, which follows the
-reply. `close` stops the workers (what is queued gets `command_timeout_s` + 1 s to finish).
+published after the command's, while every other satellite's go out at once (a sample
+decided while its satellite's command is unanswered does not send that command again: the
+retry goes with the first sample decided after the timeout). Lock-step runs give the same
+numbers either way: the satellite waits for the watermark, which follows the reply. `close`
+stops the workers (what is queued gets `command_timeout_s` + 1 s to finish).
 
 Beside the data, it watches the data's flow (health.TelemetryWatch: telemetry gaps and lost
 satellite or estimator processes become operational alerts), logs the processes that appear
