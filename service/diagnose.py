@@ -82,7 +82,8 @@ class DiagnoseService:
         self.arrivals: OrderedDict = OrderedDict()
         self.latencies_ms: list[float] = []
         self.events: list[dict] = []
-        self.sent: list[tuple[dict, str]] = []  # (command, outcome), in the order sent
+        # (command, outcome) as answered: a satellite's in the order sent
+        self.sent: list[tuple[dict, str]] = []
         self.replies: Counter = Counter()
         self.samples_by_satellite: Counter = Counter()
         self.watch = TelemetryWatch(self.pipeline.sender, gap_s)
