@@ -25,7 +25,8 @@ The rule, per sensor with a reading:
   little, and the most precise sensor, the sun sensor, then sums to 172 over 30 readings
   while it is right.
 Both windows count readings since the sensor's last gap (a step without a reading).
-The isolated sensor is the failing one whose test is failed by the largest factor.
+The isolated sensor is the failing one whose test is failed by the largest factor (on a tie,
+the first in SENSORS order).
 """
 
 from __future__ import annotations
@@ -167,7 +168,10 @@ class InnovationChiSquare:
                 failing.add(sensor)
                 factor[sensor] = max(value / threshold, total / self.window_threshold)
             track.had_reading = True
-        isolated = max(failing, key=factor.__getitem__) if failing else None
+        # over the dict, in the tracks' (SENSORS) order, not over the set, whose order follows
+        # the strings' hashes and so changes from process to process: a tie (two infinite
+        # NIS) then isolates the same sensor in-process and in lock-step over Zenoh
+        isolated = max(factor, key=factor.__getitem__) if factor else None
         return Decision(statistic=statistic, failing=failing, isolated=isolated,
                         threshold=threshold)
 

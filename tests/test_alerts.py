@@ -5,6 +5,7 @@ on real SQLite files (refusing a missing file, a closed file complete without it
 older file's migration) and, for what the store does (health rows, aggregates, filters,
 acknowledgements, transactions), on a SQLite file and on a real PostgreSQL server alike."""
 
+import os
 import shutil
 import sqlite3
 import time
@@ -392,3 +393,30 @@ def test_a_postgresql_store_connects_again_after_its_connection_is_lost(postgres
     assert store.alerts()[1] == 4  # the next call connected again
     assert store.query("SELECT pg_backend_pid() AS pid")[0]["pid"] != pid
     store.close()
+
+
+_TIE = """
+from fdir.models.baseline import InnovationChiSquare
+singular = [[0.0, 0, 0], [0, 0.0, 0], [0, 0, 0.0]]  # not positive definite: an infinite NIS
+entry = {"residual": [0.1, 0.0, 0.0], "covariance": singular, "valid": True, "applied": True}
+d = InnovationChiSquare()
+d.update({"innovations": {s: dict(entry, residual=[0.0] * 3, covariance=[[1e-6, 0, 0],
+          [0, 1e-6, 0], [0, 0, 1e-6]]) for s in ("sun_sensor", "magnetometer", "horizon_sensor")}})
+print(d.update({"innovations": {s: entry for s in ("sun_sensor", "horizon_sensor",
+                                                   "magnetometer")}}).isolated)
+"""
+
+
+def test_a_tie_isolates_the_first_sensor_in_every_process():
+    """Three sensors fail by the same (infinite) factor: the isolated one is the first of them
+    in SENSORS order, whatever the process's string hashing (a set's order follows it)."""
+    import subprocess
+    import sys
+
+    from fdir.telemetry import SENSORS
+
+    expected = min(("sun_sensor", "horizon_sensor", "magnetometer"), key=SENSORS.index)
+    isolated = {subprocess.run([sys.executable, "-c", _TIE], capture_output=True, text=True,
+                               check=True, env={**os.environ, "PYTHONHASHSEED": str(seed)}
+                               ).stdout.strip() for seed in range(12)}
+    assert isolated == {expected}
