@@ -1,7 +1,9 @@
 """Archive speed and size: one satellite, 30 orbits by default, simulated once, then written to
 MCAP by the bulk writer (fdir.service.mcap_io.write_run) and by the per-message path it
 replaced (step_messages, telemetry.encode and the mcap library's Writer, one call a message),
-then `fdir simulate --orbits N --out FILE` end to end as a process.
+then simulated again with the bulk writer's file written while it is simulated
+(RunWriterThread, on the second core), then `fdir simulate --orbits N --out FILE` end to end
+as a process.
 
     python bench/archive.py [--orbits 30] [--seed 1] [--scenario FILE] [--workdir DIR]
 
@@ -22,7 +24,7 @@ import time
 from pathlib import Path
 
 from fdir import telemetry
-from fdir.service.mcap_io import CHUNK_STEPS, McapRecorder, write_run
+from fdir.service.mcap_io import CHUNK_STEPS, McapRecorder, RunWriterThread, write_run
 from fdir.service.messages import block_payloads, step_messages
 from fdir.simulator.scenario import from_dict, load
 from fdir.simulator.simulation import Simulation
@@ -88,6 +90,16 @@ def main():
             for a in range(0, len(records), CHUNK_STEPS)])
         print(f"of the bulk write, JSON encoding alone: {encode_s:.2f} s; MCAP framing, "
               f"compression and writing: the other {bulk_s - encode_s:.2f} s")
+
+        path = work / "while.mcap"
+        writer = RunWriterThread(path, sat, epoch, seed)
+        _, while_s = timed(lambda: (
+            Simulation(scenario, duration_s=scenario.duration_s(orbits=args.orbits))
+            .run(on_block=writer.advance), writer.close()))
+        same = path.read_bytes() == (work / "bulk.mcap").read_bytes()
+        print(f"simulate while writing (RunWriterThread, as fdir simulate --out): {while_s:.2f} s"
+              f" against simulate then write {simulate_s + bulk_s:.2f} s, a ratio of "
+              f"{while_s / (simulate_s + bulk_s):.2f}; the same file: {same}")
 
         fdir = Path(sys.executable).parent / "fdir"
         command = [str(fdir), "simulate", "--orbits", f"{args.orbits:g}", "--seed",

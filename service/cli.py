@@ -178,21 +178,33 @@ def _simulate(args) -> int:
             # one throwaway step, so that the timed run does not include compilation
             Simulation(scenario, duration_s=scenario.run.step_s).run(1)
     desc = "simulate" if args.fdir is None else f"simulate, FDIR {args.fdir}/{args.recovery}"
-    with tqdm(total=sim.n_steps, unit="step", desc=desc, disable=args.quiet) as bar:
-        def progress(done, total):
-            bar.update(done - bar.n)
+    writer = None
+    if args.out and args.fdir is None:
+        from .mcap_io import RunWriterThread
 
-        if args.fdir is None:
-            records = sim.run(progress=progress)
-            summary = records.summary()
-        else:
-            from .loop import fly
+        # written while it is simulated, on the other core
+        writer = RunWriterThread(args.out, scenario.satellite_id, scenario.epoch,
+                                 scenario.run.seed)
+    try:
+        with tqdm(total=sim.n_steps, unit="step", desc=desc, disable=args.quiet) as bar:
+            def progress(done, total):
+                bar.update(done - bar.n)
 
-            result = fly(scenario, args.fdir, args.recovery, duration_s=duration,
-                         progress=progress)
-            records, summary = result.records, result.summary
+            if args.fdir is None:
+                records = sim.run(progress=progress,
+                                  on_block=None if writer is None else writer.advance)
+                summary = records.summary()
+            else:
+                from .loop import fly
+
+                result = fly(scenario, args.fdir, args.recovery, duration_s=duration,
+                             progress=progress)
+                records, summary = result.records, result.summary
+    finally:
+        if writer is not None:
+            writer.close()
     summary["compile_seconds"] = compiled["seconds"]
-    if args.out:
+    if args.out and writer is None:
         from .mcap_io import write_run
 
         with tqdm(total=len(records), unit="step", desc=f"write {args.out}",

@@ -5,6 +5,7 @@ opens the files as they are. Any MCAP file reads the same whatever its chunks' c
 
 from __future__ import annotations
 
+import threading
 from datetime import datetime
 from pathlib import Path
 from typing import Callable, Iterator
@@ -65,31 +66,115 @@ class McapRecorder:
         self.close()
 
 
+class RunFile:
+    """A batch run's MCAP file written a chunk at a time: `write(records, start, stop)` adds
+    record rows start..stop-1 (CHUNK_STEPS at most), the four messages of a step in the order
+    of telemetry.KINDS; `close` finishes the file."""
+
+    def __init__(self, path: str | Path, satellite: str, epoch: datetime, seed: int = 0):
+        self.satellite, self.epoch, self.seed = satellite, epoch, seed
+        self.epoch_ns = int(epoch.timestamp() * 1e9)
+        self.steps = 0
+        self._stream = open(path, "wb")
+        self._writer = ChunkWriter(self._stream)
+        self._channels = np.array([self._writer.channel(
+            telemetry.key(satellite, kind), "json",
+            self._writer.schema(telemetry.SCHEMAS[kind]["$id"], "jsonschema",
+                                telemetry.schema_bytes(kind))) for kind in telemetry.KINDS])
+
+    def write(self, records, start: int, stop: int):
+        kinds = len(telemetry.KINDS)
+        by_kind = block_payloads(records, start, stop, self.satellite, self.epoch, self.seed)
+        payloads: list = [None] * ((stop - start) * kinds)
+        for j, kind in enumerate(telemetry.KINDS):
+            payloads[j::kinds] = by_kind[kind]
+        k = records.first_step + np.arange(start, stop, dtype=np.int64)
+        log_ns = self.epoch_ns + np.rint(k * records.step_s * 1e9).astype(np.int64)
+        self._writer.add_chunk(np.tile(self._channels, stop - start), np.repeat(k, kinds),
+                               np.repeat(log_ns, kinds), payloads)
+        self.steps += stop - start
+
+    def close(self, failed: bool = False):
+        if self._stream.closed:
+            return
+        try:
+            if not failed:  # a failed file is left without its summary: it reads as truncated
+                self._writer.finish()
+        finally:
+            self._stream.close()
+
+
 def write_run(path: str | Path, records, satellite: str, epoch: datetime, seed: int = 0,
               progress: Callable[[int], None] | None = None) -> int:
-    """Write every step of a batch run's records, the four messages of a step in the order of
-    telemetry.KINDS, CHUNK_STEPS steps a chunk; returns the number of messages written.
-    `progress` is called with the number of steps each chunk added."""
-    epoch_ns = int(epoch.timestamp() * 1e9)
-    kinds = len(telemetry.KINDS)
-    with open(path, "wb") as stream, ChunkWriter(stream) as writer:
-        channels = np.array([writer.channel(
-            telemetry.key(satellite, kind), "json",
-            writer.schema(telemetry.SCHEMAS[kind]["$id"], "jsonschema",
-                          telemetry.schema_bytes(kind))) for kind in telemetry.KINDS])
+    """Write every step of a batch run's records, CHUNK_STEPS steps a chunk (RunFile); returns
+    the number of messages written. `progress` is called with the number of steps each chunk
+    added."""
+    run_file = RunFile(path, satellite, epoch, seed)
+    try:
         for start in range(0, len(records), CHUNK_STEPS):
             stop = min(start + CHUNK_STEPS, len(records))
-            by_kind = block_payloads(records, start, stop, satellite, epoch, seed)
-            payloads: list = [None] * ((stop - start) * kinds)
-            for j, kind in enumerate(telemetry.KINDS):
-                payloads[j::kinds] = by_kind[kind]
-            k = records.first_step + np.arange(start, stop, dtype=np.int64)
-            log_ns = epoch_ns + np.rint(k * records.step_s * 1e9).astype(np.int64)
-            writer.add_chunk(np.tile(channels, stop - start), np.repeat(k, kinds),
-                             np.repeat(log_ns, kinds), payloads)
+            run_file.write(records, start, stop)
             if progress is not None:
                 progress(stop - start)
-    return len(records) * kinds
+    except BaseException:
+        run_file.close(failed=True)
+        raise
+    run_file.close()
+    return len(records) * len(telemetry.KINDS)
+
+
+class RunWriterThread:
+    """write_run's file, byte for byte, written on a thread of its own while a simulation
+    fills the records: `advance(records, done)` (from the simulating thread, after each block)
+    hands over the steps simulated so far, and every whole chunk of them is encoded,
+    compressed and written at once, the last part at `close`. The simulation's kernels release
+    the GIL, so on a second core the writing overlaps the simulating instead of following
+    it. `close` waits for the file and raises the writer's error, if it had one."""
+
+    def __init__(self, path: str | Path, satellite: str, epoch: datetime, seed: int = 0,
+                 progress: Callable[[int], None] | None = None):
+        self._run_file = RunFile(path, satellite, epoch, seed)
+        self._progress = progress
+        self._records, self._done, self._final = None, 0, False
+        self._error: BaseException | None = None
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._work, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def advance(self, records, done: int):
+        with self._cond:
+            self._records, self._done = records, done
+            self._cond.notify()
+
+    def _work(self):
+        written = 0
+        try:
+            while True:
+                with self._cond:
+                    while not self._final and self._done - written < CHUNK_STEPS:
+                        self._cond.wait()
+                    records, done, final = self._records, self._done, self._final
+                while done - written >= CHUNK_STEPS or (final and done > written):
+                    stop = min(written + CHUNK_STEPS, done)
+                    self._run_file.write(records, written, stop)
+                    if self._progress is not None:
+                        self._progress(stop - written)
+                    written = stop
+                if final:
+                    return
+        except BaseException as exc:  # raised again on the caller's thread, by close
+            self._error = exc
+
+    def close(self) -> int:
+        """Write what is left, finish the file; the number of messages written."""
+        with self._cond:
+            self._final = True
+            self._cond.notify()
+        self._thread.join()
+        self._run_file.close(failed=self._error is not None)
+        if self._error is not None:
+            raise self._error
+        return self._run_file.steps * len(telemetry.KINDS)
 
 
 def read_messages(path: str | Path, log_time_order: bool = True) \

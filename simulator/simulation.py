@@ -112,8 +112,11 @@ class Simulation:
                 "dipole_cmd": rec.dipole_cmd[0], "wheel": rec.wheel_torque[0]}
 
     def run(self, steps: int | None = None, block: int = env.CHUNK_STEPS,
-            progress: Callable[[int, int], None] | None = None) -> Records:
-        """Advance `steps` steps (default: to the end of the scenario) and record them."""
+            progress: Callable[[int, int], None] | None = None,
+            on_block: Callable[[Records, int], None] | None = None) -> Records:
+        """Advance `steps` steps (default: to the end of the scenario) and record them;
+        `progress(done, steps)` and `on_block(records, done)` are called after each block,
+        the latter with the records being filled (rows 0..done-1 are final)."""
         steps = self.n_steps - self.k if steps is None else int(steps)
         rec = Records.allocate(steps, self.k, self.step_s, self.plant.n_slots, self.labels)
         started = walltime.perf_counter()
@@ -141,5 +144,7 @@ class Simulation:
             done += take
             if progress is not None:
                 progress(done, steps)
+            if on_block is not None:
+                on_block(rec, done)
         rec.wall_seconds = walltime.perf_counter() - started
         return rec

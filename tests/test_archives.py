@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from fdir import telemetry
-from fdir.service.mcap_io import CHUNK_STEPS, read_messages, write_run
+from fdir.service.mcap_io import CHUNK_STEPS, RunWriterThread, read_messages, write_run
 from fdir.service.messages import step_messages
 from fdir.service.passes import read_pass
 from fdir.simulator.scenario import load
@@ -116,6 +116,39 @@ def test_the_bulk_writer_writes_what_the_per_message_path_wrote(run, tmp_path, s
         decoded = telemetry.decode(kind, payload)
         assert decoded == expected
         assert json.dumps(decoded).encode() == json.dumps(expected).encode()  # -0.0 is not 0.0
+
+
+def test_the_file_written_while_simulating_is_the_file_written_after(tmp_path):
+    """RunWriterThread, fed block by block as `fdir simulate --out` feeds it, writes
+    write_run's file byte for byte; blocks (500 steps) that do not line up with the chunks
+    (CHUNK_STEPS) and a last part shorter than a chunk included."""
+    scenario = load(EXAMPLES / "combined.toml")
+    steps = 2 * CHUNK_STEPS + 300
+    fed, written = [], []
+    writer = RunWriterThread(tmp_path / "while.mcap", scenario.satellite_id, scenario.epoch, 7,
+                             progress=written.append)
+
+    def on_block(records, done):
+        fed.append(done)
+        writer.advance(records, done)
+
+    records = Simulation(scenario, duration_s=steps).run(block=500, on_block=on_block)
+    assert writer.close() == 4 * steps
+    assert fed == [500, 1000, 1500, 2000, steps]
+    assert sum(written) == steps and max(written) == CHUNK_STEPS
+    write_run(tmp_path / "after.mcap", records, scenario.satellite_id, scenario.epoch, 7)
+    assert (tmp_path / "while.mcap").read_bytes() == (tmp_path / "after.mcap").read_bytes()
+
+
+def test_the_writer_threads_error_is_raised_by_close(run, tmp_path):
+    scenario, records = run
+    x = records.x.copy()
+    x[CHUNK_STEPS + 7, 4] = np.nan
+    broken = dataclasses.replace(records, x=x)
+    writer = RunWriterThread(tmp_path / "broken.mcap", scenario.satellite_id, scenario.epoch, 7)
+    writer.advance(broken, len(broken))
+    with pytest.raises(ValueError):
+        writer.close()
 
 
 def test_a_non_finite_number_is_refused_as_the_per_message_path_refused_it(run, tmp_path):
