@@ -615,8 +615,26 @@ def _replay(args) -> int:
 
 
 def _demo(args) -> int:
-    from .demo import run_demo
+    import socket
 
+    from fdir.simulator.scenario import load
+    from fdir.simulator.simulation import Simulation, closed_loop_block
+
+    from .demo import DEFAULT_SCENARIO, run_demo
+
+    if args.port:  # refused before any process starts, as `fdir api` refuses it
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind(("127.0.0.1", args.port))
+            except OSError as exc:
+                raise UsageError(f"cannot listen on 127.0.0.1:{args.port}: {exc.strerror}; "
+                                 "give another --port (0 picks a free one)") from exc
+    # compiled (or loaded) here, where the message reaches the terminal, before the processes
+    # start: they then load the kernels from the cache rather than each compile them at once,
+    # with the message in their log only
+    with _compiling(_log(args), *_plant_kernels(), *_flight_kernels(), closed_loop_block):
+        scenario = load(str(args.scenario or DEFAULT_SCENARIO))
+        Simulation(scenario, duration_s=scenario.run.step_s).run(1)
     run_demo(args.scenario, orbits=args.orbits, speed=args.speed, recovery=args.recovery,
              serve=args.serve, record=args.record,
              summary_json=args.summary_json, workdir=args.workdir, api_port=args.port,
@@ -982,7 +1000,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="write the run's figures to this file")
     node.add_argument("--workdir",
                       help="keep the alert store, plot and logs in this folder (default: a "
-                           "temporary folder, removed at the end)")
+                           "temporary folder, removed at the end); a store left there by an "
+                           "earlier run is kept, renamed alerts-<time>.db")
     node.add_argument("--port", type=_port, default=0,
                       help="API port on 127.0.0.1 (0..65535; 0 picks a free one)")
     node.add_argument("--quiet", action="store_true", help="no progress bar")

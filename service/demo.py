@@ -215,8 +215,16 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
     sat = scenario.satellite_id
     steps = int(round(duration / scenario.run.step_s))
     db = work / "alerts.db"
-    for suffix in ("", "-wal", "-shm"):
-        Path(f"{db}{suffix}").unlink(missing_ok=True)
+    if db.exists():  # an earlier run's store, with whatever was acknowledged in it: kept
+        kept = work / time.strftime("alerts-%Y%m%dT%H%M%S.db")
+        n = 1
+        while kept.exists():
+            kept, n = work / time.strftime(f"alerts-%Y%m%dT%H%M%S-{n}.db"), n + 1
+        for suffix in ("", "-wal", "-shm"):
+            if Path(f"{db}{suffix}").exists():
+                Path(f"{db}{suffix}").rename(f"{kept}{suffix}")
+        log.info("the store an earlier run left in %s is kept as %s; this run starts a new one",
+                 work, kept.name)
     hub = f"tcp/127.0.0.1:{zenoh_io.free_port()}"
     api_port = api_port or zenoh_io.free_port()
     url = f"http://127.0.0.1:{api_port}"
@@ -245,7 +253,8 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
                 if serve:
                     _wait_listening(api_port, api, children)
                     print(f"Dashboard on {url}/ (API docs {url}/docs); it stays up after "
-                          "the run, until Ctrl-C", file=sys.stderr, flush=True)
+                          f"the run, until Ctrl-C; the API token: {db}.token", file=sys.stderr,
+                          flush=True)
                 waits = ["--wait-for", "diagnose", "--wait-for", "monitor"]
                 if record:
                     children.spawn("record", ["record", "--out", str(record), *common])

@@ -351,3 +351,34 @@ def test_a_child_that_stops_during_the_live_loop_ends_the_demo_in_one_line(tmp_p
     assert code == 1 and len(errors) == 1, errors
     assert errors[0].startswith("fdir demo: the api process stopped (exit 2)"), errors
     assert f"cannot listen on 127.0.0.1:{port}" in errors[0]
+
+
+def test_a_busy_demo_port_is_one_line_before_any_process_starts(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        work = tmp_path / "work"
+        done = fdir("demo", "--port", port, "--orbits", "0.01", "--quiet", "--workdir", work)
+    one_line_error(done, f"127.0.0.1:{port}", "--port")
+    assert not work.exists()  # refused before the work folder, or any process, was made
+
+
+def test_a_demo_keeps_the_store_an_earlier_run_left_in_its_workdir(tmp_path):
+    from fdir.service.store import AlertStore
+
+    work = tmp_path / "work"
+    work.mkdir()
+    earlier = AlertStore(work / "alerts.db")
+    earlier.set_counters({"samples": 4321})
+    earlier.close()
+    done = fdir("demo", "--orbits", "0.01", "--quiet", "--workdir", work, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    kept = list(work.glob("alerts-*.db"))
+    assert len(kept) == 1, sorted(p.name for p in work.iterdir())
+    assert "kept as " + kept[0].name in done.stderr
+    stores = [AlertStore(kept[0], create=False), AlertStore(work / "alerts.db", create=False)]
+    counters = [store.counters() for store in stores]
+    for store in stores:
+        store.close()
+    assert counters[0] == {"samples": 4321} and counters[1]["samples"] != 4321
