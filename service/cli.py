@@ -225,6 +225,10 @@ def _simulate(args) -> int:
 def _dataset(args) -> int:
     from .dataset import build_dataset, plan
 
+    from fdir.simulator.scenario import load
+
+    for scenario in args.scenarios:  # a bad one is one line before the bar, not after it
+        load(scenario)
     total = len(plan(args.scenarios, args.seeds, first_seed=args.first_seed))
     # the passes' warnings print above the bar instead of through it
     with logging_redirect_tqdm(), tqdm(total=total, unit="pass", desc="dataset",
@@ -805,7 +809,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help=f"{what} in seconds (> 0)")
 
     sim = command("simulate", "run the closed-loop simulator")
-    sim.add_argument("--scenario", help="scenario TOML file (default: the thesis satellite)")
+    sim.add_argument("--scenario", help="scenario TOML file, or the name of a shipped one "
+                     "(default: the thesis satellite)")
     run_length(sim)
     sim.add_argument("--seed", type=int, help="overrides the scenario's [run] seed")
     sim.add_argument("--out", type=_output_file, help="write every step to this MCAP file")
@@ -827,7 +832,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(handler=_simulate)
 
     data = command("dataset", "simulate many labelled passes to MCAP files")
-    data.add_argument("--scenarios", nargs="+", required=True, help="scenario TOML files")
+    data.add_argument("--scenarios", nargs="+", required=True,
+                      help="scenario TOML files, or names of shipped ones (e.g. nominal)")
     data.add_argument("--seeds", type=_POSITIVE_INT, default=1,
                       help="N seeds per scenario (>= 1), from --first-seed on")
     data.add_argument("--first-seed", type=_POSITIVE_INT, default=1,

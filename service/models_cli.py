@@ -105,7 +105,8 @@ def add_parser(command, formatter_class, positive_float) -> None:
 
 
 def _moved(move: dict) -> str:
-    return (f"{move['alias']} of {move['name']}: {move['from_version']} -> "
+    was = "none" if move["from_version"] is None else move["from_version"]
+    return (f"{move['alias']} of {move['name']}: {was} -> "
             f"{move['to_version']} (move {move['id']} by {move['by']}: {move['reason']})")
 
 

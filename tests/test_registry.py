@@ -518,7 +518,7 @@ def test_fdir_models_on_the_folder_and_through_the_api(bundles, db, tmp_path, mo
     assert "nis-tree@1 registered" in ok("register", root / "deep", "--name", "nis-tree",
                                          "--by", "alice", *on_folder, "--create-db")
     ok("register", root / "shallow", "--name", "nis-tree", *on_folder)
-    assert "production of nis-tree: None -> 1" in ok(
+    assert "production of nis-tree: none -> 1" in ok(
         "promote", "nis-tree@1", "--reason", "validated", "--by", "alice", *on_folder)
     ok("promote", "nis-tree@2", "--reason", "faster", *on_folder)
     assert "production of nis-tree: 2 -> 1" in ok("rollback", "nis-tree", *on_folder)
