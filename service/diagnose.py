@@ -262,11 +262,17 @@ class DiagnoseService:
         """One command: the query, then its reply (or its absence) processed."""
         if self.store is not None:
             self.store.record_command(command)
-        reply = self.bus.request(telemetry.key(command["satellite"], "command/exclude"),
-                                 command, self.command_timeout_s)
+        key = telemetry.key(command["satellite"], "command/exclude")
+        asked = time.monotonic()
+        reply = self.bus.request(key, command, self.command_timeout_s)
+        waited_s = time.monotonic() - asked
         status = "no_reply" if reply is None else reply["status"]
-        reason = (f"no reply within {self.command_timeout_s:g} s" if reply is None
-                  else reply["reason"])
+        if reply is not None:
+            reason = reply["reason"]
+        elif waited_s < 0.5 * self.command_timeout_s:  # the query ended with nobody to ask
+            reason = f"no estimator answers {key} (none running for this satellite?)"
+        else:
+            reason = f"no reply within {self.command_timeout_s:g} s"
         source = command["source"]
         arrived = self.arrivals.get((command["satellite"], source["session"], source["sequence"]))
         latency = (time.perf_counter() - arrived) * 1e3 if arrived is not None else None

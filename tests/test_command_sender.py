@@ -216,3 +216,27 @@ def test_a_satellites_commands_go_one_at_a_time_in_order_and_its_watermarks_afte
 
 def test_fdir_diagnose_refuses_a_negative_number_of_command_threads():
     one_line_error(fdir("diagnose", "--command-threads", "-1"), "--command-threads")
+
+
+def test_a_command_nobody_serves_says_so_rather_than_a_timeout(tmp_path):
+    """With no estimator for the satellite, the query ends at once: the stored reason names
+    the key nobody serves instead of claiming the full timeout was waited."""
+    store = AlertStore(tmp_path / "alerts.db")
+    with buses(2) as (diag, ground):
+        diagnose = DiagnoseService(diag, store, command_timeout_s=TIMEOUT_S,
+                                   measure_latency=False, command_threads=THREADS)
+        marks = Watermarks(ground, diagnose)
+        try:
+            wait_alive(ground, telemetry.process_liveliness_key("diagnose"))
+            started = time.perf_counter()
+            for k in range(2):
+                ground.publish(telemetry.key("sat-c", "estimate"),
+                               estimate("sat-c", k, "est", "sat", "sun_sensor"))
+            until(lambda: len(marks.of("sat-c")) == 2, 30, "sat-c's two watermarks")
+            assert time.perf_counter() - started < TIMEOUT_S / 2
+        finally:
+            diagnose.close()
+    ((status, reason),) = [(c["reply_status"], c["reply_reason"]) for c in store.commands()]
+    store.close()
+    assert status == "no_reply"
+    assert reason.startswith("no estimator answers " + telemetry.key("sat-c", "command/exclude"))
