@@ -551,8 +551,9 @@ def _router(args) -> int:
             raise UsageError(f"--cfg {setting}: {why}; give KEY:VALUE with VALUE in JSON5, "
                              "e.g. --cfg 'transport/auth/usrpwd/dictionary_file:"
                              "\"/run/credentials.txt\"'") from None
-    listen = ", ".join(json.loads(config.get_json("listen/endpoints")))
-    session = zenoh.open(config)
+    endpoints = json.loads(config.get_json("listen/endpoints"))
+    listen = ", ".join(endpoints)
+    session = zenoh_io.open_configured(config, endpoints)
     try:
         stop = _Stop()
         version = logs.package_version()

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import re
 import signal
 import socket
 import threading
@@ -47,11 +48,42 @@ def config(listen: list[str] | None = None, connect: list[str] | None = None,
             why = str(exc).split(" at /")[0]  # the rest is the library's source location
             raise ConfigError(f"cannot load Zenoh config {config_file}: {why}") from None
     c.insert_json5("mode", json.dumps(mode))
-    if listen or config_file is None:
-        c.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
-    if connect or config_file is None:
-        c.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    for option, endpoints in (("listen", listen), ("connect", connect)):
+        if endpoints or config_file is None:
+            try:
+                c.insert_json5(f"{option}/endpoints", json.dumps(list(endpoints or [])))
+            except zenoh.ZError as exc:
+                raise ConfigError(f"--{option} {' '.join(endpoints)}: {_why(exc)}") from None
     return c
+
+
+def _why(exc: Exception) -> str:
+    """A Zenoh error's message without the library's wrapping and its source location."""
+    text = str(exc).split(" at /")[0]
+    match = re.search(r'msg: "(.*?)(?:"|$)', text)
+    return match.group(1) if match else text
+
+
+def open_configured(c: zenoh.Config, listen=None) -> zenoh.Session:
+    """zenoh.open, its refusals said in one line that names what to change."""
+    try:
+        return zenoh.open(c)
+    except zenoh.ZError as exc:
+        why = _why(exc)
+        if "TCP listener" in why or "Address already in use" in why:
+            where = " ".join(listen or []) or "the configured endpoints"
+            if "Address already in use" in why:
+                why = "the address is in use"
+            raise ConfigError(f"cannot listen on {where}: {why}; give another --listen (port "
+                              "0 picks a free one)") from None
+        if "user-password dictionary file" in why:
+            try:
+                path = json.loads(c.get_json("transport/auth/usrpwd/dictionary_file"))
+            except (zenoh.ZError, ValueError):
+                path = "the one the config names"
+            raise ConfigError(f"cannot read the Zenoh credentials file {path} "
+                              f"(transport/auth/usrpwd/dictionary_file): {why}") from None
+        raise ConfigError(f"cannot open the Zenoh session: {why}") from None
 
 
 def open_session(listen=None, connect=None, mode="peer", config_file=None) -> zenoh.Session:
@@ -60,7 +92,7 @@ def open_session(listen=None, connect=None, mode="peer", config_file=None) -> ze
     relay for one another)."""
     if mode == "peer" and not listen and config_file is None:
         listen = ["tcp/127.0.0.1:0"]
-    return zenoh.open(config(listen, connect, mode, config_file))
+    return open_configured(config(listen, connect, mode, config_file), listen)
 
 
 def session_from_args(args) -> zenoh.Session:

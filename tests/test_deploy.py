@@ -118,7 +118,8 @@ def test_a_process_logs_in_with_its_zenoh_config_file_and_the_options_on_top(tmp
             assert len(list(session.info.routers_zid())) == 1  # logged in to the router
         finally:
             session.close()
-        with pytest.raises(zenoh.ZError):
+        with pytest.raises(zenoh_io.ConfigError, match="cannot open the Zenoh session: Unable "
+                                                       "to connect"):
             zenoh_io.open_session(connect=[endpoint], mode="client", config_file=bad)
     with pytest.raises(ValueError, match="cannot load Zenoh config"):
         zenoh_io.config(config_file=tmp_path / "missing.json5")

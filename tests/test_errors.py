@@ -382,3 +382,18 @@ def test_a_demo_keeps_the_store_an_earlier_run_left_in_its_workdir(tmp_path):
     for store in stores:
         store.close()
     assert counters[0] == {"samples": 4321} and counters[1]["samples"] != 4321
+
+
+def test_a_bad_or_busy_zenoh_endpoint_is_one_plain_line(tmp_path):
+    """Zenoh's refusals come without its Rust wrapping or source paths, and say what to give."""
+    db = tmp_path / "alerts.db"
+    line = one_line_error(fdir("diagnose", "--listen", "bogus-endpoint", "--db", db,
+                               "--create-db"), "--listen bogus-endpoint", "<protocol>/<address>")
+    assert "Json5Err" not in line and ".cargo" not in line
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        endpoint = f"tcp/127.0.0.1:{busy.getsockname()[1]}"
+        line = one_line_error(fdir("diagnose", "--listen", endpoint, "--db", db, "--create-db"),
+                              f"cannot listen on {endpoint}", "in use", "--listen")
+    assert ".cargo" not in line
