@@ -33,6 +33,7 @@ from pydantic import BaseModel, Field
 from fdir.service.store import AlertStore
 from fdir.telemetry import SEVERITIES
 
+from .health import diagnosis_rows
 from .live import LiveFeed
 
 STATIC = Path(__file__).parent / "static"
@@ -92,15 +93,23 @@ def state_of(open_alerts: list[dict], age_s: float | None, gap_s: float = GAP_S)
 
 
 def fleet(store: AlertStore, feed: LiveFeed | None, gap_s: float = GAP_S) -> Fleet:
-    """Every satellite the store, the diagnosis's snapshot or the live feed knows of."""
+    """Every satellite the store, the diagnosis processes' snapshots (every worker's of a
+    sharded diagnosis: a satellite's age and model from the freshest snapshot holding it;
+    the fleet's model from the freshest snapshot) or the live feed knows of."""
     now = time.time()
-    snapshot = store.read_health().get("diagnose", {}).get("payload", {})
-    if not isinstance(snapshot, dict):
-        snapshot = {}
-    reported = snapshot.get("satellites")
-    reported = reported if isinstance(reported, dict) else {}
-    model_version = snapshot.get("model_version")
-    model_version = model_version if isinstance(model_version, str) else None
+    reported: dict[str, dict] = {}  # satellite -> what the freshest snapshot holding it says
+    model_of: dict[str, str | None] = {}  # satellite -> the model its worker serves
+    model_version = None
+    for position, (_, row) in enumerate(diagnosis_rows(store.read_health())):
+        snapshot = row["payload"] if isinstance(row["payload"], dict) else {}
+        served = snapshot.get("model_version")
+        served = served if isinstance(served, str) else None
+        if position == 0:
+            model_version = served
+        satellites = snapshot.get("satellites")
+        for sat, health in (satellites if isinstance(satellites, dict) else {}).items():
+            if sat not in reported and isinstance(health, dict):
+                reported[sat], model_of[sat] = health, served
     latest = feed.latest() if feed is not None else {}
     by_satellite: dict[str, list[dict]] = {}
     for alert in store.alerts(status="open", limit=OPEN_ALERTS_READ)[0]:
@@ -111,15 +120,15 @@ def fleet(store: AlertStore, feed: LiveFeed | None, gap_s: float = GAP_S) -> Fle
         age_s = None
         if live is not None and live["seen_unix_s"] is not None:
             age_s = now - live["seen_unix_s"]
-        elif isinstance(reported.get(sat), dict) and \
-                reported[sat].get("last_sample_unix_s") is not None:
+        elif sat in reported and reported[sat].get("last_sample_unix_s") is not None:
             age_s = now - reported[sat]["last_sample_unix_s"]
         alerts = by_satellite.get(sat, [])
         state = state_of(alerts, age_s, gap_s)
         rows.append(SatelliteState(
             satellite=sat, state=state, rank=STATES.index(state),
             excluded=None if live is None else live["excluded"], last_sample_age_s=age_s,
-            mode=None if live is None else live["mode"], model_version=model_version,
+            mode=None if live is None else live["mode"],
+            model_version=model_of.get(sat, model_version),
             open_alerts=[OpenAlert(id=a["id"], kind=a["kind"], sensor=a["sensor"],
                                    severity=a["severity"], opened_time=a["opened_time"],
                                    acked=a["acked"]) for a in alerts]))

@@ -1,7 +1,8 @@
 """Prometheus metrics of the API, in a registry of its own per app: what the store holds,
 read at scrape time (alerts by severity and status, commands by reply status, the diagnosis
-counters, the command latency histogram), and the HTTP requests answered by route and
-status."""
+counters summed over every diagnosis process that saved some, the N workers of a sharded
+diagnosis included, the command latency histogram), and the HTTP requests answered by route
+and status."""
 
 from __future__ import annotations
 
@@ -64,11 +65,13 @@ class StoreCollector:
         for status, n in by_status.items():
             commands.add_metric([status], n)
 
-        samples = CounterMetricFamily("fdir_samples", "Samples diagnosed (diagnosis counters)")
+        samples = CounterMetricFamily("fdir_samples", "Samples diagnosed (diagnosis counters,"
+                                      " summed over the diagnosis processes)")
         dropped = CounterMetricFamily("fdir_dropped", "Messages dropped by the diagnosis, by"
                                       " reason", labels=["reason"])
         other = GaugeMetricFamily("fdir_diagnose_counter", "The other diagnosis counters saved"
-                                  " in the store", labels=["name"])
+                                  " in the store, summed over the diagnosis processes",
+                                  labels=["name"])
         for name, value in counters.items():
             if name == "samples":
                 samples.add_metric([], value)

@@ -191,8 +191,10 @@ def run_demo(scenario_path=None, orbits: float = 2.0, speed="max", recovery: str
              serve: bool = False, record: str | None = None,
              summary_json: str | None = None, workdir: str | None = None, api_port: int = 0,
              quiet: bool = False, log_format: str = "text") -> dict:
-    """Fly the scenario through the processes; returns the run's figures. Every child is
-    stopped however this ends, and the work folder removed unless `workdir` was given."""
+    """Fly the scenario through the processes; returns the run's figures (`samples`: the
+    store's diagnosis counters, summed over every diagnosis process that saved some: here the
+    one). Every child is stopped however this ends, and the work folder removed unless
+    `workdir` was given."""
     scenario_path = str(scenario_path or DEFAULT_SCENARIO)
     scenario = load(scenario_path)
     duration = scenario.duration_s(orbits=orbits)

@@ -23,8 +23,13 @@ stops the workers (what is queued gets `command_timeout_s` + 1 s to finish).
 
 Beside the data, it watches the data's flow (health.TelemetryWatch: telemetry gaps and lost
 satellite or estimator processes become operational alerts), logs the processes that appear
-and go, logs its counters every `log_interval_s`, writes a health snapshot to the store for
-the API's `/health`, and, given `metrics`, feeds Prometheus.
+and go, logs its counters every `log_interval_s`, writes a health snapshot and its counters
+to the store for the API's `/health` and `/metrics`, and, given `metrics`, feeds Prometheus. Both
+go under its own component (service/shard.py's health_component: `diagnose`, or
+`diagnose/<I>of<N>` for shard I of N), so N workers on one store do not overwrite each
+other; the snapshot names its component, session and shard. `close` removes its snapshot
+(a clean stop is no stale report) and keeps its counters; a killed process's snapshot stays
+and ages.
 
 Given a `shadow` (service/shadow.py), every message production is fed goes to the shadow
 lane too, in the same order, after production's outputs are out; the lane's commands are
@@ -55,7 +60,7 @@ from .command_sender import CommandSender
 from .health import RateLog, TelemetryWatch, counts
 from .pipeline import DiagnosisPipeline
 from .shadow import Shadow
-from .shard import Membership, Shard, token_key
+from .shard import Membership, Shard, health_component, token_key
 
 log = logging.getLogger("fdir.diagnose")
 ARRIVALS_KEPT = 100_000
@@ -94,6 +99,7 @@ class DiagnoseService:
         if metrics is not None:
             metrics.bind(self)
         self.membership = None if shard is None else Membership(shard, takeover_s, self.clock())
+        self.health_component = health_component(shard)
         self.held: set[str] = set()  # sharded: the satellites taken over and not released
         self._abandoned_closed = False
         self._handles = []
@@ -309,7 +315,7 @@ class DiagnoseService:
         self.log_counters()
         if self.store is not None:
             self.save_counters()
-            self.store.write_health("diagnose", self.health(now))
+            self.store.write_health(self.health_component, self.health(now))
 
     def log_counters(self):
         dropped = Counter(self.pipeline.dropped) + Counter(self.bus.dropped)
@@ -333,8 +339,9 @@ class DiagnoseService:
         for satellite in satellites.values():
             satellite["last_sample_unix_s"] = round(wall_s - satellite["last_sample_age_s"], 3)
         return {"status": "degraded" if problems else "ok", "problems": problems,
-                "session": self.session, "model_version": self.pipeline.model_version,
-                "shadow_version": shadow, "shard": shard,
+                "component": self.health_component, "session": self.session,
+                "model_version": self.pipeline.model_version, "shadow_version": shadow,
+                "shard": shard,
                 "satellites": satellites,
                 "processes": {name: {"alive": bool(sessions)}
                               for name, sessions in sorted(self.processes.items())},
@@ -349,7 +356,7 @@ class DiagnoseService:
 
     def save_counters(self):
         self._counters_saved = self.clock()
-        self.store.set_counters(self.counters())
+        self.store.set_counters(self.counters(), self.health_component)
         if self.shadow is not None:
             self.shadow.flush(self.lock)
 
@@ -370,6 +377,7 @@ class DiagnoseService:
                 self.shadow.stop(self.pipeline)
         if self.store is not None:
             self.save_counters()
+            self.store.remove_health(self.health_component, self.session)
 
 
 def _listed(members) -> str:

@@ -161,6 +161,18 @@ MIGRATIONS = (
             PRIMARY KEY (satellite, sensor, severity, status, kind, detector))""",
         *TALLIES_REBUILT,
     )),
+    # N diagnosis shards share a store: each keeps its own counters (the readers sum them);
+    # the counters saved before are the unsharded diagnosis's. Unlike the others this one
+    # rebuilds a table, so it runs once: every store numbered below 8 has the old one
+    Migration(8, "diagnosis counters per process", (
+        """CREATE TABLE IF NOT EXISTS counters_by_component (
+            component TEXT NOT NULL, name TEXT NOT NULL, value BIGINT NOT NULL,
+            PRIMARY KEY (component, name))""",
+        "INSERT INTO counters_by_component (component, name, value)"
+        " SELECT 'diagnose', name, value FROM counters",
+        "DROP TABLE counters",
+        "ALTER TABLE counters_by_component RENAME TO counters",
+    )),
 )
 SCHEMA_VERSION = MIGRATIONS[-1].version
 

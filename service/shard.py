@@ -119,3 +119,26 @@ class Membership:
         if owned is None:
             owned = self._owned[satellite] = owner(satellite, self._members) == self.shard.index
         return owned
+
+
+HEALTH_COMPONENT = "diagnose"
+
+
+def health_component(shard: Shard | None) -> str:
+    """The store's health row (and counters) of one diagnosis worker: `diagnose` unsharded,
+    `diagnose/<I>of<N>` for shard I of N, so that no worker overwrites another's."""
+    return HEALTH_COMPONENT if shard is None else f"{HEALTH_COMPONENT}/{shard.index}of{shard.count}"
+
+
+def parse_health_component(component: str) -> tuple[bool, Shard | None]:
+    """(whether `component` is a diagnosis worker's health row, its shard: None unsharded or
+    when the name after `diagnose/` is not `<I>of<N>`)."""
+    if component == HEALTH_COMPONENT:
+        return True, None
+    prefix, _, name = component.partition("/")
+    if prefix != HEALTH_COMPONENT or not name:
+        return False, None
+    index, of, count = name.partition("of")
+    if of and index.isdigit() and count.isdigit() and 1 <= int(index) <= int(count):
+        return True, Shard(int(index), int(count))
+    return True, None

@@ -5,7 +5,9 @@ is the same on both, built by the numbered migrations of service/migrations.py: 
 written by an earlier version gains what is newer when opened.
 
 Besides alerts and commands the store holds each process's latest health snapshot (the
-`health` table, one row a component), the diagnosis counters, and the model registry's index
+`health` table, one row a component: `diagnose`, or `diagnose/<I>of<N>` for each shard of a
+sharded diagnosis, removed when its process stops cleanly), the diagnosis counters (one set a
+diagnosis process, under the same component), and the model registry's index
 (service/registry.py: `model_versions`, `model_aliases`, `alias_moves`; versions and alias
 moves are never updated nor deleted, triggers refuse it), and what the shadow lane of a
 diagnosis saw (service/shadow.py: `shadow_versions`, `shadow_disagreements`,
@@ -182,15 +184,22 @@ class AlertStore:
             row["carried"], row["rebuilt"] = json.loads(row["carried"]), json.loads(row["rebuilt"])
         return out
 
-    def set_counters(self, counters: dict):
+    def set_counters(self, counters: dict, component: str = "diagnose"):
+        """Replace the named counters of one diagnosis process (`component`, as its health
+        row is named); the other processes' are left as they are."""
         with self._write():
-            self._db.executemany("INSERT INTO counters VALUES (?, ?) ON CONFLICT (name)"
+            self._db.executemany("INSERT INTO counters (component, name, value) VALUES (?, ?, ?)"
+                                 " ON CONFLICT (component, name)"
                                  " DO UPDATE SET value = excluded.value",
-                                 list(counters.items()))
+                                 [(component, name, value) for name, value in counters.items()])
 
     def counters(self) -> dict:
+        """{name: value summed over every diagnosis process that saved counters here}: each
+        process's are those of its latest run (a stopped one's last counts stay in)."""
         with self._lock:
-            return {r["name"]: r["value"] for r in self._db.execute("SELECT * FROM counters")}
+            rows = self._db.execute("SELECT name, CAST(SUM(value) AS BIGINT) AS value"
+                                    " FROM counters GROUP BY name").fetchall()
+        return {r["name"]: r["value"] for r in rows}
 
     def write_health(self, component: str, payload: dict):
         """Replace `component`'s health snapshot, stamped with the current Unix time."""
@@ -202,6 +211,26 @@ class AlertStore:
                          " DO UPDATE SET payload = excluded.payload,"
                          " updated_at = excluded.updated_at",
                          (component, json.dumps(payload), time.time()))
+
+    def remove_health(self, component: str, session: str | None = None) -> bool:
+        """Delete `component`'s health snapshot (a process stopping cleanly); given
+        `session`, only if the snapshot is that session's, so that a process stopping does
+        not remove the row a successor under the same component already wrote. Whether a
+        row went."""
+        with self._lock, self._backend.exclusive() as db:
+            row = db.execute("SELECT payload FROM health WHERE component = ?",
+                             (component,)).fetchone()
+            if row is None:
+                return False
+            if session is not None:
+                try:
+                    written_by = json.loads(row["payload"]).get("session")
+                except (ValueError, AttributeError):
+                    written_by = None
+                if written_by != session:
+                    return False
+            db.execute("DELETE FROM health WHERE component = ?", (component,))
+            return True
 
     def read_health(self) -> dict[str, dict]:
         """{component: {"payload": its last snapshot, "updated_at": Unix time in s}}."""

@@ -17,9 +17,10 @@ from fdir import telemetry
 from fdir.models.baseline import Decision, InnovationChiSquare, chi2_quantile
 from fdir.service.alerts import AlertMachine, AlertPolicy, severity_of
 from fdir.service.exclusions import Exclusions
-from fdir.service.migrations import MIGRATIONS
+from fdir.service.migrations import MIGRATIONS, AddColumn, statements
 from fdir.service.store import (SCHEMA_VERSION, AlertStore, BadStoreUrl, StoreMissing,
                                 StoreUnavailable)
+from fdir.service.store_backends import open_backend
 
 T = 10.0
 
@@ -221,6 +222,52 @@ def test_health_rows_are_replaced_and_stamped_with_unix_time(db):
     store.close()
 
 
+def test_each_diagnosis_process_keeps_its_counters_and_removes_only_its_own_health(db):
+    store = AlertStore(db)
+    store.set_counters({"samples": 10, "dropped_stale": 1})  # unsharded: `diagnose`
+    store.set_counters({"samples": 7, "commands_ack": 2}, "diagnose/1of2")
+    store.set_counters({"samples": 5}, "diagnose/2of2")
+    assert store.counters() == {"samples": 22, "dropped_stale": 1, "commands_ack": 2}
+    store.set_counters({"samples": 9}, "diagnose/2of2")  # its own replaced, no one else's
+    assert store.counters() == {"samples": 26, "dropped_stale": 1, "commands_ack": 2}
+    store.write_health("diagnose/1of2", {"status": "ok", "session": "s1"})
+    store.write_health("diagnose/2of2", {"status": "ok", "session": "s2"})
+    # a stopping process leaves the row a successor of the same component wrote
+    assert store.remove_health("diagnose/1of2", "an-older-session") is False
+    assert set(store.read_health()) == {"diagnose/1of2", "diagnose/2of2"}
+    assert store.remove_health("diagnose/1of2", "s1") is True
+    assert set(store.read_health()) == {"diagnose/2of2"}
+    assert store.remove_health("diagnose/1of2", "s1") is False
+    store.write_health("diagnose", ["not", "a", "snapshot"])
+    assert store.remove_health("diagnose", "s0") is False
+    assert store.remove_health("diagnose") is True and set(store.read_health()) == \
+        {"diagnose/2of2"}
+    assert store.counters()["samples"] == 26  # counters outlive the snapshots
+    store.close()
+
+
+def test_a_store_of_version_7_keeps_its_counters_as_the_unsharded_diagnosiss(db):
+    backend = open_backend(db, create=True)
+    with backend.exclusive() as tx:
+        for migration in MIGRATIONS[:7]:
+            for step in migration.steps:
+                columns = backend.columns(step.table) if isinstance(step, AddColumn) else None
+                for sql in statements(step, backend.dialect, columns):
+                    tx.execute(sql)
+            backend.set_version(migration.version, migration.about)
+        tx.execute("INSERT INTO counters VALUES (?, ?)", ("samples", 1234))
+    assert backend.version() == 7
+    backend.close()
+    store = AlertStore(db, create=False)
+    assert store.counters() == {"samples": 1234}
+    store.set_counters({"samples": 6}, "diagnose/1of2")
+    assert store.counters() == {"samples": 1240}
+    store.set_counters({"samples": 1}, "diagnose")
+    assert store.counters() == {"samples": 7}
+    assert store._backend.version() == SCHEMA_VERSION
+    store.close()
+
+
 def test_aggregates_for_metrics_count_what_was_stored(db):
     store = AlertStore(db)
     fill(store)
@@ -338,7 +385,7 @@ def test_filters_pages_acknowledgements_and_order_are_the_same_on_both_backends(
     assert store.read_health()["api"]["payload"] == {"pid": 1}
     with pytest.raises(KeyError):
         with store.transaction() as tx:
-            tx.execute("INSERT INTO counters VALUES (?, ?)", ("rolled_back", 1))
+            tx.execute("INSERT INTO counters VALUES (?, ?, ?)", ("diagnose", "rolled_back", 1))
             raise KeyError("undo")
     assert "rolled_back" not in store.counters()
     store.close()
