@@ -1,8 +1,11 @@
 """Sharded diagnosis with real processes: `fdir router` (from a config file, and with
 docker/zenoh-router.json5 and its credentials), two `fdir diagnose --shard I/2` workers as its
 clients on one SQLite store, and this test publishing estimates for eight satellites. Each
-satellite is diagnosed by exactly one worker; after a SIGKILL of one, the other diagnoses its
-satellites within 10 s and resumes the open alert of one of them instead of opening another."""
+satellite is diagnosed by exactly one worker, each writes its own health snapshot and /health's
+satellites are their union; after a SIGKILL of one, the other diagnoses its satellites within
+10 s and resumes the open alert of one of them instead of opening another, and the killed one's
+snapshot stays, goes stale and is named in /health; the survivor, stopped with SIGTERM,
+removes its own."""
 
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ from contextlib import contextmanager
 import pytest
 
 from fdir import telemetry
+from fdir.api.health import check
 from fdir.service import zenoh_io
 from fdir.service.shard import owner, token_key
 from fdir.service.store import AlertStore
@@ -109,6 +113,7 @@ class _Fleet:
         self.session.close()
 
 
+COMPONENTS = ("diagnose/1of2", "diagnose/2of2")
 SHARE = {i: [s for s in SATELLITES if owner(s, [1, 2]) == i] for i in (1, 2)}
 FAULTY = SHARE[2][0]
 
@@ -140,6 +145,15 @@ def test_two_shards_split_the_fleet_and_the_survivor_of_a_sigkill_takes_over(tmp
                     assert served[s] == {i}, (s, served[s])
             until(lambda: any(a["satellite"] == FAULTY for a in _open_alerts(db)), 10,
                   "the faulty satellite's alert opened")
+            # each worker's snapshot under its own component; /health's view is their union
+            until(lambda: {c for c, r in _health_rows(db).items() if r["payload"]["satellites"]}
+                  == set(COMPONENTS), 5, "both shards' snapshots with their satellites")
+            rows = _health_rows(db)
+            for i, component in enumerate(COMPONENTS, 1):
+                assert set(rows[component]["payload"]["satellites"]) <= set(SHARE[i])
+            killed_session = rows[COMPONENTS[1]]["payload"]["session"]
+            until(lambda: set(_health(db).satellites) == set(SATELLITES), 5,
+                  "/health's satellites the union of the shards'")
 
             second.send_signal(signal.SIGKILL)
             second.wait(timeout=10)
@@ -156,12 +170,36 @@ def test_two_shards_split_the_fleet_and_the_survivor_of_a_sigkill_takes_over(tmp
             assert len({e["alert_id"] for e in events}) == 1
             assert first.poll() is None
             print(f"taken over {taken_s:.2f} s after the SIGKILL")
+            # the killed worker's row stays and goes stale, named in /health
+            assert _health_rows(db)[COMPONENTS[1]]["payload"]["session"] == killed_session
+            until(lambda: any(p.startswith("diagnosis shard 2/2 last reported")
+                              for p in _health(db, stale_after_s=1.0).problems), 5,
+                  "/health naming the killed shard stale")
+            assert _health(db, stale_after_s=1.0).diagnoses[COMPONENTS[0]].fresh
         finally:
             fleet.close()
             for log in logs:
                 log.close()
+    # the survivor stopped cleanly (SIGTERM) and removed its row; the killed one's is left
+    assert set(_health_rows(db)) & set(COMPONENTS) == {COMPONENTS[1]}
     text = (tmp_path / "shard-1.log").read_text()
     assert f"takes {FAULTY} over" in text and "members {1} (were {1, 2})" in text
+
+
+def _health_rows(db) -> dict[str, dict]:
+    store = AlertStore(db, create=False)
+    try:
+        return store.read_health()
+    finally:
+        store.close()
+
+
+def _health(db, stale_after_s: float = 5.0):
+    store = AlertStore(db, create=False)
+    try:
+        return check(store, stale_after_s)
+    finally:
+        store.close()
 
 
 def _open_alerts(db) -> list[dict]:
