@@ -4,11 +4,15 @@ server, on a real SQLite file and a real PostgreSQL database: two DiagnoseServic
 counters; `/health` shows both workers, the union of their satellites and the counters
 summed; a worker whose report goes stale is a problem naming its shard; one stopped cleanly
 removes its row, and once the survivor has taken its satellites over `/health` is ok again
-with one worker."""
+with one worker; an unsharded diagnosis keeps `diagnose`. From written snapshots: a
+satellite and a process are taken from the freshest snapshot that holds them (in `/fleet`
+too, with that worker's model), the aggregate status is the worst, an unreadable shard's
+report and workers of different deployments are problems."""
 
 from __future__ import annotations
 
 import re
+import time
 
 import httpx
 from shard_helpers import estimate
@@ -152,3 +156,63 @@ def test_an_unsharded_diagnosis_keeps_its_component_and_removes_it_when_it_stops
         if worker is not None:
             worker.close()
         store.close()
+
+
+def _snapshot(shard: str, members: list[int], satellites: dict[str, float], alive: bool,
+              model: str) -> dict:
+    """A worker's snapshot as DiagnoseService.health writes it: satellites by sample age."""
+    now = time.time()
+    return {"status": "ok", "problems": [], "session": f"session-{shard}", "model_version": model,
+            "shard": {"shard": shard, "members": members, "satellites": sorted(satellites)},
+            "satellites": {s: {"last_sample_age_s": age, "last_sample_unix_s": now - age}
+                           for s, age in satellites.items()},
+            "processes": {"satellite": {"alive": alive}}, "counters": {"samples": 1}}
+
+
+def test_a_satellite_and_a_process_are_taken_from_the_freshest_snapshot_holding_them(db):
+    store = AlertStore(db)
+    # shard 2 was killed holding sat-a; shard 1 took it over since and reports it fresher
+    store.write_health("diagnose/2of2", _snapshot("2/2", [1, 2], {"sat-a": 40.0}, False, "m@1"))
+    store.write_health("diagnose/1of2", _snapshot("1/2", [1], {"sat-a": 0.5, "sat-b": 0.5},
+                                                  True, "m@2"))
+    with store.transaction() as tx:
+        tx.execute("UPDATE health SET updated_at = updated_at - 2"
+                   " WHERE component = 'diagnose/2of2'")
+    with serving(create_app(db, token=TOKEN, stale_after_s=600.0)) as base:
+        body = httpx.get(f"{base}/health").json()
+        assert body["problems"] == [] and body["status"] == "ok"
+        assert set(body["satellites"]) == {"sat-a", "sat-b"}
+        assert body["satellites"]["sat-a"]["last_sample_age_s"] < 5.0
+        assert body["processes"] == {"satellite": {"alive": True}}
+        assert body["diagnose"]["counters"] == {"samples": 2}
+        fleet = {s["satellite"]: s for s in httpx.get(f"{base}/fleet").json()["satellites"]}
+        assert fleet["sat-a"]["model_version"] == fleet["sat-b"]["model_version"] == "m@2"
+        assert fleet["sat-a"]["last_sample_age_s"] < 5.0
+
+        # now shard 2's report is the fresher: its dead satellite process is the word
+        with store.transaction() as tx:
+            tx.execute("UPDATE health SET updated_at = updated_at - 4"
+                       " WHERE component = 'diagnose/1of2'")
+        body = httpx.get(f"{base}/health").json()
+        assert body["problems"] == ["process satellite is not alive"]
+        assert body["satellites"]["sat-a"]["last_sample_age_s"] >= 40.0
+        assert body["satellites"]["sat-b"]["last_sample_age_s"] < 5.0
+
+        # an unsharded diagnosis beside the shards, and a shard's report unreadable
+        store.write_health("diagnose", _snapshot("1/1", [1], {}, True, "m@2") | {"shard": None})
+        store.write_health("diagnose/1of2", {"status": "fine"})
+        problems = httpx.get(f"{base}/health").json()["problems"]
+        assert problems[0].startswith("the health report of diagnosis shard 1/2 cannot be "
+                                      "read: 1 error(s)"), problems
+        assert ("diagnosis workers of different deployments report at once (2 shards, "
+                "unsharded): satellites are diagnosed twice or missed; give every worker "
+                "the same --shard I/N, or run one unsharded") in problems
+
+        gap = _snapshot("2/2", [1, 2], {"sat-a": 9.0}, True, "m@1") | {
+            "status": "degraded", "problems": ["sat-a: no estimate for 9.0 s"]}
+        store.write_health("diagnose/2of2", gap)
+        body = httpx.get(f"{base}/health").json()
+        assert "diagnose 2/2: sat-a: no estimate for 9.0 s" in body["problems"]
+        assert body["diagnose"]["status"] == "degraded"
+        assert body["diagnoses"]["diagnose"]["status"] == "ok"
+    store.close()
