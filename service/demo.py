@@ -80,8 +80,11 @@ class _Monitor:
                 self._pair(step, q, m["quaternion"])
 
     def _alert(self, key, m):
-        with self.lock:
-            self.alerts += 1
+        # the alerts opened, as the summary's alerts_opened counts them, not their every
+        # update; operational alerts (telemetry gaps) are not counted there either
+        if m.get("event") == "opened" and m.get("kind", "sensor") == "sensor":
+            with self.lock:
+                self.alerts += 1
 
     def close(self):
         for h in self.handles:
@@ -275,7 +278,7 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
                                        if monitor.errors else None)
                             alerts = monitor.alerts
                         bar.update(done - bar.n)
-                        bar.set_postfix(alert_events=alerts, error_deg="-" if current is None
+                        bar.set_postfix(alerts_opened=alerts, error_deg="-" if current is None
                                         else f"{current:.2f}")
                 if satellite.returncode != 0:
                     raise RunFailed(f"the satellite process failed (exit {satellite.returncode}"
