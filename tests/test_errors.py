@@ -345,12 +345,31 @@ def test_an_error_after_the_live_loop_still_stops_every_child_and_removes_the_fo
 
 
 def test_a_child_that_stops_during_the_live_loop_ends_the_demo_in_one_line(tmp_path):
-    with _taken_port() as port:
-        code, errors = _demo_to_its_end(tmp_path, "--orbits", "0.3", "--speed", "50",
-                                        "--port", port)
+    """The estimator is killed once the satellite flies: the demo stops the others, removes
+    its folder and says which child stopped, in one line."""
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    demo = _Process("demo", "--quiet", "--log-format", "json", "--orbits", "0.3", "--speed",
+                    "5", env={**os.environ, "TMPDIR": str(temp)})
+    try:
+        children = {}
+        deadline = time.monotonic() + 240
+        while "satellite" not in children and time.monotonic() < deadline:
+            children = {json.loads(line)["child"]: json.loads(line)["pid"]
+                        for line in list(demo.lines) if '"child"' in line}
+            time.sleep(0.1)
+        assert "satellite" in children, "".join(demo.lines)[-2000:]
+        os.kill(children["estimator"], signal.SIGKILL)
+        code = demo.proc.wait(timeout=120)
+        demo._reader.join(timeout=5)
+    finally:
+        demo.kill()
+    assert [pid for pid in children.values() if _alive(pid)] == []
+    assert list(temp.iterdir()) == []
+    assert "Traceback" not in "".join(demo.lines)
+    errors = [line.strip() for line in demo.lines if not line.startswith("{")]
     assert code == 1 and len(errors) == 1, errors
-    assert errors[0].startswith("fdir demo: the api process stopped (exit 2)"), errors
-    assert f"cannot listen on 127.0.0.1:{port}" in errors[0]
+    assert errors[0].startswith("fdir demo: the estimator process stopped (exit -9)"), errors
 
 
 def test_a_busy_demo_port_is_one_line_before_any_process_starts(tmp_path):
