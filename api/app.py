@@ -41,7 +41,7 @@ from fastapi import Depends, FastAPI, HTTPException, Path as PathParam, Query
 from fastapi.responses import Response
 from fastapi_offline import FastAPIOffline
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from fdir.service.registry import MAX_BUNDLE_BYTES, Registry, default_root
 from fdir.service.store import AlertStore
@@ -69,6 +69,33 @@ log = logging.getLogger("fdir.api")
 class Ack(BaseModel):
     by: str = Field(default="operator", min_length=1, max_length=100, pattern=NO_NUL,
                     description="Who acknowledges (recorded with the alert)")
+
+
+class Alert(BaseModel):
+    """One alert of the history; the store's other columns (times as text, the source
+    sample, the acknowledgement's author and time, ...) come along as they are."""
+    model_config = ConfigDict(extra="allow")
+    id: str
+    satellite: str
+    sensor: str
+    kind: AlertKind
+    detector: str
+    severity: Severity = Field(description="What the alert is now (its last event's "
+                                           "severity): it falls as its statistic does")
+    peak_severity: Severity = Field(description="The worst severity the alert reached, the "
+                                                "one the operator was paged for")
+    status: Literal["open", "closed"]
+    opened_t_s: float
+    updated_t_s: float
+    closed_t_s: float | None
+    acked: bool
+
+
+class AlertPage(BaseModel):
+    total: int = Field(description="How many alerts match the filters")
+    limit: int
+    offset: int
+    items: list[Alert] = Field(description="The page, oldest opened first")
 
 
 class Problem(BaseModel):
@@ -121,10 +148,17 @@ def create_app(db_path: str | Path, token: str | None = None,
         return Response(report.model_dump_json(), media_type="application/json",
                         status_code=200 if report.status == "ok" else 503)
 
-    @app.get("/alerts")
+    @app.get("/alerts", response_model=AlertPage)
     def alerts(satellite: str | None = Query(None, max_length=TEXT_MAX, pattern=NO_NUL),
                sensor: str | None = Query(None, max_length=TEXT_MAX, pattern=NO_NUL),
-               severity: Severity | None = None,
+               severity: Severity | None = Query(
+                   None, description="alerts whose current severity is this one (an alert "
+                                     "paged CRITICAL and lowered since is not among the "
+                                     "CRITICAL ones: see peak_severity)"),
+               peak_severity: Severity | None = Query(
+                   None, description="alerts whose worst severity reached is this one, "
+                                     "whatever they are now (the count /metrics' "
+                                     "fdir_alerts gives)"),
                status: Literal["open", "closed"] | None = None,
                kind: AlertKind | None = Query(
                    None, description="sensor (a sensor at fault), telemetry_gap or "
@@ -137,8 +171,9 @@ def create_app(db_path: str | Path, token: str | None = None,
                until_t_s: float | None = Query(None, allow_inf_nan=False),
                limit: int = Query(100, ge=1, le=1000),
                offset: int = Query(0, ge=0, le=SQL_INTEGER_MAX)):
+        """The alert history by the filters given (all of them together), paginated."""
         items, total = store.alerts(satellite, sensor, severity, status, since_t_s, until_t_s,
-                                    limit, offset, kind, model)
+                                    limit, offset, kind, model, peak_severity)
         return {"total": total, "limit": limit, "offset": offset, "items": items}
 
     @app.get("/alerts/{alert_id}", responses=_errors(404))

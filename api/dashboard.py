@@ -55,7 +55,8 @@ class OpenAlert(BaseModel):
     id: str
     kind: str
     sensor: str
-    severity: str
+    severity: str = Field(description="What the alert is now")
+    peak_severity: str = Field(description="The worst severity it reached")
     opened_time: str | None
     acked: bool
 
@@ -130,7 +131,9 @@ def fleet(store: AlertStore, feed: LiveFeed | None, gap_s: float = GAP_S) -> Fle
             mode=None if live is None else live["mode"],
             model_version=model_of.get(sat, model_version),
             open_alerts=[OpenAlert(id=a["id"], kind=a["kind"], sensor=a["sensor"],
-                                   severity=a["severity"], opened_time=a["opened_time"],
+                                   severity=a["severity"],
+                                   peak_severity=a["peak_severity"],
+                                   opened_time=a["opened_time"],
                                    acked=a["acked"]) for a in alerts]))
     rows.sort(key=lambda r: (-r.rank, -max((SEVERITIES.index(a.severity)
                                             for a in r.open_alerts), default=-1), r.satellite))

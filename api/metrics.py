@@ -1,8 +1,8 @@
 """Prometheus metrics of the API, in a registry of its own per app: what the store holds,
-read at scrape time (alerts by severity and status, commands by reply status, the diagnosis
-counters summed over every diagnosis process that saved some, the N workers of a sharded
-diagnosis included, the command latency histogram), and the HTTP requests answered by route
-and status."""
+read at scrape time (alerts by the worst severity they reached and status, commands by reply
+status, the diagnosis counters summed over every diagnosis process that saved some, the N
+workers of a sharded diagnosis included, the command latency histogram), and the HTTP
+requests answered by route and status."""
 
 from __future__ import annotations
 
@@ -50,7 +50,9 @@ class StoreCollector:
         counters = self.store.counters()
         latencies_ms = self.store.command_latencies_ms()
 
-        alerts = GaugeMetricFamily("fdir_alerts", "Alerts in the store",
+        alerts = GaugeMetricFamily("fdir_alerts", "Alerts in the store by status and by the"
+                                   " worst severity they reached (an alert paged CRITICAL"
+                                   " counts as CRITICAL after it was lowered)",
                                    labels=["severity", "status"])
         grid = {(s, st): 0 for s in SEVERITIES for st in ALERT_STATUSES}
         for (severity, status), n in {**grid, **alert_counts}.items():

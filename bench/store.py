@@ -45,7 +45,8 @@ OPEN_SHARE = 0.02
 COLUMNS = ("id", "satellite", "sensor", "severity", "status", "detector", "opened_t_s",
            "updated_t_s", "closed_t_s", "opened_sequence", "peak_statistic", "threshold",
            "reason", "created_at", "acked", "acked_at", "acked_by", "opened_time",
-           "updated_time", "source_session", "source_sequence", "close_reason", "kind")
+           "updated_time", "source_session", "source_sequence", "close_reason", "kind",
+           "peak_severity")
 CHUNK = 20_000
 
 
@@ -79,7 +80,7 @@ def alert_rows(n: int, seed: int):
                 "innovation above threshold", iso(t), int(acked[i]),
                 iso(end) if acked[i] else None, "operator" if acked[i] else None, iso(t),
                 iso(end), "bench", i, "back within limits" if closed else None,
-                str(kind[i])))
+                str(kind[i]), str(severity[i])))
         yield rows
 
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fdir.telemetry import SEVERITIES
+
 DIALECTS = ("sqlite", "postgresql")
 TOKENS = {
     "sqlite": {"serial": "INTEGER PRIMARY KEY AUTOINCREMENT", "rowid": ""},
@@ -45,11 +47,40 @@ class Migration:
     steps: tuple
 
 
-TALLY_COLUMNS = ("satellite", "sensor", "severity", "status", "kind", "detector")
-TALLIES_REBUILT = (
-    "DELETE FROM alert_tallies",
-    f"INSERT INTO alert_tallies SELECT {', '.join(TALLY_COLUMNS)}, COUNT(*) FROM alerts"
-    f" GROUP BY {', '.join(TALLY_COLUMNS)}")
+def _tallies_rebuilt(columns: tuple) -> tuple:
+    """The statements that count the alerts into the tallies again, by `columns`."""
+    return ("DELETE FROM alert_tallies",
+            f"INSERT INTO alert_tallies SELECT {', '.join(columns)}, COUNT(*) FROM alerts"
+            f" GROUP BY {', '.join(columns)}")
+
+
+# the tallies' columns as migration 7 made them, which a new store is still built through
+TALLY_COLUMNS_7 = ("satellite", "sensor", "severity", "status", "kind", "detector")
+TALLY_COLUMNS = ("satellite", "sensor", "severity", "peak_severity", "status", "kind",
+                 "detector")
+TALLIES_REBUILT = _tallies_rebuilt(TALLY_COLUMNS)
+
+
+def _rank(expression: str) -> str:
+    """SQL: the index in SEVERITIES of the severity `expression` names (NULL if none)."""
+    return (f"CASE {expression} "
+            + " ".join(f"WHEN '{name}' THEN {i}" for i, name in enumerate(SEVERITIES))
+            + " END")
+
+
+def _named(expression: str) -> str:
+    """SQL: the severity of SEVERITIES whose index `expression` is."""
+    return (f"CASE {expression} "
+            + " ".join(f"WHEN {i} THEN '{name}'" for i, name in enumerate(SEVERITIES))
+            + " END")
+
+
+# an event's severity from its payload as record_event writes it (json.dumps: `"severity":
+# "X"`), matched as text: SQLite's json_extract and PostgreSQL's json refuse the NaN a
+# payload's statistic may hold, and the migration must not fail on one alert
+_EVENT_RANK = ("CASE " + " ".join(f"""WHEN payload LIKE '%"severity": "{name}"%' THEN {i}"""
+                                  for i, name in reversed(list(enumerate(SEVERITIES))))
+               + " END")
 
 MIGRATIONS = (
     Migration(1, "alerts, their events, commands, counters", (
@@ -159,7 +190,7 @@ MIGRATIONS = (
             status TEXT NOT NULL, kind TEXT NOT NULL, detector TEXT NOT NULL,
             n BIGINT NOT NULL,
             PRIMARY KEY (satellite, sensor, severity, status, kind, detector))""",
-        *TALLIES_REBUILT,
+        *_tallies_rebuilt(TALLY_COLUMNS_7),
     )),
     # N diagnosis shards share a store: each keeps its own counters (the readers sum them);
     # the counters saved before are the unsharded diagnosis's. Unlike the others this one
@@ -172,6 +203,29 @@ MIGRATIONS = (
         " SELECT 'diagnose', name, value FROM counters",
         "DROP TABLE counters",
         "ALTER TABLE counters_by_component RENAME TO counters",
+    )),
+    # an alert's severity follows its statistic down (a sun reflection paged CRITICAL is
+    # WATCH once the sensor is out of the filter): the worst it reached is kept beside it, as
+    # an operator counts and looks alerts up by what they were paged as. Filled from the
+    # events where the store holds them (every alert recorded through record_event), else
+    # from the current severity; the tallies gain the column, so the table is made again
+    Migration(9, "alerts keep the worst severity they reached", (
+        AddColumn("alerts", "peak_severity", "TEXT"),
+        "UPDATE alerts SET peak_severity = severity",
+        f"""UPDATE alerts SET peak_severity = {_named('reached.worst')}
+            FROM (SELECT alert_id, MAX({_EVENT_RANK}) AS worst FROM alert_events
+                  GROUP BY alert_id) AS reached
+            WHERE reached.alert_id = alerts.id
+              AND reached.worst > {_rank('alerts.severity')}""",
+        "CREATE INDEX IF NOT EXISTS alerts_by_peak_severity ON alerts (peak_severity,"
+        " opened_t_s, id)",
+        "DROP TABLE alert_tallies",
+        """CREATE TABLE alert_tallies (
+            satellite TEXT NOT NULL, sensor TEXT NOT NULL, severity TEXT NOT NULL,
+            peak_severity TEXT NOT NULL, status TEXT NOT NULL, kind TEXT NOT NULL,
+            detector TEXT NOT NULL, n BIGINT NOT NULL,
+            PRIMARY KEY (satellite, sensor, severity, peak_severity, status, kind, detector))""",
+        *TALLIES_REBUILT,
     )),
 )
 SCHEMA_VERSION = MIGRATIONS[-1].version

@@ -26,6 +26,8 @@ from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 
+from fdir.telemetry import SEVERITIES
+
 from .migrations import SCHEMA_VERSION, TALLIES_REBUILT, TALLY_COLUMNS
 from .store_backends import (BadStoreUrl, StoreMissing, StoreUnavailable, is_url, local_name,
                              migrate, open_backend)
@@ -89,8 +91,9 @@ class AlertStore:
 
     def record_event(self, event: dict):
         """One alert event. An alert row is created once, by its `opened` event, and never
-        replaced (alert ids are unique), so its acknowledgement is never lost. The tallies
-        follow the alert's severity and status in the same transaction."""
+        replaced (alert ids are unique), so its acknowledgement is never lost. Its `severity`
+        is the event's, its `peak_severity` the worst of every event's; the tallies follow
+        both and the status in the same transaction."""
         with self._write() as db:
             db.execute("INSERT INTO alert_events (alert_id, event, t_s, payload)"
                        " VALUES (?, ?, ?, ?)",
@@ -101,34 +104,40 @@ class AlertStore:
                     "INSERT INTO alerts (id, satellite, sensor, severity, status, detector,"
                     " opened_t_s, updated_t_s, opened_time, updated_time, opened_sequence,"
                     " source_session, source_sequence, peak_statistic, threshold, reason,"
-                    " created_at, kind) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
+                    " created_at, kind, peak_severity)"
+                    " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)"
                     " ON CONFLICT (id) DO NOTHING",
                     (event["alert_id"], event["satellite"], event["sensor"], event["severity"],
                      "open", event["detector"], event["t_s"], event["t_s"], event["time"],
                      event["time"], event["source"]["sequence"], event["source"]["session"],
                      event["source"]["sequence"], event["statistic"], event["threshold"],
-                     event["reason"], utc_now(), kind)).rowcount
+                     event["reason"], utc_now(), kind, event["severity"])).rowcount
                 if created:
-                    _tally(db, (event["satellite"], event["sensor"], event["severity"], "open",
-                                kind, event["detector"]), 1)
+                    _tally(db, {"satellite": event["satellite"], "sensor": event["sensor"],
+                                "severity": event["severity"],
+                                "peak_severity": event["severity"], "status": "open",
+                                "kind": kind, "detector": event["detector"]}, 1)
             else:
                 before = db.execute(f"SELECT {', '.join(TALLY_COLUMNS)} FROM alerts"
                                     " WHERE id = ?", (event["alert_id"],)).fetchone()
                 closed = event["event"] == "closed"
+                was = None if before is None else {c: before[c] for c in TALLY_COLUMNS}
+                peak = event["severity"] if was is None else \
+                    max(was["peak_severity"], event["severity"], key=SEVERITIES.index)
                 db.execute(
-                    "UPDATE alerts SET severity = ?, status = ?, updated_t_s = ?,"
-                    " updated_time = ?, source_session = ?, source_sequence = ?,"
+                    "UPDATE alerts SET severity = ?, peak_severity = ?, status = ?,"
+                    " updated_t_s = ?, updated_time = ?, source_session = ?, source_sequence = ?,"
                     " peak_statistic = CASE WHEN ? > peak_statistic THEN ?"
                     " ELSE peak_statistic END,"
                     " closed_t_s = CASE WHEN ? THEN ? ELSE closed_t_s END,"
                     " close_reason = CASE WHEN ? THEN ? ELSE close_reason END WHERE id = ?",
-                    (event["severity"], event["status"], event["t_s"], event["time"],
+                    (event["severity"], peak, event["status"], event["t_s"], event["time"],
                      event["source"]["session"], event["source"]["sequence"],
                      event["statistic"], event["statistic"], closed, event["t_s"], closed,
                      event["reason"], event["alert_id"]))
-                if before is not None:
-                    was = tuple(before[c] for c in TALLY_COLUMNS)
-                    now = (*was[:2], event["severity"], event["status"], *was[4:])
+                if was is not None:
+                    now = {**was, "severity": event["severity"], "peak_severity": peak,
+                           "status": event["status"]}
                     if now != was:
                         _tally(db, was, -1)
                         _tally(db, now, 1)
@@ -247,12 +256,13 @@ class AlertStore:
             self._upsert_health(component, payload)
 
     def alert_counts(self) -> dict[tuple[str, str], int]:
-        """{(severity, status): number of alerts}."""
+        """{(peak severity, status): number of alerts}: an alert counts under the worst
+        severity it reached (the one it was paged as), whatever it is now."""
         with self._lock:
-            rows = self._db.execute("SELECT severity, status, CAST(SUM(n) AS BIGINT) AS n"
-                                    " FROM alert_tallies GROUP BY severity, status"
+            rows = self._db.execute("SELECT peak_severity, status, CAST(SUM(n) AS BIGINT) AS n"
+                                    " FROM alert_tallies GROUP BY peak_severity, status"
                                     " HAVING SUM(n) > 0").fetchall()
-        return {(r["severity"], r["status"]): r["n"] for r in rows}
+        return {(r["peak_severity"], r["status"]): r["n"] for r in rows}
 
     def command_counts(self) -> dict[str | None, int]:
         """{reply status (None: no reply recorded yet): number of commands}."""
@@ -269,17 +279,19 @@ class AlertStore:
         return [(r["reply_status"], r["latency_ms"]) for r in rows]
 
     def alerts(self, satellite=None, sensor=None, severity=None, status=None, since_t_s=None,
-               until_t_s=None, limit=100, offset=0, kind=None,
-               model=None) -> tuple[list[dict], int]:
-        """(alerts, how many match) by the given filters; `model` is the version that raised
-        them as alerts name it: a registered `name@n` (whatever its content version), or the
-        whole `detector` field."""
+               until_t_s=None, limit=100, offset=0, kind=None, model=None,
+               peak_severity=None) -> tuple[list[dict], int]:
+        """(alerts, how many match) by the given filters; `severity` is what an alert is now,
+        `peak_severity` the worst it reached; `model` is the version that raised them as
+        alerts name it: a registered `name@n` (whatever its content version), or the whole
+        `detector` field."""
         where, args = [], []
         if model is not None:
             where.append("(detector = ? OR substr(detector, 1, ?) = ?)")
             args += [model, len(model) + 2, model + " ("]
         for column, value in (("satellite", satellite), ("sensor", sensor),
-                              ("severity", severity), ("status", status), ("kind", kind)):
+                              ("severity", severity), ("peak_severity", peak_severity),
+                              ("status", status), ("kind", kind)):
             if value is not None:
                 where.append(f"{column} = ?")
                 args.append(value)
@@ -356,7 +368,10 @@ def _command(row) -> dict:
     return {k: row[k] for k in row.keys() if k not in ("payload", "rowid")}
 
 
-def _tally(db, key: tuple, change: int) -> None:
+def _tally(db, key: dict, change: int) -> None:
+    """Add `change` to the tally of the alerts whose TALLY_COLUMNS are `key`."""
     db.execute(f"INSERT INTO alert_tallies ({', '.join(TALLY_COLUMNS)}, n)"
-               f" VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT ({', '.join(TALLY_COLUMNS)})"
-               " DO UPDATE SET n = alert_tallies.n + excluded.n", (*key, change))
+               f" VALUES ({', '.join('?' for _ in TALLY_COLUMNS)}, ?)"
+               f" ON CONFLICT ({', '.join(TALLY_COLUMNS)})"
+               " DO UPDATE SET n = alert_tallies.n + excluded.n",
+               (*(key[c] for c in TALLY_COLUMNS), change))

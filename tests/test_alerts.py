@@ -5,6 +5,7 @@ on real SQLite files (refusing a missing file, a closed file complete without it
 older file's migration) and, for what the store does (health rows, aggregates, filters,
 acknowledgements, transactions), on a SQLite file and on a real PostgreSQL server alike."""
 
+import json
 import os
 import shutil
 import sqlite3
@@ -17,7 +18,7 @@ from fdir import telemetry
 from fdir.models.baseline import Decision, InnovationChiSquare, chi2_quantile
 from fdir.service.alerts import AlertMachine, AlertPolicy, severity_of
 from fdir.service.exclusions import Exclusions
-from fdir.service.migrations import MIGRATIONS, AddColumn, statements
+from fdir.service.migrations import MIGRATIONS, TALLY_COLUMNS_7, AddColumn, statements
 from fdir.service.store import (SCHEMA_VERSION, AlertStore, BadStoreUrl, StoreMissing,
                                 StoreUnavailable)
 from fdir.service.store_backends import open_backend
@@ -246,18 +247,24 @@ def test_each_diagnosis_process_keeps_its_counters_and_removes_only_its_own_heal
     store.close()
 
 
-def test_a_store_of_version_7_keeps_its_counters_as_the_unsharded_diagnosiss(db):
+def _store_of_version(db, version: int, fill_in) -> None:
+    """A store at `version`, made by the migrations up to it, then `fill_in(transaction)`."""
     backend = open_backend(db, create=True)
     with backend.exclusive() as tx:
-        for migration in MIGRATIONS[:7]:
+        for migration in MIGRATIONS[:version]:
             for step in migration.steps:
                 columns = backend.columns(step.table) if isinstance(step, AddColumn) else None
                 for sql in statements(step, backend.dialect, columns):
                     tx.execute(sql)
             backend.set_version(migration.version, migration.about)
-        tx.execute("INSERT INTO counters VALUES (?, ?)", ("samples", 1234))
-    assert backend.version() == 7
+        fill_in(tx)
+    assert backend.version() == version
     backend.close()
+
+
+def test_a_store_of_version_7_keeps_its_counters_as_the_unsharded_diagnosiss(db):
+    _store_of_version(db, 7, lambda tx: tx.execute("INSERT INTO counters VALUES (?, ?)",
+                                                   ("samples", 1234)))
     store = AlertStore(db, create=False)
     assert store.counters() == {"samples": 1234}
     store.set_counters({"samples": 6}, "diagnose/1of2")
@@ -273,11 +280,99 @@ def test_aggregates_for_metrics_count_what_was_stored(db):
     fill(store)
     store.record_event(event("sat-1-2", kind="updated", severity="DISTRESS", t_s=400.0,
                              sensor="magnetometer"))
-    assert store.alert_counts() == {("WARNING", "closed"): 1, ("DISTRESS", "open"): 2,
-                                    ("WATCH", "closed"): 1}
+    # sat-1-2 was paged CRITICAL: it counts as such once lowered
+    assert store.alert_counts() == {("WARNING", "closed"): 1, ("CRITICAL", "open"): 1,
+                                    ("DISTRESS", "open"): 1, ("WATCH", "closed"): 1}
     assert store.command_counts() == {"ack": 2, "refused": 1, None: 1}
     assert sorted(store.command_latencies_ms()) == [("ack", 3.5), ("ack", 42.0),
                                                     ("refused", 7.0)]
+    store.close()
+
+
+def test_an_alert_lowered_after_its_page_keeps_its_peak_for_filters_and_tallies(db):
+    """The demo's sun reflection: opened CRITICAL, lowered to WATCH once the sensor is out,
+    closed. It is found as having reached CRITICAL, not as being CRITICAL, and counted as
+    CRITICAL; an alert that rises has its current severity as its peak."""
+    store = AlertStore(db)
+    for kind, severity, t_s in (("opened", "CRITICAL", 60.0), ("updated", "WARNING", 70.0),
+                                ("updated", "WATCH", 80.0), ("closed", "WATCH", 400.0)):
+        store.record_event(event("glint", kind, severity, t_s))
+    for kind, severity, t_s in (("opened", "WATCH", 90.0), ("updated", "DISTRESS", 95.0)):
+        store.record_event(event("rising", kind, severity, t_s, sensor="magnetometer"))
+    glint = store.alert("glint")
+    assert (glint["severity"], glint["peak_severity"], glint["status"]) == \
+        ("WATCH", "CRITICAL", "closed")
+    rising = store.alert("rising")
+    assert (rising["severity"], rising["peak_severity"]) == ("DISTRESS", "DISTRESS")
+    ids = lambda **f: [a["id"] for a in store.alerts(**f)[0]]  # noqa: E731
+    for window in ({}, {"since_t_s": 0.0}):  # counted from the tallies, then from the rows
+        assert ids(peak_severity="CRITICAL", **window) == ["glint"]
+        assert store.alerts(peak_severity="CRITICAL", **window)[1] == 1
+        assert store.alerts(severity="CRITICAL", **window) == ([], 0)
+        assert ids(severity="WATCH", **window) == ["glint"]
+        assert ids(peak_severity="WATCH", **window) == []
+        assert ids(peak_severity="DISTRESS", status="open", **window) == ["rising"]
+    assert store.alert_counts() == {("CRITICAL", "closed"): 1, ("DISTRESS", "open"): 1}
+    tallies = store.query("SELECT severity, peak_severity, status, n FROM alert_tallies"
+                          " WHERE n > 0 ORDER BY severity")
+    assert [tuple(r[c] for c in ("severity", "peak_severity", "status", "n"))
+            for r in tallies] == [("DISTRESS", "DISTRESS", "open", 1),
+                                  ("WATCH", "CRITICAL", "closed", 1)]
+    store.close()
+
+
+def _v8_alert(tx, alert_id: str, events: list[tuple[str, str]], statistic=40.0) -> None:
+    """An alert as the code of schema 8 stored it: its row at its last severity, its events
+    (kind, severity) with their payloads."""
+    for i, (kind, severity) in enumerate(events):
+        payload = event(alert_id, kind, severity, 60.0 + i) | {"statistic": statistic}
+        tx.execute("INSERT INTO alert_events (alert_id, event, t_s, payload)"
+                   " VALUES (?, ?, ?, ?)", (alert_id, kind, 60.0 + i, json.dumps(payload)))
+    kind, severity = events[-1]
+    tx.execute("INSERT INTO alerts (id, satellite, sensor, severity, status, detector,"
+               " opened_t_s, updated_t_s, opened_sequence, peak_statistic, threshold, reason,"
+               " created_at, kind) VALUES (?, 'sat-1', 'sun_sensor', ?, ?, 'test', 60.0,"
+               " 70.0, 60, 40.0, 25.9, 'old', '2026-06-21T00:01:00Z', 'sensor')",
+               (alert_id, severity, "closed" if kind == "closed" else "open"))
+
+
+def test_a_store_of_version_8_gains_each_alerts_peak_from_its_events(db):
+    def version_8(tx):
+        _v8_alert(tx, "glint", [("opened", "CRITICAL"), ("updated", "WATCH"),
+                                ("closed", "WATCH")])
+        _v8_alert(tx, "rising", [("opened", "WARNING"), ("updated", "DISTRESS")])
+        # json.dumps writes NaN, which neither backend's JSON functions read
+        _v8_alert(tx, "nan", [("opened", "DISTRESS"), ("updated", "WARNING")],
+                  statistic=float("nan"))
+        _v8_alert(tx, "resumed", [("resumed", "WARNING")])
+        tx.execute("INSERT INTO alerts (id, satellite, sensor, severity, status, detector,"
+                   " opened_t_s, updated_t_s, opened_sequence, peak_statistic, threshold,"
+                   " reason, created_at) VALUES ('no-events', 'sat-2', 'magnetometer',"
+                   " 'WARNING', 'open', 'test', 1.0, 1.0, 1, 30.0, 25.9, 'old',"
+                   " '2026-01-01T00:00:00Z')")
+        # the tallies as schema 8 kept them, by current severity
+        tx.execute(f"INSERT INTO alert_tallies SELECT {', '.join(TALLY_COLUMNS_7)}, COUNT(*)"
+                   f" FROM alerts GROUP BY {', '.join(TALLY_COLUMNS_7)}")
+
+    _store_of_version(db, 8, version_8)
+    store = AlertStore(db, create=False)
+    assert store._backend.version() == SCHEMA_VERSION == 9
+    peaks = {a["id"]: (a["severity"], a["peak_severity"])
+             for a in store.alerts(limit=100)[0]}
+    assert peaks == {"glint": ("WATCH", "CRITICAL"), "rising": ("DISTRESS", "DISTRESS"),
+                     "nan": ("WARNING", "DISTRESS"), "resumed": ("WARNING", "WARNING"),
+                     "no-events": ("WARNING", "WARNING")}
+    # the tallies were made again with the peaks: counts and totals follow them
+    assert store.alert_counts() == {("CRITICAL", "closed"): 1, ("DISTRESS", "open"): 2,
+                                    ("WARNING", "open"): 2}
+    assert store.alerts(peak_severity="CRITICAL")[1] == 1
+    assert store.alerts(severity="CRITICAL")[1] == 0
+    assert store.alerts(peak_severity="DISTRESS", severity="WARNING")[1] == 1
+    store.record_event(event("nan", "updated", "CRITICAL", 500.0))
+    store.record_event(event("nan", "closed", "WATCH", 600.0))
+    assert store.alert("nan")["peak_severity"] == "CRITICAL"
+    assert store.alert_counts() == {("CRITICAL", "closed"): 2, ("DISTRESS", "open"): 1,
+                                    ("WARNING", "open"): 2}
     store.close()
 
 
@@ -356,7 +451,9 @@ def test_filters_pages_acknowledgements_and_order_are_the_same_on_both_backends(
     assert ids(since_t_s=120.0, until_t_s=180.0) == ["sat-1-2", "sat-2-1"]
     for filters in ({}, {"satellite": "sat-1"}, {"severity": "CRITICAL"}, {"status": "open"},
                     {"sensor": "magnetometer", "severity": "WARNING"}, {"model": "test"},
-                    {"status": "closed", "satellite": "sat-2"}, {"since_t_s": 100.0}):
+                    {"status": "closed", "satellite": "sat-2"}, {"since_t_s": 100.0},
+                    {"peak_severity": "CRITICAL"}, {"peak_severity": "WARNING"},
+                    {"peak_severity": "CRITICAL", "severity": "CRITICAL"}):
         # the tallies count what an alert is now, as the rows say
         items, total = store.alerts(**filters, limit=1000)
         assert total == len(items), filters

@@ -24,7 +24,7 @@ import httpx
 import pytest
 import uvicorn
 from prometheus_client.parser import text_string_to_metric_families
-from store_helpers import fill
+from store_helpers import event, fill
 from zenoh_helpers import until
 
 from fdir.api.app import create_app
@@ -429,6 +429,50 @@ def test_metrics_match_the_store_and_count_requests(db, tmp_path):
         assert not [k for k in m2 if k[0] == "fdir_api_requests_total"
                     and ("route", "/alerts/{alert_id}") in k[1]]
     store.close()
+
+
+def test_an_alert_paged_critical_then_lowered_is_found_and_counted_by_its_peak(db):
+    """fill's sat-1-2 opened CRITICAL; lowered to WATCH and closed, as the demo's sun
+    reflection is, it is no longer CRITICAL but reached it: the peak filter finds it, the
+    current-severity filter does not, and /metrics counts it as CRITICAL."""
+    store = AlertStore(db, create=False)
+    before = store.alert_counts()
+    for kind, severity, t_s in (("updated", "WATCH", 400.0), ("closed", "WATCH", 500.0)):
+        store.record_event(event("sat-1-2", kind, severity, t_s, sensor="magnetometer"))
+    store.close()
+    with serving(create_app(db, token=TOKEN)) as base:
+        def found(**params):
+            page = httpx.get(f"{base}/alerts", params=params)
+            assert page.status_code == 200, page.text
+            return page.json()["total"], [(a["id"], a["severity"], a["peak_severity"])
+                                          for a in page.json()["items"]]
+
+        lowered = ("sat-1-2", "WATCH", "CRITICAL")
+        assert found(peak_severity="CRITICAL") == (1, [lowered])
+        assert found(peak_severity="CRITICAL", status="closed", since_t_s=0.0) == \
+            (1, [lowered])
+        assert found(severity="CRITICAL") == (0, [])
+        assert found(severity="WATCH", satellite="sat-1") == (1, [lowered])
+        # the others never fell: their peak is what they are
+        assert all(a[1] == a[2] for a in found()[1] if a[0] != "sat-1-2")
+        assert httpx.get(f"{base}/alerts/sat-1-2").json()["peak_severity"] == "CRITICAL"
+        assert httpx.get(f"{base}/alerts", params={"peak_severity": "BAD"}).status_code == 422
+
+        m = _metrics(base)
+        alerts = {dict(labels)["severity"] + " " + dict(labels)["status"]: v
+                  for (name, labels), v in m.items() if name == "fdir_alerts" and v}
+        assert alerts == {"CRITICAL closed": 1, "WARNING closed": 1, "WATCH closed": 1,
+                          "DISTRESS open": 1}
+        assert before[("CRITICAL", "open")] == 1 and ("CRITICAL", "closed") not in before
+        text = httpx.get(f"{base}/metrics").text
+        assert "# HELP fdir_alerts Alerts in the store by status and by the worst severity" \
+            in text
+        spec = httpx.get(f"{base}/openapi.json").json()
+    parameters = {p["name"]: p for p in spec["paths"]["/alerts"]["get"]["parameters"]}
+    assert "worst severity" in parameters["peak_severity"]["description"]
+    assert "current severity" in parameters["severity"]["description"]
+    alert = spec["components"]["schemas"]["Alert"]
+    assert {"severity", "peak_severity"} <= set(alert["required"])
 
 
 def test_schemathesis_finds_no_server_error_and_no_undeclared_status(db):

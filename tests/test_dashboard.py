@@ -31,7 +31,7 @@ import pytest
 import uvicorn
 from cli_helpers import FDIR
 from playwright.sync_api import sync_playwright
-from store_helpers import fill
+from store_helpers import event, fill
 from test_api import TOKEN, serving
 from zenoh_helpers import until
 
@@ -250,6 +250,10 @@ def test_the_page_loads_its_views_with_no_console_error_nor_external_request(
     db = tmp_path / "alerts.db"
     store = AlertStore(db)
     fill(store)
+    # paged CRITICAL, lowered once its sensor was out, closed
+    for kind, severity, t_s in (("opened", "CRITICAL", 400.0), ("updated", "WATCH", 410.0),
+                                ("closed", "WATCH", 500.0)):
+        store.record_event(event("sat-1-3", kind, severity, t_s))
     registered(store)
     store.close()
     with serving(create_app(db, token=TOKEN)) as base:
@@ -274,6 +278,17 @@ def test_the_page_loads_its_views_with_no_console_error_nor_external_request(
             assert "exclude sun_sensor → ack · 42.0 ms" in page.inner_text(
                 '#timeline tr[data-alert-id="sat-1-2"]')
             assert "closed after 240 s" in page.inner_text('#timeline tr[data-alert-id="sat-1-1"]')
+            # the severity column: what an alert is now, and the worst it reached if worse,
+            # each with its own label and mark
+            lowered = page.locator('#timeline tr[data-alert-id="sat-1-3"] td').nth(1)
+            assert lowered.inner_text() == "WATCH (peak CRITICAL)"
+            assert lowered.locator(".sev.watch").count() == 1
+            assert lowered.locator(".peak .sev.critical").count() == 1
+            marks = lowered.locator(".sev").evaluate_all(
+                "badges => badges.map(b => getComputedStyle(b, '::before').content)")
+            assert marks == ['"◔"', '"■"']
+            kept = page.locator('#timeline tr[data-alert-id="sat-1-2"] td').nth(1)
+            assert kept.inner_text() == "CRITICAL" and kept.locator(".peak").count() == 0
 
             # a laptop's screen as well as a 1080p one: nothing wider than the window
             for viewport in ({"width": 1366, "height": 768}, VIEWPORT):

@@ -89,6 +89,18 @@ function age(seconds) {
 
 const utcTime = (iso) => (iso ? iso.replace("T", " ").replace(/(\.\d+)?Z$/, "") : "–");
 const severityRank = (s) => SEVERITIES.indexOf(s);
+const worse = (a, b) => (severityRank(b) > severityRank(a) ? b : a);
+
+// what an alert is now, and the worst it reached when that was worse: "WATCH (peak CRITICAL)",
+// each with its own label and mark
+function severityCell(alert) {
+  const peak = alert.peak_severity;
+  if (!peak || severityRank(peak) <= severityRank(alert.severity)) {
+    return el("td", {}, severityBadge(alert.severity));
+  }
+  return el("td", { "data-peak": peak }, severityBadge(alert.severity),
+    el("span", { class: "peak" }, " (peak ", severityBadge(peak), ")"));
+}
 
 // --- operator access ---------------------------------------------------------------------
 
@@ -221,7 +233,7 @@ function renderOpen() {
   const alerts = [...S.open.values()].sort((a, b) => severityRank(b.severity) - severityRank(a.severity)
     || (b.opened_t_s || 0) - (a.opened_t_s || 0));
   const rows = alerts.map((a) => el("tr", { "data-alert-id": a.id, class: a.fresh ? "fresh" : "" },
-    el("td", {}, severityBadge(a.severity)),
+    severityCell(a),
     el("td", { class: "mono", text: a.satellite }),
     el("td", { text: a.sensor }),
     el("td", { text: a.kind || "sensor" }),
@@ -317,7 +329,7 @@ function renderTimeline() {
   const alerts = [...S.timeline.values()].sort((a, b) => b.opened_t_s - a.opened_t_s);
   const rows = alerts.map((a) => el("tr", { "data-alert-id": a.id, class: a.fresh ? "fresh" : "" },
     el("td", { class: "mono", text: utcTime(a.opened_time) }),
-    el("td", {}, severityBadge(a.severity)),
+    severityCell(a),
     el("td", {}, a.sensor, a.kind && a.kind !== "sensor" ? el("div", { class: "muted", text: a.kind }) : null),
     el("td", {}, a.status === "open" ? el("strong", { text: "open" })
       : el("span", { title: a.close_reason || "" }, `closed after ${((a.closed_t_s ?? a.updated_t_s) - a.opened_t_s).toFixed(0)} s`)),
@@ -584,7 +596,9 @@ function onAlert(m) {
   else {
     const known = S.open.get(m.alert_id);
     S.open.set(m.alert_id, { ...(known || { acked: false }), id: m.alert_id, satellite: m.satellite,
-      sensor: m.sensor, kind, severity: m.severity, opened_time: known ? known.opened_time : m.time,
+      sensor: m.sensor, kind, severity: m.severity,
+      peak_severity: worse(known ? known.peak_severity : m.severity, m.severity),
+      opened_time: known ? known.opened_time : m.time,
       opened_t_s: known ? known.opened_t_s : m.t_s, reason: known ? known.reason : m.reason,
       status: "open", live: Date.now(), fresh: !known, shownAt: known ? known.shownAt : shownAt });
   }
@@ -592,10 +606,11 @@ function onAlert(m) {
     const row = S.timeline.get(m.alert_id);
     if (!row && (m.event === "opened" || m.event === "resumed")) {
       S.timeline.set(m.alert_id, { id: m.alert_id, satellite: m.satellite, sensor: m.sensor, kind,
-        severity: m.severity, status: "open", opened_time: m.time, opened_t_s: m.t_s,
+        severity: m.severity, peak_severity: m.severity, status: "open", opened_time: m.time, opened_t_s: m.t_s,
         updated_t_s: m.t_s, closed_t_s: null, reason: m.reason, acked: false, fresh: true });
     } else if (row) {
-      Object.assign(row, { severity: m.severity, status: m.status, updated_t_s: m.t_s,
+      Object.assign(row, { severity: m.severity, peak_severity: worse(row.peak_severity || row.severity, m.severity),
+        status: m.status, updated_t_s: m.t_s,
         closed_t_s: m.event === "closed" ? m.t_s : row.closed_t_s,
         close_reason: m.event === "closed" ? m.reason : row.close_reason });
     }
