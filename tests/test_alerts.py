@@ -18,7 +18,7 @@ from fdir import telemetry
 from fdir.models.baseline import Decision, InnovationChiSquare, chi2_quantile
 from fdir.service.alerts import AlertMachine, AlertPolicy, severity_of
 from fdir.service.exclusions import Exclusions
-from fdir.service.migrations import MIGRATIONS, TALLY_COLUMNS_7, AddColumn, statements
+from fdir.service.migrations import MIGRATIONS, AddColumn, statements
 from fdir.service.store import (SCHEMA_VERSION, AlertStore, BadStoreUrl, StoreMissing,
                                 StoreUnavailable)
 from fdir.service.store_backends import open_backend
@@ -351,8 +351,9 @@ def test_a_store_of_version_8_gains_each_alerts_peak_from_its_events(db):
                    " 'WARNING', 'open', 'test', 1.0, 1.0, 1, 30.0, 25.9, 'old',"
                    " '2026-01-01T00:00:00Z')")
         # the tallies as schema 8 kept them, by current severity
-        tx.execute(f"INSERT INTO alert_tallies SELECT {', '.join(TALLY_COLUMNS_7)}, COUNT(*)"
-                   f" FROM alerts GROUP BY {', '.join(TALLY_COLUMNS_7)}")
+        tallied = "satellite, sensor, severity, status, kind, detector"
+        tx.execute(f"INSERT INTO alert_tallies SELECT {tallied}, COUNT(*) FROM alerts"
+                   f" GROUP BY {tallied}")
 
     _store_of_version(db, 8, version_8)
     store = AlertStore(db, create=False)
