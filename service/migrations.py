@@ -47,18 +47,12 @@ class Migration:
     steps: tuple
 
 
-def _tallies_rebuilt(columns: tuple) -> tuple:
-    """The statements that count the alerts into the tallies again, by `columns`."""
-    return ("DELETE FROM alert_tallies",
-            f"INSERT INTO alert_tallies SELECT {', '.join(columns)}, COUNT(*) FROM alerts"
-            f" GROUP BY {', '.join(columns)}")
-
-
-# the tallies' columns as migration 7 made them, which a new store is still built through
-TALLY_COLUMNS_7 = ("satellite", "sensor", "severity", "status", "kind", "detector")
 TALLY_COLUMNS = ("satellite", "sensor", "severity", "peak_severity", "status", "kind",
                  "detector")
-TALLIES_REBUILT = _tallies_rebuilt(TALLY_COLUMNS)
+TALLIES_REBUILT = (
+    "DELETE FROM alert_tallies",
+    f"INSERT INTO alert_tallies SELECT {', '.join(TALLY_COLUMNS)}, COUNT(*) FROM alerts"
+    f" GROUP BY {', '.join(TALLY_COLUMNS)}")
 
 
 def _rank(expression: str) -> str:
@@ -169,7 +163,10 @@ MIGRATIONS = (
     )),
     # GET /alerts on a million alerts: a page walks one of these in its order (time, then
     # id) and reads the rows of its page only, and the count of matches without a time
-    # range sums the tallies (a few thousand rows at most) instead of counting the alerts
+    # range sums the tallies (a few thousand rows at most) instead of counting the alerts.
+    # Migration 9, which every store below 7 has next, makes the tallies again and counts
+    # the alerts into them: counting them here too would fail on a store whose tallies are
+    # already 9's (a file numbered lower than its tables)
     Migration(7, "indexes and tallies for alert queries", (
         "DROP INDEX IF EXISTS alerts_by_time",  # alerts_by_satellite has the id too
         "CREATE INDEX IF NOT EXISTS alerts_by_opened ON alerts (opened_t_s, id)",
@@ -190,7 +187,6 @@ MIGRATIONS = (
             status TEXT NOT NULL, kind TEXT NOT NULL, detector TEXT NOT NULL,
             n BIGINT NOT NULL,
             PRIMARY KEY (satellite, sensor, severity, status, kind, detector))""",
-        *_tallies_rebuilt(TALLY_COLUMNS_7),
     )),
     # N diagnosis shards share a store: each keeps its own counters (the readers sum them);
     # the counters saved before are the unsharded diagnosis's. Unlike the others this one
@@ -211,12 +207,12 @@ MIGRATIONS = (
     # from the current severity; the tallies gain the column, so the table is made again
     Migration(9, "alerts keep the worst severity they reached", (
         AddColumn("alerts", "peak_severity", "TEXT"),
-        "UPDATE alerts SET peak_severity = severity",
+        "UPDATE alerts SET peak_severity = severity WHERE peak_severity IS NULL",
         f"""UPDATE alerts SET peak_severity = {_named('reached.worst')}
             FROM (SELECT alert_id, MAX({_EVENT_RANK}) AS worst FROM alert_events
                   GROUP BY alert_id) AS reached
             WHERE reached.alert_id = alerts.id
-              AND reached.worst > {_rank('alerts.severity')}""",
+              AND reached.worst > {_rank('alerts.peak_severity')}""",
         "CREATE INDEX IF NOT EXISTS alerts_by_peak_severity ON alerts (peak_severity,"
         " opened_t_s, id)",
         "DROP TABLE alert_tallies",
