@@ -98,7 +98,7 @@ function severityCell(alert) {
   if (!peak || severityRank(peak) <= severityRank(alert.severity)) {
     return el("td", {}, severityBadge(alert.severity));
   }
-  return el("td", { "data-peak": peak }, severityBadge(alert.severity),
+  return el("td", {}, severityBadge(alert.severity),
     el("span", { class: "peak" }, " (peak ", severityBadge(peak), ")"));
 }
 
