@@ -223,6 +223,12 @@ MIGRATIONS = (
             PRIMARY KEY (satellite, sensor, severity, peak_severity, status, kind, detector))""",
         *TALLIES_REBUILT,
     )),
+    # GET /alerts/{id} reads the alert's events and commands: without these each lookup read
+    # every event and every command of the store
+    Migration(10, "an alert's events and commands found by its id", (
+        "CREATE INDEX IF NOT EXISTS alert_events_by_alert ON alert_events (alert_id, t_s)",
+        "CREATE INDEX IF NOT EXISTS commands_by_alert ON commands (alert_id, issued_at)",
+    )),
 )
 SCHEMA_VERSION = MIGRATIONS[-1].version
 

@@ -357,7 +357,7 @@ def test_a_store_of_version_8_gains_each_alerts_peak_from_its_events(db):
 
     _store_of_version(db, 8, version_8)
     store = AlertStore(db, create=False)
-    assert store._backend.version() == SCHEMA_VERSION == 9
+    assert store._backend.version() == SCHEMA_VERSION == 10
     peaks = {a["id"]: (a["severity"], a["peak_severity"])
              for a in store.alerts(limit=100)[0]}
     assert peaks == {"glint": ("WATCH", "CRITICAL"), "rising": ("DISTRESS", "DISTRESS"),
@@ -565,3 +565,16 @@ def test_a_tie_isolates_the_first_sensor_in_every_process():
                                check=True, env={**os.environ, "PYTHONHASHSEED": str(seed)}
                                ).stdout.strip() for seed in range(12)}
     assert isolated == {expected}
+
+
+def test_an_alerts_events_and_commands_are_read_through_an_index(tmp_path):
+    """GET /alerts/{id}'s queries (AlertStore.alert) search the events and the commands by
+    the alert's id instead of reading every row (SQLite's own query plan)."""
+    store = AlertStore(tmp_path / "alerts.db")
+    store.close()
+    db = sqlite3.connect(tmp_path / "alerts.db")
+    for query in ("SELECT payload FROM alert_events WHERE alert_id = ? ORDER BY t_s, rowid",
+                  "SELECT * FROM commands WHERE alert_id = ? ORDER BY issued_at"):
+        plan = " ".join(row[-1] for row in db.execute(f"EXPLAIN QUERY PLAN {query}", ("a",)))
+        assert "USING INDEX" in plan and "SCAN" not in plan.replace("USING INDEX", ""), plan
+    db.close()
