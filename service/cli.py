@@ -1035,10 +1035,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "report resumes", formatter_class=_Formatter)
     experiments.add_argument("--out", default="docs/reports/experiments",
                              help="folder the report, its figures and its cache are written to")
-    experiments.add_argument("--orbits", type=_POSITIVE_FLOAT, default=10.0,
+    experiments.add_argument("--orbits", type=_POSITIVE_FLOAT, default=30.0,
                              help="length of the recovery passes without a learned model in "
                                   "orbits (> 0)")
-    experiments.add_argument("--learned-orbits", type=_POSITIVE_FLOAT, default=2.0,
+    experiments.add_argument("--learned-orbits", type=_POSITIVE_FLOAT, default=5.0,
                              help="length of the passes with a learned model or the "
                                   "degraded oracle in the loop in orbits (> 0)")
     experiments.add_argument("--seeds", type=_POSITIVE_INT, default=2,

@@ -73,8 +73,8 @@ REGENERATE = "fdir report experiments --out docs/reports/experiments --jobs 2"
 
 @dataclass(frozen=True)
 class Config:
-    orbits: float = 10.0
-    learned_orbits: float = 2.0
+    orbits: float = 30.0
+    learned_orbits: float = 5.0
     seeds: int = 2
     train_orbits: float = 1.0
     features_orbits: float = 2.0
