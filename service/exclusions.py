@@ -95,6 +95,9 @@ class Exclusions:
                 now = now or posix(estimate["time"])
                 if pending.status == "no_reply":
                     if now < pending.expires_at:
+                        # sent again, and awaited again: the samples decided before its
+                        # answer (a sender thread waits on it) must not send it once more each
+                        pending.status = None
                         commands.append(pending.command)
                         continue
                 elif now - pending.sent_at < self.retry_after_s:

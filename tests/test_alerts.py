@@ -154,6 +154,8 @@ def test_reconciler_sends_what_differs_retries_renews_and_restores_only_what_is_
     x.on_reply(first, None)  # no reply: the same command again, same id
     [again] = x.reconcile(_estimate(1), want, "v")
     assert again["command_id"] == first["command_id"]
+    # the retry is awaited: a sample decided before its answer does not send it once more
+    assert x.reconcile(_estimate(1.5), want, "v") == []
     x.on_reply(again, {"status": "refused"})
     assert x.reconcile(_estimate(2), want, "v") == []  # refused: wait retry_after_s
     [retry] = x.reconcile(_estimate(7), want, "v")
