@@ -266,12 +266,19 @@ class DiagnoseService:
 
     def _send(self, command: dict):
         """One command: the query, then its reply (or its absence) processed."""
-        if self.store is not None:
-            self.store.record_command(command)
         key = telemetry.key(command["satellite"], "command/exclude")
-        asked = time.monotonic()
-        reply = self.bus.request(key, command, self.command_timeout_s)
-        waited_s = time.monotonic() - asked
+        try:
+            if self.store is not None:
+                self.store.record_command(command)
+            asked = time.monotonic()
+            reply = self.bus.request(key, command, self.command_timeout_s)
+            waited_s = time.monotonic() - asked
+        except Exception:
+            # taken as unanswered, so that the reconciler sends it again: otherwise it would
+            # wait for an answer that never comes, and the sensor would stay as it is
+            with self.lock:
+                self.pipeline.on_reply(command, None)
+            raise
         status = "no_reply" if reply is None else reply["status"]
         if reply is not None:
             reason = reply["reason"]
@@ -324,9 +331,9 @@ class DiagnoseService:
             self.store.write_health(self.health_component, self.health(now))
 
     def log_counters(self):
-        dropped = Counter(self.pipeline.dropped) + Counter(self.bus.dropped)
+        dropped = Counter(dict(self.pipeline.dropped)) + Counter(dict(self.bus.dropped))
         self._rate_log.maybe(self.pipeline.samples, "dropped {}, commands {}, alerts open {}".format(
-            counts(dropped), counts(self.replies),
+            counts(dropped), counts(dict(self.replies)),
             # snapshots: the dispatcher thread adds satellites while this (main) thread counts
             sum(len(s.machine.open) for s in list(self.pipeline.satellites.values()))
             + sum(len(s.open) for s in list(self.watch.streams.values()))))
@@ -354,10 +361,11 @@ class DiagnoseService:
                 "counters": self.counters()}
 
     def counters(self) -> dict:
+        # copies first (one C call each): the sender's and the bus's threads add keys
         out = {"samples": self.pipeline.samples}
-        out.update({f"dropped_{k}": v for k, v in self.pipeline.dropped.items()})
-        out.update({f"dropped_{k}": v for k, v in self.bus.dropped.items()})
-        out.update({f"commands_{k}": v for k, v in self.replies.items()})
+        out.update({f"dropped_{k}": v for k, v in dict(self.pipeline.dropped).items()})
+        out.update({f"dropped_{k}": v for k, v in dict(self.bus.dropped).items()})
+        out.update({f"commands_{k}": v for k, v in dict(self.replies).items()})
         return out
 
     def save_counters(self):

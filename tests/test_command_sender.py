@@ -240,3 +240,36 @@ def test_a_command_nobody_serves_says_so_rather_than_a_timeout(tmp_path):
     store.close()
     assert status == "no_reply"
     assert reason.startswith("no estimator answers " + telemetry.key("sat-c", "command/exclude"))
+
+
+def test_a_command_that_could_not_be_sent_is_sent_again(tmp_path):
+    """A query that fails (here the in-memory estimator's handler raises, once) is taken as
+    no reply, so the next sample sends the exclusion again instead of waiting for an answer
+    to a query that never went through."""
+    from fdir.service.bus import InMemoryBus
+
+    bus = InMemoryBus()
+    asked = []
+
+    def estimator(key, command, _):
+        asked.append(command["command_id"])
+        if len(asked) == 1:
+            raise RuntimeError("the estimator's handler failed")
+        return {"command_id": command["command_id"], "session": "est", "status": "ack",
+                "reason": "test", "excluded": [command["sensor"]], "leases": {},
+                "recovery": ""}
+
+    bus.serve(telemetry.key("sat-d", "command/exclude"), estimator)
+    store = AlertStore(tmp_path / "alerts.db")
+    diagnose = DiagnoseService(bus, store, measure_latency=False)
+    try:
+        for k in range(3):  # the alert opens at sample 1, whose command fails
+            bus.publish(telemetry.key("sat-d", "estimate"),
+                        estimate("sat-d", k, "est", "sat", "sun_sensor"))
+        pending = diagnose.pipeline.satellites["sat-d"].exclusions.pending["sun_sensor"]
+        assert len(asked) == 2 and asked[0] == asked[1] == pending.command["command_id"]
+        assert [(c["reply_status"]) for c in store.commands()] == ["ack"]
+        assert pending.status == "ack"
+    finally:
+        diagnose.close()
+        store.close()
