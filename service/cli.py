@@ -185,6 +185,7 @@ def _simulate(args) -> int:
         # written while it is simulated, on the other core
         writer = RunWriterThread(args.out, scenario.satellite_id, scenario.epoch,
                                  scenario.run.seed)
+    finished = False
     try:
         with tqdm(total=sim.n_steps, unit="step", desc=desc, disable=args.quiet) as bar:
             def progress(done, total):
@@ -200,9 +201,12 @@ def _simulate(args) -> int:
                 result = fly(scenario, args.fdir, args.recovery, duration_s=duration,
                              progress=progress)
                 records, summary = result.records, result.summary
+        finished = True
     finally:
-        if writer is not None:
+        if writer is not None and finished:
             writer.close()
+        elif writer is not None:
+            writer.abort()
     summary["compile_seconds"] = compiled["seconds"]
     if args.out and writer is None:
         from .mcap_io import write_run
@@ -629,6 +633,7 @@ def _demo(args) -> int:
 
     if args.port:  # refused before any process starts, as `fdir api` refuses it
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as `fdir api` binds
             try:
                 probe.bind(("127.0.0.1", args.port))
             except OSError as exc:

@@ -133,7 +133,11 @@ class RunWriterThread:
 
     def __init__(self, path: str | Path, satellite: str, epoch: datetime, seed: int = 0,
                  progress: Callable[[int], None] | None = None):
-        self._run_file = RunFile(path, satellite, epoch, seed)
+        # written as PATH.part and renamed at the end: a run that fails leaves no file that
+        # looks whole, and a file already at PATH stays until the new one is complete
+        self.path = Path(path)
+        self._part = self.path.with_name(self.path.name + ".part")
+        self._run_file = RunFile(self._part, satellite, epoch, seed)
         self._progress = progress
         self._records, self._done, self._final = None, 0, False
         self._error: BaseException | None = None
@@ -142,6 +146,8 @@ class RunWriterThread:
         self._thread.start()
 
     def advance(self, records, done: int):
+        if self._error is not None:  # the simulation need not fly on for a file not written
+            raise self._error
         with self._cond:
             self._records, self._done = records, done
             self._cond.notify()
@@ -166,15 +172,27 @@ class RunWriterThread:
             self._error = exc
 
     def close(self) -> int:
-        """Write what is left, finish the file; the number of messages written."""
+        """Write what is left, finish the file, put it at its path; the number of messages
+        written."""
         with self._cond:
             self._final = True
             self._cond.notify()
         self._thread.join()
-        self._run_file.close(failed=self._error is not None)
         if self._error is not None:
+            self.abort()
             raise self._error
+        self._run_file.close()
+        self._part.replace(self.path)
         return self._run_file.steps * len(telemetry.KINDS)
+
+    def abort(self):
+        """Stop without a file: what was written is removed (a run that failed)."""
+        with self._cond:
+            self._final = True
+            self._cond.notify()
+        self._thread.join()
+        self._run_file.close(failed=True)
+        self._part.unlink(missing_ok=True)
 
 
 def read_messages(path: str | Path, log_time_order: bool = True) \

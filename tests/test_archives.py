@@ -193,3 +193,24 @@ def test_an_uncompressed_archive_reads_replays_and_diagnoses_as_the_new_one(run,
         assert done.returncode == 0, done.stderr
         assert "1200 messages replayed" in done.stdout
     assert summaries[0] == summaries[1] and summaries[0]["samples"] == 300
+
+
+def test_a_run_that_fails_leaves_no_file_and_the_one_before_in_place(tmp_path):
+    """Stopped part way (the simulation raising, as Ctrl-C does), the writer leaves nothing at
+    its path that looks whole, and a file already there is untouched."""
+    scenario = load(EXAMPLES / "combined.toml")
+    out = tmp_path / "pass.mcap"
+    out.write_bytes(b"the earlier recording")
+    writer = RunWriterThread(out, scenario.satellite_id, scenario.epoch, 7)
+
+    def on_block(records, done):
+        writer.advance(records, done)
+        if done >= 2 * CHUNK_STEPS:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        Simulation(scenario, duration_s=4 * CHUNK_STEPS).run(block=CHUNK_STEPS,
+                                                             on_block=on_block)
+    writer.abort()
+    assert out.read_bytes() == b"the earlier recording"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pass.mcap"]
