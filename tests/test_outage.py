@@ -123,7 +123,13 @@ def test_a_5_s_outage_shows_up_within_5_s_and_clears(loop, name):
         time.sleep(max(0.0, OUTAGE_S - seen))
     finally:
         procs[name].send_signal(signal.SIGCONT)
-    until(lambda: _healthy(base) and not _open_operational(base), 15, "recovered")
+    try:
+        until(lambda: _healthy(base) and not _open_operational(base), 15, "recovered")
+    except AssertionError as failed:  # what kept it from recovering, for the next look
+        status, body = _get(f"{base}/health")
+        raise AssertionError(f"{failed}: /health {status}, problems {body.get('problems')}, "
+                             f"satellites {sorted(body.get('satellites', {}))}; open "
+                             f"operational alerts {_open_operational(base)}") from None
     _, body = _get(f"{base}/alerts?satellite={SATELLITE}&limit=1000")
     new = [a for a in body["items"] if a["id"] not in before]
     expected = "diagnose" if name == "diagnose" else "telemetry"
