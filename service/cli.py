@@ -185,7 +185,6 @@ def _simulate(args) -> int:
         # written while it is simulated, on the other core
         writer = RunWriterThread(args.out, scenario.satellite_id, scenario.epoch,
                                  scenario.run.seed)
-    finished = False
     try:
         with tqdm(total=sim.n_steps, unit="step", desc=desc, disable=args.quiet) as bar:
             def progress(done, total):
@@ -201,12 +200,12 @@ def _simulate(args) -> int:
                 result = fly(scenario, args.fdir, args.recovery, duration_s=duration,
                              progress=progress)
                 records, summary = result.records, result.summary
-        finished = True
-    finally:
-        if writer is not None and finished:
-            writer.close()
-        elif writer is not None:
+    except BaseException:  # Ctrl-C included: no file that looks whole
+        if writer is not None:
             writer.abort()
+        raise
+    if writer is not None:
+        writer.close()
     summary["compile_seconds"] = compiled["seconds"]
     if args.out and writer is None:
         from .mcap_io import write_run
@@ -475,9 +474,23 @@ def _diagnose_summary(pipeline, events, commands) -> dict:
             "events": events, "commands": len(commands)}
 
 
-def _api(args) -> int:
+def _listening(host: str, port: int):
+    """A TCP socket bound to host:port and listening; a port in use is one line (UsageError)."""
     import socket
 
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+        sock.listen(2048)
+    except OSError as exc:
+        sock.close()
+        raise UsageError(f"cannot listen on {host}:{port}: {exc.strerror}; "
+                         "give another --port (0 picks a free one)") from exc
+    return sock
+
+
+def _api(args) -> int:
     import uvicorn
 
     from fdir.api.app import create_app
@@ -489,15 +502,7 @@ def _api(args) -> int:
     # bound and listening here, so that a port in use is one line, --port 0 gets its real
     # port logged, and the URL logged takes connections from then on (they wait in the
     # backlog until the server accepts)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    try:
-        sock.bind((args.host, args.port))
-        sock.listen(2048)
-    except OSError as exc:
-        sock.close()
-        raise UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}; "
-                         "give another --port (0 picks a free one)") from exc
+    sock = _listening(args.host, args.port)
     port = sock.getsockname()[1]
     url = f"http://{args.host}:{port}"
     version = logs.package_version()
@@ -551,7 +556,7 @@ def _router(args) -> int:
         except zenoh.ZError as exc:
             why = ("VALUE is not JSON5" if "Json5Err" in str(exc) else
                    f"no key {path} in a Zenoh config" if "unknown key" in str(exc) else
-                   str(exc).split(" at /")[0])
+                   zenoh_io.reason(exc))
             raise UsageError(f"--cfg {setting}: {why}; give KEY:VALUE with VALUE in JSON5, "
                              "e.g. --cfg 'transport/auth/usrpwd/dictionary_file:"
                              "\"/run/credentials.txt\"'") from None
@@ -624,21 +629,13 @@ def _replay(args) -> int:
 
 
 def _demo(args) -> int:
-    import socket
-
     from fdir.simulator.scenario import load
     from fdir.simulator.simulation import Simulation, closed_loop_block
 
     from .demo import DEFAULT_SCENARIO, run_demo
 
     if args.port:  # refused before any process starts, as `fdir api` refuses it
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as `fdir api` binds
-            try:
-                probe.bind(("127.0.0.1", args.port))
-            except OSError as exc:
-                raise UsageError(f"cannot listen on 127.0.0.1:{args.port}: {exc.strerror}; "
-                                 "give another --port (0 picks a free one)") from exc
+        _listening("127.0.0.1", args.port).close()
     # compiled (or loaded) here, where the message reaches the terminal, before the processes
     # start: they then load the kernels from the cache rather than each compile them at once,
     # with the message in their log only

@@ -171,13 +171,17 @@ class RunWriterThread:
         except BaseException as exc:  # raised again on the caller's thread, by close
             self._error = exc
 
-    def close(self) -> int:
-        """Write what is left, finish the file, put it at its path; the number of messages
-        written."""
+    def _stop(self):
+        """Until the thread has written what it was handed, and ended."""
         with self._cond:
             self._final = True
             self._cond.notify()
         self._thread.join()
+
+    def close(self) -> int:
+        """Write what is left, finish the file, put it at its path; the number of messages
+        written."""
+        self._stop()
         if self._error is not None:
             self.abort()
             raise self._error
@@ -187,10 +191,7 @@ class RunWriterThread:
 
     def abort(self):
         """Stop without a file: what was written is removed (a run that failed)."""
-        with self._cond:
-            self._final = True
-            self._cond.notify()
-        self._thread.join()
+        self._stop()
         self._run_file.close(failed=True)
         self._part.unlink(missing_ok=True)
 

@@ -45,7 +45,7 @@ def config(listen: list[str] | None = None, connect: list[str] | None = None,
         try:
             c = zenoh.Config.from_file(str(config_file))
         except (zenoh.ZError, OSError) as exc:
-            why = str(exc).split(" at /")[0]  # the rest is the library's source location
+            why = reason(exc)
             raise ConfigError(f"cannot load Zenoh config {config_file}: {why}") from None
     c.insert_json5("mode", json.dumps(mode))
     for option, endpoints in (("listen", listen), ("connect", connect)):
@@ -53,11 +53,11 @@ def config(listen: list[str] | None = None, connect: list[str] | None = None,
             try:
                 c.insert_json5(f"{option}/endpoints", json.dumps(list(endpoints or [])))
             except zenoh.ZError as exc:
-                raise ConfigError(f"--{option} {' '.join(endpoints)}: {_why(exc)}") from None
+                raise ConfigError(f"--{option} {' '.join(endpoints)}: {reason(exc)}") from None
     return c
 
 
-def _why(exc: Exception) -> str:
+def reason(exc: Exception) -> str:
     """A Zenoh error's message without the library's wrapping and its source location."""
     text = str(exc).split(" at /")[0]
     match = re.search(r'msg: "(.*?)(?:"|$)', text)
@@ -69,7 +69,7 @@ def open_configured(c: zenoh.Config, listen=None) -> zenoh.Session:
     try:
         return zenoh.open(c)
     except zenoh.ZError as exc:
-        why = _why(exc)
+        why = reason(exc)
         if "TCP listener" in why or "Address already in use" in why:
             where = " ".join(listen or []) or "the configured endpoints"
             if "Address already in use" in why:
