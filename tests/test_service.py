@@ -135,7 +135,17 @@ def test_offline_diagnosis_of_the_recorded_pass_gives_the_live_alerts(demo, tmp_
     store.close()
     key = lambda e: (e["source"]["sequence"], e["sensor"], e["event"], e["severity"])  # noqa: E731
     assert [key(e) for e in offline["events"]] == [key(e) for e in live]
-    assert offline["alerts_opened"] >= 1 and offline["dropped"] == {}
+    # A watermark late under load makes the satellite publish the step again (lock-step
+    # resend), the estimator repeat its estimate, and the recorder keep both: those repeats,
+    # and nothing else, are dropped
+    seen, repeats = set(), 0
+    for topic, _, payload, _ in read_messages(work / "pass.mcap"):
+        if topic.endswith("/estimate"):
+            m = json.loads(payload)
+            repeats += (m["session"], m["sequence"]) in seen
+            seen.add((m["session"], m["sequence"]))
+    assert offline["alerts_opened"] >= 1
+    assert offline["dropped"] == ({"duplicate": repeats} if repeats else {})
 
 
 def test_api_over_the_real_sqlite_file(demo):
