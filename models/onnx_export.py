@@ -7,6 +7,7 @@ comparison (scikit-learn's trees do so themselves), and scores agree to float32 
 
 from __future__ import annotations
 
+import copy
 import warnings
 
 import numpy as np
@@ -16,19 +17,35 @@ _OPSET = 17
 
 def to_onnx(estimator, n_features: int) -> bytes:
     """The serialised ONNX graph of a fitted estimator with one float input `X` (n, f);
-    classifiers return probabilities as a tensor (no ZipMap)."""
+    classifiers return probabilities as a tensor (no ZipMap). The same fitted estimator gives
+    the same bytes."""
     from skl2onnx import convert_sklearn
     from skl2onnx.common.data_types import FloatTensorType
 
+    estimator = _without_bootstrap_indices(estimator)
     final = estimator.steps[-1][1] if hasattr(estimator, "steps") else estimator
     options = {id(final): {"zipmap": False}} if hasattr(final, "classes_") else None
     with warnings.catch_warnings():
         # the converter reads SVC's deprecated probA_/probB_ even without probabilities
         warnings.simplefilter("ignore", FutureWarning)
-        model = convert_sklearn(estimator,
+        # named, not skl2onnx's random graph name: the same model gives the same bytes
+        model = convert_sklearn(estimator, name=type(final).__name__,
                                 initial_types=[("X", FloatTensorType([None, n_features]))],
                                 target_opset={"": _OPSET, "ai.onnx.ml": 3}, options=options)
     return model.SerializeToString()
+
+
+def _without_bootstrap_indices(estimator):
+    """The estimator, or for a bagged forest a shallow copy of it marked as not bootstrapped.
+    skl2onnx walks a model's attributes with dir(), which evaluates a forest's
+    `estimators_samples_`: every tree's bootstrap draw made again, weighted by the class
+    weights (about 12 s per walk for 50 trees on 400 000 rows here, two walks a conversion).
+    Unbootstrapped, the property is a range; the converter reads the fitted trees only, so the
+    graph is the same (tested)."""
+    if getattr(estimator, "bootstrap", False) and hasattr(estimator, "estimators_"):
+        estimator = copy.copy(estimator)
+        estimator.bootstrap = False
+    return estimator
 
 
 class OnnxModel:

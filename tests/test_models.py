@@ -244,6 +244,26 @@ def test_bundle_predicts_through_onnxruntime_as_the_fitted_models(detector, isol
         card["libraries"])
 
 
+def test_a_forest_converts_to_the_graph_of_the_forest_itself(tables):
+    """to_onnx converts a bootstrapped forest through an unbootstrapped copy (skl2onnx would
+    otherwise draw every tree's bootstrap sample again): the same graph, the forest untouched;
+    and the same model converts to the same bytes."""
+    from skl2onnx import convert_sklearn
+    from skl2onnx.common.data_types import FloatTensorType
+
+    from fdir.models.onnx_export import _OPSET, to_onnx
+
+    X = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
+    y = np.concatenate([tables["nominal"][0], tables["anomalous"][0]])
+    forest = ISOLATORS["random-forest"](n_estimators=5)._make().fit(X, y)
+    direct = convert_sklearn(forest, name="RandomForestClassifier", initial_types=[("X", FloatTensorType([None, X.shape[1]]))],
+                             target_opset={"": _OPSET, "ai.onnx.ml": 3},
+                             options={id(forest): {"zipmap": False}})
+    assert to_onnx(forest, X.shape[1]) == direct.SerializeToString() == to_onnx(forest,
+                                                                                X.shape[1])
+    assert forest.bootstrap and len(forest.estimators_samples_) == 5
+
+
 def test_a_changed_bundle_is_refused(fitted, tables, tmp_path):
     X_train = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
     y = np.concatenate([tables["nominal"][0], tables["anomalous"][0]])
