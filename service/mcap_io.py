@@ -5,13 +5,19 @@ opens the files as they are. Any MCAP file reads the same whatever its chunks' c
 
 from __future__ import annotations
 
+import struct
 import threading
 from datetime import datetime
+from io import BytesIO
 from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
 from fdir import telemetry
@@ -209,6 +215,9 @@ def read_messages(path: str | Path, log_time_order: bool = True) \
         # the reader's errors (mcap's own, and struct or decompression errors of a corrupt
         # chunk) are all about the file's bytes, never about the caller's code
         try:
+            if not log_time_order:
+                yield from _in_file_order(stream)
+                return
             reader = make_reader(stream)
             messages = reader.iter_messages(log_time_order=log_time_order)
             for schema, channel, message in messages:
@@ -217,6 +226,45 @@ def read_messages(path: str | Path, log_time_order: bool = True) \
             reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
             raise McapError(f"{path} is not a readable MCAP file ({' '.join(reason.split())}); "
                             "an empty, truncated or unfinished recording?") from exc
+
+
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _in_file_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
+    """read_messages in the file's order: the records read front to back, each chunk's
+    message records cut out with struct rather than one record object each (the mcap
+    library's way, about half the time a dataset pass takes to read)."""
+    schemas, channels = {}, {}
+
+    def take(record):
+        if isinstance(record, Schema):
+            schemas[record.id] = record.name
+        elif isinstance(record, Channel):
+            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+
+    for record in StreamReader(stream, emit_chunks=True).records:
+        if isinstance(record, Chunk):
+            data_stream, end = get_chunk_data_stream(record)
+            data = data_stream.read(end)
+            offset = 0
+            while offset < end:
+                opcode, length = _RECORD_HEAD.unpack_from(data, offset)
+                body = offset + _RECORD_HEAD.size
+                offset = body + length
+                if opcode == Opcode.MESSAGE:
+                    channel, _, log_time, _ = _MESSAGE_HEAD.unpack_from(data, body)
+                    topic, schema = channels[channel]
+                    yield topic, schema, data[body + _MESSAGE_HEAD.size:offset], log_time
+                elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                    record_stream = ReadDataStream(BytesIO(data[body:offset]))
+                    take((Schema if opcode == Opcode.SCHEMA else Channel).read(record_stream))
+        elif isinstance(record, Message):
+            topic, schema = channels[record.channel_id]
+            yield topic, schema, record.data, record.log_time
+        else:
+            take(record)
 
 
 def scan(path: str | Path) -> dict[str, int]:

@@ -17,7 +17,8 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from fdir import telemetry
-from fdir.service.mcap_io import CHUNK_STEPS, RunWriterThread, read_messages, write_run
+from fdir.service.mcap_io import (CHUNK_STEPS, McapError, RunWriterThread, read_messages,
+                                  write_run)
 from fdir.service.messages import step_messages
 from fdir.service.passes import read_pass
 from fdir.simulator.scenario import load
@@ -214,3 +215,42 @@ def test_a_run_that_fails_leaves_no_file_and_the_one_before_in_place(tmp_path):
     writer.abort()
     assert out.read_bytes() == b"the earlier recording"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pass.mcap"]
+
+
+@pytest.mark.parametrize("layout", ["bulk", "zstd", "lz4", "none", "unchunked"])
+def test_reading_in_file_order_gives_what_the_mcap_library_reads(run, tmp_path, layout):
+    """read_messages(log_time_order=False) cuts the chunks' message records out itself: the
+    same (topic, schema, payload, log time) as the mcap library's reader, in the same order,
+    whoever wrote the file and however its chunks are compressed; a truncated file is an
+    McapError, as with the library."""
+    scenario, records = run
+    short = dataclasses.replace(records, **{f.name: getattr(records, f.name)[:200]
+                                            for f in dataclasses.fields(records)
+                                            if isinstance(getattr(records, f.name), np.ndarray)})
+    path = tmp_path / "pass.mcap"
+    if layout == "bulk":
+        write_run(path, short, scenario.satellite_id, scenario.epoch, 7)
+    elif layout == "unchunked":
+        with open(path, "wb") as stream:
+            writer = Writer(stream, use_chunking=False)
+            writer.start()
+            schema = writer.register_schema(name="s", encoding="jsonschema", data=b"{}")
+            first = writer.register_channel(topic="a", message_encoding="json", schema_id=schema)
+            bare = writer.register_channel(topic="b", message_encoding="json", schema_id=0)
+            for i in range(50):
+                writer.add_message(first if i % 3 else bare, log_time=10 * i, data=b"%d" % i,
+                                   publish_time=10 * i)
+            writer.finish()
+    else:
+        _per_message_file(path, short, scenario.satellite_id, scenario.epoch, 7,
+                          CompressionType[layout.upper()])
+    with open(path, "rb") as stream:
+        expected = [(channel.topic, schema.name if schema else "", message.data,
+                     message.log_time)
+                    for schema, channel, message in
+                    make_reader(stream).iter_messages(log_time_order=False)]
+    assert list(read_messages(path, log_time_order=False)) == expected and len(expected) >= 50
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:len(path.read_bytes()) // 2])
+    with pytest.raises(McapError):
+        list(read_messages(cut, log_time_order=False))
