@@ -31,6 +31,7 @@ the first in SENSORS order).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -74,8 +75,11 @@ def _lower_gamma_regularized(a: float, x: float) -> float:
     return 1.0 - math.exp(log_front) * h
 
 
+@functools.lru_cache(maxsize=64)
 def chi2_quantile(probability: float, dof: int) -> float:
-    """Inverse of the chi-square CDF P(dof/2, x/2) by bisection."""
+    """Inverse of the chi-square CDF P(dof/2, x/2) by bisection. Remembered: every
+    satellite's detector asks for the same few (about 5 ms each), and a fleet's first samples
+    would wait for a thousand of them."""
     if not 0.0 < probability < 1.0:
         raise ValueError("probability must be in (0, 1)")
     lo, hi = 0.0, dof + 100.0 * math.sqrt(2.0 * dof) + 100.0
