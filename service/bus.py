@@ -56,7 +56,11 @@ class Bus(Protocol):
     def prepare(self, keys) -> None:
         """Get ready to publish on `keys` (before a fleet's first step)."""
 
-    def subscribe(self, key_expr: str, handler: Handler) -> Handle: ...
+    def subscribe(self, key_expr: str, handler: Handler,
+                  accept: Callable[[str], bool] | None = None) -> Handle:
+        """handler(key, message) for every message on a matching key; with `accept`, only
+        for the keys it accepts, judged on arrival before the message is decoded (a shard
+        skips the other shards' satellites at no cost)."""
 
     def serve(self, key_expr: str, server: Server) -> Handle: ...
 
@@ -130,8 +134,15 @@ class InMemoryBus:
     def prepare(self, keys) -> None:
         pass  # nothing is declared in memory
 
-    def subscribe(self, key_expr: str, handler: Handler) -> _Entry:
-        return _Entry(self._subscribers, key_expr, handler, self._changed)
+    def subscribe(self, key_expr: str, handler: Handler,
+                  accept: Callable[[str], bool] | None = None) -> _Entry:
+        if accept is not None:
+            def target(key: str, message: dict, handler=handler):
+                if accept(key):
+                    handler(key, message)
+        else:
+            target = handler
+        return _Entry(self._subscribers, key_expr, target, self._changed)
 
     def serve(self, key_expr: str, server: Server) -> _Entry:
         return _Entry(self._servers, key_expr, server, self._changed)

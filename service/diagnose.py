@@ -109,16 +109,24 @@ class DiagnoseService:
                 bus.watch_alive(token_key("*"), self._on_shard_token)]
         elif store is not None:
             self._take_over(store.open_alerts())
-        self._handles += [bus.subscribe(telemetry.all_satellites("estimate"), self.on_estimate)]
-        self._handles += [bus.subscribe(telemetry.all_satellites(kind), self.on_message)
+        # a shard skips the others' satellites before their messages are decoded; what it
+        # takes is judged again under the lock (the members may change in between)
+        accept = None if shard is None else self._serves
+        self._handles += [bus.subscribe(telemetry.all_satellites("estimate"), self.on_estimate,
+                                        accept)]
+        self._handles += [bus.subscribe(telemetry.all_satellites(kind), self.on_message, accept)
                           for kind in self.pipeline.needs if kind != "estimate"]
         if measure_latency:
             self._handles.append(bus.subscribe(telemetry.all_satellites("sensors"),
-                                               self._on_sensors))
+                                               self._on_sensors, accept))
         self._handles += [
             bus.watch_alive(telemetry.liveliness_key("*", "*"), self._on_satellite_alive),
             bus.watch_alive(telemetry.process_liveliness_key("*", "*"), self._on_process_alive),
             bus.declare_alive(telemetry.process_liveliness_key("diagnose", self.session))]
+
+    def _serves(self, key: str) -> bool:
+        """Sharded: is the satellite of `key` this worker's under the members now?"""
+        return self.membership.owns(key.split("/")[2])
 
     def _take_over(self, open_alerts: list[dict]):
         """Sensor alerts a previous diagnosis left open are resumed; its operational alerts
@@ -177,6 +185,10 @@ class DiagnoseService:
         parts = key.split("/")
         satellite, role = parts[2], parts[4]
         log.info("%s %s %s", satellite, role, "alive" if alive else "gone")
+        if alive:
+            # declared now, before its samples: declared on a fleet's first samples, the
+            # publishers held them back by seconds
+            self.bus.prepare([telemetry.key(satellite, kind) for kind in ("diagnosed", "alerts")])
         with self.lock:
             events = self.watch.liveliness(satellite, role, alive, self.clock())
         self._emit(events)

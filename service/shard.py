@@ -80,8 +80,9 @@ class Membership:
         self.takeover_s = takeover_s
         self.sessions: dict[int, set[str]] = {j: set() for j in range(1, shard.count + 1)}
         self.absent_since_s = {j: now_s for j in self.sessions if j != shard.index}
-        self._members = frozenset(self.sessions)
-        self._owned: dict[str, bool] = {}
+        # the members and the ownership judged under them, replaced together: `owns` is
+        # also asked from the bus's threads while the members change
+        self._view: tuple[frozenset, dict[str, bool]] = (frozenset(self.sessions), {})
 
     def token(self, key: str, alive: bool, now_s: float) -> None:
         """A shard token (token_key(count)) came or went."""
@@ -103,22 +104,24 @@ class Membership:
         members = frozenset(j for j in self.sessions
                             if j == self.shard.index or self.sessions[j]
                             or now_s - self.absent_since_s[j] < self.takeover_s)
-        if members == self._members:
+        before = self._view[0]
+        if members == before:
             return None
-        before, self._members = self._members, members
-        self._owned.clear()
+        self._view = (members, {})
         return before, members
 
     @property
     def members(self) -> frozenset:
-        return self._members
+        return self._view[0]
 
     def owns(self, satellite: str) -> bool:
-        """Whether this worker serves `satellite` under the current members."""
-        owned = self._owned.get(satellite)
-        if owned is None:
-            owned = self._owned[satellite] = owner(satellite, self._members) == self.shard.index
-        return owned
+        """Whether this worker serves `satellite` under the current members (from any
+        thread: judged under the members as they are at the call)."""
+        members, owned = self._view
+        mine = owned.get(satellite)
+        if mine is None:
+            mine = owned[satellite] = owner(satellite, members) == self.shard.index
+        return mine
 
 
 HEALTH_COMPONENT = "diagnose"

@@ -243,7 +243,7 @@ class ZenohBus:
             log.warning("dropped %s message(s) as %s (latest: %d bytes on %s)",
                         self.dropped[reason], reason, size, key)
 
-    def subscribe(self, key_expr: str, handler) -> _Closer:
+    def subscribe(self, key_expr: str, handler, accept=None) -> _Closer:
         def deliver(key, payload):
             with self._queued_lock:
                 self.queued_bytes -= len(payload)
@@ -253,6 +253,8 @@ class ZenohBus:
 
         def on_sample(sample: zenoh.Sample):
             key = str(sample.key_expr)
+            if accept is not None and not accept(key):
+                return
             if self._admit(key, len(sample.payload)):
                 self._queue.put(lambda k=key, p=sample.payload.to_bytes(): deliver(k, p))
 

@@ -2,6 +2,7 @@
 housekeeping on it: resumed alerts of a satellite that never comes back are closed with a
 reason."""
 
+import time
 from datetime import datetime, timedelta, timezone
 
 from fdir import telemetry
@@ -10,6 +11,8 @@ from fdir.service.diagnose import DiagnoseService
 from fdir.service.messages import utc
 from fdir.service.store import AlertStore
 from fdir.streams import StreamGuard
+
+from zenoh_helpers import buses, until
 
 
 def test_a_stream_takes_its_session_in_order_and_a_restarted_sender_anew():
@@ -54,6 +57,31 @@ def test_the_in_memory_bus_delivers_depth_first_and_announces_tokens():
     bus.serve("q/*", lambda k, m, err: {"echo": m["n"]})
     assert bus.request("q/1", {"n": 3}) == {"echo": 3}
     assert bus.request("nobody/1", {"n": 3}) is None
+
+
+def test_a_subscription_takes_only_the_keys_its_filter_accepts_on_both_buses():
+    """subscribe(..., accept): what the filter refuses never reaches the handler, nor is it
+    decoded (a malformed message on a refused key is not counted as dropped); the rest
+    arrives in order."""
+    wanted = lambda key: key.split("/")[2] != "sat-b"  # noqa: E731
+    message = {"satellite": "x", "session": "s", "sequence": 0}
+    memory = InMemoryBus()
+    got = []
+    memory.subscribe("fdir/@v1/*/custom", lambda k, m: got.append(k), accept=wanted)
+    for satellite in ("sat-a", "sat-b", "sat-c"):
+        memory.publish(f"fdir/@v1/{satellite}/custom", message)
+    assert got == ["fdir/@v1/sat-a/custom", "fdir/@v1/sat-c/custom"]
+    with buses(2) as (sender, receiver):
+        got = []
+        receiver.subscribe(telemetry.all_satellites("sensors"), lambda k, m: got.append(k),
+                           accept=wanted)
+        time.sleep(0.5)  # the subscription reaches the router
+        for satellite in ("sat-a", "sat-b", "sat-c"):
+            sender.session.put(telemetry.key(satellite, "sensors"), b"not json")
+        until(lambda: sum(receiver.dropped.values()) + len(got) >= 2, 10,
+              "the accepted messages")
+        time.sleep(0.3)
+        assert got == [] and sum(receiver.dropped.values()) == 2, receiver.dropped
 
 
 def test_utc_matches_the_standard_library():
