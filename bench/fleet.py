@@ -1,18 +1,22 @@
 """A fleet at real time through a Zenoh router: `fdir satellite --fleet N`, `fdir estimator
 --fleet N` and one or more `fdir diagnose` processes, all clients of one router.
 
-    python bench/fleet.py --satellites 1000 --duration-s 600 [--shards 2] [--summary-json FILE]
+    python bench/fleet.py --satellites 1000 --duration-s 600 [--shards 2] [--estimate-leg]
+                          [--summary-json FILE]
 
 This process subscribes to every satellite's `sensors` and `diagnosed` messages (also a client
 of the router) and pairs them by sample: `latency_ms` is from a sample's arrival here to the
 arrival here of the diagnosis's watermark for it (the diagnosis has decided on it and its
 commands are answered), so both legs cross the router once, as the sample does on its way to
-the diagnosis. `samples_published` counts the distinct samples seen, `samples_decided` those
-whose watermark came, `lost` the difference, `samples_flown` what the satellite process says
-it flew (its log). `cpu_percent` is each process's CPU time (user + system) over the flying
-time, in percent of one core, from /proc; `ground_startup_s` the time from launch until the
-estimator and the diagnosis are up (the satellite process is started then: in real time it
-waits for nobody), `satellite_startup_s` from then to the first sample.
+the diagnosis. With `--estimate-leg`, `estimate_latency_ms` likewise to the estimator's
+estimate of it (the first leg; decoding the estimates costs this process about a tenth of a
+core at 1 000 satellites). `samples_published` counts the distinct samples seen,
+`samples_decided` those whose watermark came, `lost` the difference, `samples_flown` what the
+satellite process says it flew (its log). `cpu_percent` is each process's CPU time (user +
+system) over the flying time, in percent of one core, from /proc (`observer`: this process);
+`ground_startup_s` the time from launch until the estimator and the diagnosis are up (the
+satellite process is started then: in real time it waits for nobody), `satellite_startup_s`
+from then to the first sample.
 
 With `--shards N` the diagnosis runs as N processes `--shard I/N` when `fdir diagnose` has that
 option (the summary's `shards` says which); otherwise as one process, and the summary says so.
@@ -23,6 +27,7 @@ process of this one.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import os
 import re
@@ -67,19 +72,40 @@ def _cpu_s(pid: int) -> float:
 
 
 class Observer:
-    """Arrival times of every sample and of its diagnosis watermark, by sample."""
+    """Arrival times of every sample, of its estimate and of its diagnosis watermark, by
+    sample. The Zenoh callbacks only stamp and queue what arrives; a thread of its own decodes
+    it. Every publisher blocks on a congested subscriber, so an observer slower than the
+    fleet would hold the fleet back and measure itself (decoding in the callbacks did: at
+    1 000 satellites the estimates came 13 s late)."""
 
-    def __init__(self, session: zenoh.Session):
+    def __init__(self, session: zenoh.Session, estimates: bool = False):
         self.lock = threading.Lock()
-        self.published: dict[tuple, float] = {}
-        self.decided: dict[tuple, float] = {}
+        self.arrivals: dict[str, dict[tuple, float]] = {
+            "sensors": {}, "estimate": {}, "diagnosed": {}}
+        watched = [k for k in self.arrivals if estimates or k != "estimate"]
         self.first = None
         self.alive: set[str] = set()
-        self._subs = [session.declare_subscriber("fdir/@v1/*/sensors", self._on_sensors),
-                      session.declare_subscriber("fdir/@v1/*/diagnosed", self._on_diagnosed)]
+        self._queue: collections.deque = collections.deque()
+        self._stop = threading.Event()
+        self._decoder = threading.Thread(target=self._decode, daemon=True)
+        self._decoder.start()
+        self._subs = [session.declare_subscriber(f"fdir/@v1/*/{kind}", self._stamper(kind))
+                      for kind in watched]
         for expr in ("fdir/@v1/*/alive/estimator", "fdir/@v1/alive/diagnose/*"):
             self._subs.append(session.liveliness().declare_subscriber(
                 expr, self._on_alive, history=True))
+
+    @property
+    def published(self) -> dict:
+        return self.arrivals["sensors"]
+
+    @property
+    def estimated(self) -> dict:
+        return self.arrivals["estimate"]
+
+    @property
+    def decided(self) -> dict:
+        return self.arrivals["diagnosed"]
 
     def _on_alive(self, sample):
         with self.lock:
@@ -92,20 +118,25 @@ class Observer:
         return (sum(k.endswith("/alive/estimator") for k in keys) >= estimators
                 and sum("/alive/diagnose/" in k for k in keys) >= diagnoses)
 
-    def _on_sensors(self, sample):
-        now = time.perf_counter()
-        m = orjson.loads(sample.payload.to_bytes())
-        with self.lock:
-            self.published.setdefault((m["satellite"], m["session"], m["sequence"]), now)
+    def _stamper(self, kind: str):
+        def on_sample(sample):
+            self._queue.append((kind, time.perf_counter(), sample.payload.to_bytes()))
             if self.first is None:
                 self.first = time.monotonic()
+        return on_sample
 
-    def _on_diagnosed(self, sample):
-        now = time.perf_counter()
-        m = orjson.loads(sample.payload.to_bytes())
-        source = m["source"]
-        with self.lock:
-            self.decided.setdefault((m["satellite"], source["session"], source["sequence"]), now)
+    def _decode(self):
+        while not (self._stop.is_set() and not self._queue):
+            try:
+                kind, now, payload = self._queue.popleft()
+            except IndexError:
+                time.sleep(0.01)
+                continue
+            m = orjson.loads(payload)
+            sample = m if kind == "sensors" else m["source"]
+            with self.lock:
+                self.arrivals[kind].setdefault(
+                    (m["satellite"], sample["session"], sample["sequence"]), now)
 
     def counts(self) -> tuple[int, int]:
         with self.lock:
@@ -114,6 +145,8 @@ class Observer:
     def close(self):
         for sub in self._subs:
             sub.undeclare()
+        self._stop.set()
+        self._decoder.join()
 
 
 def _wait_for(predicate, timeout_s: float, what: str, procs: dict):
@@ -127,7 +160,14 @@ def _wait_for(predicate, timeout_s: float, what: str, procs: dict):
         time.sleep(0.1)
 
 
+def _percentiles(ms: np.ndarray) -> dict | None:
+    return {"p50": round(float(np.percentile(ms, 50)), 2),
+            "p99": round(float(np.percentile(ms, 99)), 2),
+            "max": round(float(ms.max()), 2), "n": int(ms.size)} if ms.size else None
+
+
 def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "nominal",
+        estimates: bool = False,
         workdir: Path | None = None, startup_timeout_s: float = 600.0) -> dict:
     """Fly the fleet and return the summary (see the module's docstring)."""
     work = Path(workdir or tempfile.mkdtemp(prefix="fdir-fleet-"))
@@ -150,7 +190,7 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
             start("router", [sys.executable, "-c", ROUTER_CHILD, hub])
         _wait_for(lambda: _listening(hub), 60.0, f"router listening on {hub}", procs)
         session = zenoh_io.open_session(connect=[hub], mode="client")
-        observer = Observer(session)
+        observer = Observer(session, estimates)
         fleet = ["--scenario", scenario, "--fleet", str(satellites)]
         start("estimator", CLI + ["estimator", *fleet, *client])
         for i in range(shards if sharded else 1):
@@ -169,14 +209,15 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
         watched = {n: p for n, p in procs.items() if n != "satellite"}
         _wait_for(lambda: observer.first is not None, startup_timeout_s, "first sample", watched)
         flying = time.monotonic()
-        cpu0 = {name: _cpu_s(p.pid) for name, p in procs.items()}
+        pids = {**{name: p.pid for name, p in procs.items()}, "observer": os.getpid()}
+        cpu0 = {name: _cpu_s(pid) for name, pid in pids.items()}
         # read every 0.5 s while the satellite flies: it is gone once its pass is over
         cpu1, ended = dict(cpu0), time.monotonic()
         deadline = time.monotonic() + duration_s + startup_timeout_s
         while procs["satellite"].poll() is None and time.monotonic() < deadline:
-            for name, p in procs.items():
+            for name, pid in pids.items():
                 try:
-                    cpu1[name] = _cpu_s(p.pid)
+                    cpu1[name] = _cpu_s(pid)
                 except (FileNotFoundError, ProcessLookupError):
                     pass
             ended = time.monotonic()
@@ -210,6 +251,8 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
     cpu_percent = {name: round(100.0 * (cpu1[name] - cpu0[name]) / wall, 1) for name in cpu1}
     published, decided = observer.published, observer.decided
     latencies = np.array([(decided[k] - t) * 1e3 for k, t in published.items() if k in decided])
+    estimated = np.array([(observer.estimated[k] - t) * 1e3 for k, t in published.items()
+                          if k in observer.estimated])
     return {
         "satellites": satellites, "duration_s": duration_s,
         "shards": shards if sharded else 1,
@@ -219,9 +262,8 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
         "samples_published": len(published),
         "samples_decided": sum(1 for k in published if k in decided),
         "lost": sum(1 for k in published if k not in decided),
-        "latency_ms": {"p50": round(float(np.percentile(latencies, 50)), 2),
-                       "p99": round(float(np.percentile(latencies, 99)), 2),
-                       "max": round(float(latencies.max()), 2)} if len(latencies) else None,
+        "latency_ms": _percentiles(latencies),
+        "estimate_latency_ms": _percentiles(estimated),
         "cpu_percent": cpu_percent,
         "ground_startup_s": round(ground_ready - launched, 1),
         "satellite_startup_s": round(flying - ground_ready, 1),
@@ -238,11 +280,15 @@ def main(argv=None) -> int:
     parser.add_argument("--shards", type=int, default=1)
     parser.add_argument("--scenario", default="nominal")
     parser.add_argument("--workdir", type=Path)
+    parser.add_argument("--estimate-leg", action="store_true",
+                        help="also time the estimates (estimate_latency_ms), at the cost of "
+                             "decoding them here too")
     parser.add_argument("--summary-json", type=Path)
     args = parser.parse_args(argv)
     if args.satellites < 1 or args.duration_s <= 0 or args.shards < 1:
         parser.error("--satellites and --shards must be >= 1 and --duration-s > 0")
-    summary = run(args.satellites, args.duration_s, args.shards, args.scenario, args.workdir)
+    summary = run(args.satellites, args.duration_s, args.shards, args.scenario,
+                  args.estimate_leg, args.workdir)
     text = json.dumps(summary, indent=2)
     print(text)
     if args.summary_json:

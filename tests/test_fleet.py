@@ -167,7 +167,8 @@ def test_a_small_fleet_through_real_processes_over_a_zenoh_router(tmp_path):
     assert summary["samples_published"] == 5 * duration
     assert summary["samples_decided"] == 5 * duration and summary["lost"] == 0
     assert 0 < summary["latency_ms"]["p50"] <= summary["latency_ms"]["p99"]
-    assert set(summary["cpu_percent"]) == {"router", "satellite", "estimator", "diagnose"}
+    assert set(summary["cpu_percent"]) == {"router", "satellite", "estimator", "diagnose",
+                                           "observer"}
     with sqlite3.connect(tmp_path / "run" / "diagnose.db") as db:
         alerts = db.execute("SELECT DISTINCT satellite, sensor FROM alerts").fetchall()
     assert ("zf-002", "magnetometer") in alerts
