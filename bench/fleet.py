@@ -9,8 +9,7 @@ of the router) and pairs them by sample: `latency_ms` is from a sample's arrival
 arrival here of the diagnosis's watermark for it (the diagnosis has decided on it and its
 commands are answered), so both legs cross the router once, as the sample does on its way to
 the diagnosis. With `--estimate-leg`, `estimate_latency_ms` likewise to the estimator's
-estimate of it (the first leg; decoding the estimates costs this process about a tenth of a
-core at 1 000 satellites). `samples_published` counts the distinct samples seen,
+estimate of it (the first leg). `samples_published` counts the distinct samples seen,
 `samples_decided` those whose watermark came, `lost` the difference, `samples_flown` what the
 satellite process says it flew (its log). `cpu_percent` is each process's CPU time (user +
 system) over the flying time, in percent of one core, from /proc (`observer`: this process);
@@ -73,10 +72,10 @@ def _cpu_s(pid: int) -> float:
 
 class Observer:
     """Arrival times of every sample, of its estimate and of its diagnosis watermark, by
-    sample. The Zenoh callbacks only stamp and queue what arrives; a thread of its own decodes
-    it. Every publisher blocks on a congested subscriber, so an observer slower than the
-    fleet would hold the fleet back and measure itself (decoding in the callbacks did: at
-    1 000 satellites the estimates came 13 s late)."""
+    sample. The Zenoh callbacks only stamp and keep what arrives; it is decoded once the run
+    is over (`close`), so that this process's own work neither delays the stamps nor holds the
+    fleet back (every publisher blocks on a congested subscriber: decoding in the callbacks,
+    the estimates of 1 000 satellites came 13 s late)."""
 
     def __init__(self, session: zenoh.Session, estimates: bool = False):
         self.lock = threading.Lock()
@@ -85,10 +84,7 @@ class Observer:
         watched = [k for k in self.arrivals if estimates or k != "estimate"]
         self.first = None
         self.alive: set[str] = set()
-        self._queue: collections.deque = collections.deque()
-        self._stop = threading.Event()
-        self._decoder = threading.Thread(target=self._decode, daemon=True)
-        self._decoder.start()
+        self._kept: collections.deque = collections.deque()
         self._subs = [session.declare_subscriber(f"fdir/@v1/*/{kind}", self._stamper(kind))
                       for kind in watched]
         for expr in ("fdir/@v1/*/alive/estimator", "fdir/@v1/alive/diagnose/*"):
@@ -120,33 +116,24 @@ class Observer:
 
     def _stamper(self, kind: str):
         def on_sample(sample):
-            self._queue.append((kind, time.perf_counter(), sample.payload.to_bytes()))
+            self._kept.append((kind, time.perf_counter(), sample.payload.to_bytes()))
             if self.first is None:
                 self.first = time.monotonic()
         return on_sample
 
-    def _decode(self):
-        while not (self._stop.is_set() and not self._queue):
-            try:
-                kind, now, payload = self._queue.popleft()
-            except IndexError:
-                time.sleep(0.01)
-                continue
-            m = orjson.loads(payload)
-            sample = m if kind == "sensors" else m["source"]
-            with self.lock:
-                self.arrivals[kind].setdefault(
-                    (m["satellite"], sample["session"], sample["sequence"]), now)
-
-    def counts(self) -> tuple[int, int]:
-        with self.lock:
-            return len(self.published), len(self.decided)
+    def arrived(self) -> int:
+        """Messages arrived so far (repeats included)."""
+        return len(self._kept)
 
     def close(self):
         for sub in self._subs:
             sub.undeclare()
-        self._stop.set()
-        self._decoder.join()
+        while self._kept:
+            kind, now, payload = self._kept.popleft()
+            m = orjson.loads(payload)
+            sample = m if kind == "sensors" else m["source"]
+            self.arrivals[kind].setdefault(
+                (m["satellite"], sample["session"], sample["sequence"]), now)
 
 
 def _wait_for(predicate, timeout_s: float, what: str, procs: dict):
@@ -223,10 +210,10 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
             ended = time.monotonic()
             time.sleep(0.5)
         # what is still on its way to a diagnosis gets there within a few seconds
-        last, still = observer.counts(), time.monotonic()
+        last, still = observer.arrived(), time.monotonic()
         while time.monotonic() - still < 3.0 and time.monotonic() - ended < 30.0:
             time.sleep(0.5)
-            now = observer.counts()
+            now = observer.arrived()
             if now != last:
                 last, still = now, time.monotonic()
     finally:
