@@ -91,18 +91,6 @@ class Observer:
             self._subs.append(session.liveliness().declare_subscriber(
                 expr, self._on_alive, history=True))
 
-    @property
-    def published(self) -> dict:
-        return self.arrivals["sensors"]
-
-    @property
-    def estimated(self) -> dict:
-        return self.arrivals["estimate"]
-
-    @property
-    def decided(self) -> dict:
-        return self.arrivals["diagnosed"]
-
     def _on_alive(self, sample):
         with self.lock:
             (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(
@@ -236,10 +224,11 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
     flown = re.search(r"(\d+) satellite\(s\): (\d+) steps flown in ([\d.]+) s", satellite_log)
     wall = ended - flying
     cpu_percent = {name: round(100.0 * (cpu1[name] - cpu0[name]) / wall, 1) for name in cpu1}
-    published, decided = observer.published, observer.decided
+    published, estimated, decided = (observer.arrivals[kind]
+                                     for kind in ("sensors", "estimate", "diagnosed"))
     latencies = np.array([(decided[k] - t) * 1e3 for k, t in published.items() if k in decided])
-    estimated = np.array([(observer.estimated[k] - t) * 1e3 for k, t in published.items()
-                          if k in observer.estimated])
+    estimate_latencies = np.array([(estimated[k] - t) * 1e3 for k, t in published.items()
+                                   if k in estimated])
     return {
         "satellites": satellites, "duration_s": duration_s,
         "shards": shards if sharded else 1,
@@ -250,7 +239,7 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
         "samples_decided": sum(1 for k in published if k in decided),
         "lost": sum(1 for k in published if k not in decided),
         "latency_ms": _percentiles(latencies),
-        "estimate_latency_ms": _percentiles(estimated),
+        "estimate_latency_ms": _percentiles(estimate_latencies),
         "cpu_percent": cpu_percent,
         "ground_startup_s": round(ground_ready - launched, 1),
         "satellite_startup_s": round(flying - ground_ready, 1),

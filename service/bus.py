@@ -137,7 +137,7 @@ class InMemoryBus:
     def subscribe(self, key_expr: str, handler: Handler,
                   accept: Callable[[str], bool] | None = None) -> _Entry:
         if accept is not None:
-            def target(key: str, message: dict, handler=handler):
+            def target(key: str, message: dict):
                 if accept(key):
                     handler(key, message)
         else:

@@ -185,7 +185,7 @@ class DiagnoseService:
         parts = key.split("/")
         satellite, role = parts[2], parts[4]
         log.info("%s %s %s", satellite, role, "alive" if alive else "gone")
-        if alive:
+        if alive and role == "estimator":
             # declared now, before its samples: declared on a fleet's first samples, the
             # publishers held them back by seconds
             self.bus.prepare([telemetry.key(satellite, kind) for kind in ("diagnosed", "alerts")])

@@ -2,7 +2,6 @@
 housekeeping on it: resumed alerts of a satellite that never comes back are closed with a
 reason."""
 
-import time
 from datetime import datetime, timedelta, timezone
 
 from fdir import telemetry
@@ -12,7 +11,7 @@ from fdir.service.messages import utc
 from fdir.service.store import AlertStore
 from fdir.streams import StreamGuard
 
-from zenoh_helpers import buses, until
+from zenoh_helpers import buses, until, wait_alive
 
 
 def test_a_stream_takes_its_session_in_order_and_a_restarted_sender_anew():
@@ -75,12 +74,13 @@ def test_a_subscription_takes_only_the_keys_its_filter_accepts_on_both_buses():
         got = []
         receiver.subscribe(telemetry.all_satellites("sensors"), lambda k, m: got.append(k),
                            accept=wanted)
-        time.sleep(0.5)  # the subscription reaches the router
+        token = receiver.declare_alive("fdir/@v1/test/alive/receiver")  # after subscribing
+        wait_alive(sender, "fdir/@v1/test/alive/receiver")
         for satellite in ("sat-a", "sat-b", "sat-c"):
             sender.session.put(telemetry.key(satellite, "sensors"), b"not json")
         until(lambda: sum(receiver.dropped.values()) + len(got) >= 2, 10,
               "the accepted messages")
-        time.sleep(0.3)
+        token.close()
         assert got == [] and sum(receiver.dropped.values()) == 2, receiver.dropped
 
 
