@@ -336,7 +336,10 @@ class DiagnoseService:
                            for e in self.pipeline.close_unresumed(
                                sat, f"no estimate from {sat} within {self.resume_timeout_s:g} "
                                     "s of the diagnosis restarting")]
-        self._emit(events)
+            # stored before the lock is let go: a gap opened here and closed at once by the
+            # reading thread's next estimate reached the store closed-then-opened otherwise,
+            # and stayed open there (a 5 s SIGSTOP of the diagnosis did it)
+            self._emit(events)
         self.log_counters()
         if self.store is not None:
             self.save_counters()
