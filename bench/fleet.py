@@ -82,8 +82,10 @@ class Observer:
         self.arrivals: dict[str, dict[tuple, float]] = {
             "sensors": {}, "estimate": {}, "diagnosed": {}}
         watched = [k for k in self.arrivals if estimates or k != "estimate"]
+        self.session, self.watched = session, watched
         self.first = None
         self.alive: set[str] = set()
+        self._declared: list = []
         self._kept: collections.deque = collections.deque()
         self._subs = [session.declare_subscriber(f"fdir/@v1/*/{kind}", self._stamper(kind))
                       for kind in watched]
@@ -101,6 +103,15 @@ class Observer:
             keys = list(self.alive)
         return (sum(k.endswith("/alive/estimator") for k in keys) >= estimators
                 and sum("/alive/diagnose/" in k for k in keys) >= diagnoses)
+
+    def expect(self):
+        """Declare the keys of the satellites alive now, as the fleet's processes do
+        (`ZenohBus.expect`): undeclared, each message is matched against every key the
+        session knows."""
+        with self.lock:
+            satellites = [k.split("/")[2] for k in self.alive if k.endswith("/alive/estimator")]
+        self._declared += [self.session.declare_keyexpr(f"fdir/@v1/{sat}/{kind}")
+                           for sat in satellites for kind in self.watched]
 
     def _stamper(self, kind: str):
         def on_sample(sample):
@@ -179,6 +190,7 @@ def run(satellites: int, duration_s: float, shards: int = 1, scenario: str = "no
         _wait_for(lambda: observer.ready(satellites, diagnoses), startup_timeout_s,
                   f"{satellites} estimator tokens and {diagnoses} diagnosis token(s)", procs)
         ground_ready = time.monotonic()
+        observer.expect()
         start("satellite", CLI + ["satellite", *fleet, "--speed", "1",
                                   "--duration-s", str(duration_s), *client])
         watched = {n: p for n, p in procs.items() if n != "satellite"}

@@ -56,6 +56,10 @@ class Bus(Protocol):
     def prepare(self, keys) -> None:
         """Get ready to publish on `keys` (before a fleet's first step)."""
 
+    def expect(self, keys) -> None:
+        """Get ready to receive on `keys`, which a wildcard subscription or a server covers
+        (a fleet's satellites as they appear)."""
+
     def subscribe(self, key_expr: str, handler: Handler,
                   accept: Callable[[str], bool] | None = None) -> Handle:
         """handler(key, message) for every message on a matching key; with `accept`, only
@@ -133,6 +137,9 @@ class InMemoryBus:
 
     def prepare(self, keys) -> None:
         pass  # nothing is declared in memory
+
+    def expect(self, keys) -> None:
+        pass
 
     def subscribe(self, key_expr: str, handler: Handler,
                   accept: Callable[[str], bool] | None = None) -> _Entry:

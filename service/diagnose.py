@@ -116,7 +116,9 @@ class DiagnoseService:
                                         accept)]
         self._handles += [bus.subscribe(telemetry.all_satellites(kind), self.on_message, accept)
                           for kind in self.pipeline.needs if kind != "estimate"]
+        self._received = set(self.pipeline.needs) | {"estimate"}
         if measure_latency:
+            self._received.add("sensors")
             self._handles.append(bus.subscribe(telemetry.all_satellites("sensors"),
                                                self._on_sensors, accept))
         self._handles += [
@@ -189,6 +191,7 @@ class DiagnoseService:
             # declared now, before its samples: declared on a fleet's first samples, the
             # publishers held them back by seconds
             self.bus.prepare([telemetry.key(satellite, kind) for kind in ("diagnosed", "alerts")])
+            self.bus.expect([telemetry.key(satellite, kind) for kind in self._received])
         with self.lock:
             events = self.watch.liveliness(satellite, role, alive, self.clock())
         self._emit(events)

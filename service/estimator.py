@@ -91,6 +91,8 @@ class EstimatorService:
         self._rate_log = RateLog(log, log_interval_s, time.monotonic)
         bus.prepare([telemetry.key(sat, kind) for sat in self.boards
                      for kind in ("estimate", "actuators")])
+        bus.expect([telemetry.key(sat, kind) for sat in self.boards
+                    for kind in ("sensors", "command/exclude")])
         self._handles = [bus.declare_alive(telemetry.liveliness_key(sat, "estimator"))
                          for sat in self.boards]
         self._handles += [

@@ -161,6 +161,7 @@ class ZenohBus:
         self.queued_bytes = 0
         self._queued_lock = threading.Lock()
         self._publishers: dict = {}
+        self._expected: dict = {}
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._handles: list = []
@@ -213,6 +214,16 @@ class ZenohBus:
         for key in keys:
             if key not in self._publishers:
                 self._publisher(key)
+
+    def expect(self, keys) -> None:
+        """Declare `keys` to the network: the router then sends their messages by a numeric
+        id that this session routes from a cache. A key that arrives undeclared is matched
+        against every key expression the session knows, on every message: with a fleet's
+        thousands of publishers declared, that matching took a third of a core in each
+        diagnosis shard at 1 000 satellites."""
+        for key in keys:
+            if key not in self._expected:
+                self._expected[key] = self.session.declare_keyexpr(key)
 
     def wants(self, key: str) -> bool:
         return True  # a subscriber anywhere on the network may want it (a recorder, say)
@@ -331,3 +342,4 @@ class ZenohBus:
             except zenoh.ZError:
                 pass
         self._publishers.clear()
+        self._expected.clear()

@@ -84,6 +84,33 @@ def test_a_subscription_takes_only_the_keys_its_filter_accepts_on_both_buses():
         assert got == [] and sum(receiver.dropped.values()) == 2, receiver.dropped
 
 
+def test_keys_a_process_expects_arrive_once_each_on_its_wildcard_subscription():
+    """bus.expect(keys) declares keys ahead (over Zenoh, for routing by id): their messages
+    arrive as before, once each, beside those of keys not declared; declaring twice is
+    harmless."""
+    expected = [telemetry.key("sat-a", "sensors"), telemetry.key("sat-c", "sensors")]
+    memory = InMemoryBus()
+    memory.expect(expected)
+    got = []
+    memory.subscribe(telemetry.all_satellites("sensors"), lambda k, m: got.append(k))
+    memory.publish(expected[0], {"n": 1})
+    assert got == [expected[0]]
+    with buses(2) as (sender, receiver):
+        receiver.expect(expected)
+        receiver.expect(expected[:1])
+        receiver.subscribe(telemetry.all_satellites("sensors"), lambda k, m: None)
+        token = receiver.declare_alive("fdir/@v1/test/alive/receiver")  # after subscribing
+        wait_alive(sender, "fdir/@v1/test/alive/receiver")
+        for satellite in ("sat-a", "sat-b", "sat-c", "sat-a"):
+            sender.session.put(telemetry.key(satellite, "sensors"), b"not json")
+        # last, and told apart (valid JSON, not a message): one publisher's messages keep
+        # their order, so the four before it have all arrived once it has
+        sender.session.put(telemetry.key("sat-z", "sensors"), b"[1]")
+        until(lambda: receiver.dropped["schema"] >= 1, 10, "the last message")
+        token.close()
+        assert receiver.dropped == {"not_json": 4, "schema": 1}, receiver.dropped
+
+
 def test_utc_matches_the_standard_library():
     epoch = datetime(2026, 6, 21, 0, 0, 7, tzinfo=timezone.utc)
     for t_s in (0.0, 53.0, 3599.0, 86400.0 * 40 + 17, 12.5):
