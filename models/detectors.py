@@ -97,10 +97,19 @@ class Model:
     """Hyper-parameters, name and version shared by detectors and isolators."""
 
     name = "model"
+    legacy_params: dict = {}
+    """Parameters added after models were first exported, at the value those models had: a
+    card without one loads at that value, and a model at that value keeps the version it had
+    before the parameter existed."""
 
     def get_params(self) -> dict:
         keys = [p for p in inspect.signature(type(self).__init__).parameters if p != "self"]
         return {k: getattr(self, k) for k in keys}
+
+    @classmethod
+    def from_params(cls, params: dict):
+        """The model of an exported card's parameters."""
+        return cls(**{**cls.legacy_params, **params})
 
     def _state(self):
         """What the fitted model computes from (None before `fit`)."""
@@ -116,7 +125,9 @@ class Model:
 
     @property
     def version(self) -> str:
-        text = canonical_json({"name": self.name, "params": self.get_params(),
+        params = {k: v for k, v in self.get_params().items()
+                  if k not in self.legacy_params or v != self.legacy_params[k]}
+        text = canonical_json({"name": self.name, "params": params,
                                "state": self.state_digest()})
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
@@ -226,7 +237,7 @@ class _SklearnDetector(Detector):
 
     @classmethod
     def load(cls, state: dict, files: dict):
-        model = cls(**state["params"])
+        model = cls.from_params(state["params"])
         model.feature_names_ = list(state["feature_names"])
         model.threshold_ = float(state["threshold"])
         model.session_ = OnnxModel(files["detector.onnx"])
@@ -298,18 +309,25 @@ class DecisionTreeEstimator:
 
 
 class RandomForestEstimator:
-    """Bootstrap-aggregated CART trees (thesis 8.1.3); the trees' mean class shares."""
+    """Bootstrap-aggregated CART trees (thesis 8.1.3); the trees' mean class shares. Each tree
+    learns from a bootstrap of `bootstrap_fraction` of the rows (None: as many as there are,
+    Breiman's forest): a pass's 1 Hz rows repeat each other, and a quarter of them fits a
+    forest three times sooner with the same validation accuracy (docs/performance.md)."""
 
     name = "random-forest"
+    legacy_params = {"bootstrap_fraction": None}
 
     def __init__(self, n_estimators: int = 50, max_depth: int | None = 12,
                  min_samples_leaf: int = 2, class_weight: str | None = "balanced",
-                 random_state: int = 0):
+                 random_state: int = 0, bootstrap_fraction: float | None = 0.25):
+        if bootstrap_fraction is not None and not 0.0 < bootstrap_fraction <= 1.0:
+            raise ValueError(f"bootstrap_fraction must be in (0, 1], got {bootstrap_fraction}")
         self.n_estimators = n_estimators
         self.max_depth = max_depth
         self.min_samples_leaf = min_samples_leaf
         self.class_weight = class_weight
         self.random_state = random_state
+        self.bootstrap_fraction = bootstrap_fraction
 
     def _make(self):
         from sklearn.ensemble import RandomForestClassifier
@@ -319,7 +337,8 @@ class RandomForestEstimator:
                                       class_weight=self.class_weight,
                                       # the trees are seeded before they are dealt out: the
                                       # forest is the same on any number of threads
-                                      random_state=self.random_state, n_jobs=-1)
+                                      random_state=self.random_state, n_jobs=-1,
+                                      max_samples=self.bootstrap_fraction)
 
 
 class SVMEstimator:
@@ -505,7 +524,7 @@ class ExtendedIsolationForestDetector(_Unsupervised, Detector):
     def load(cls, state, files):
         from isotree import IsolationForest
 
-        model = cls(**state["params"])
+        model = cls.from_params(state["params"])
         model.feature_names_ = list(state["feature_names"])
         model.threshold_ = float(state["threshold"])
         with tempfile.TemporaryDirectory() as tmp:
@@ -549,8 +568,8 @@ class LOFDetector(Detector):
 
     @classmethod
     def load(cls, state, files):
-        return cls(**state["params"]).fit(np.zeros((0, len(state["feature_names"]))),
-                                          feature_names=state["feature_names"])
+        return cls.from_params(state["params"]).fit(
+            np.zeros((0, len(state["feature_names"]))), feature_names=state["feature_names"])
 
 
 # --- the chi-square baseline on the table's NIS columns ----------------------------------------------
@@ -628,8 +647,8 @@ class ChiSquareDetector(Detector):
 
     @classmethod
     def load(cls, state, files):
-        return cls(**state["params"]).fit(np.zeros((0, len(state["feature_names"]))),
-                                          feature_names=state["feature_names"])
+        return cls.from_params(state["params"]).fit(
+            np.zeros((0, len(state["feature_names"]))), feature_names=state["feature_names"])
 
 
 DETECTORS = {cls.name: cls for cls in (

@@ -167,7 +167,7 @@ class _Isolator(Model):
 
     @classmethod
     def load(cls, state: dict, files: dict):
-        model = cls(**state["params"])
+        model = cls.from_params(state["params"])
         model.feature_names_ = list(state["feature_names"])
         model.kinds_ = list(state["kinds"])
         outputs = [_Output.loaded(o, files, model.decision) for o in state["outputs"]]

@@ -15,7 +15,7 @@ from cli_helpers import fdir, one_line_error
 from fdir.models import bundle
 from fdir.models.baseline import InnovationChiSquare
 from fdir.models.checks import check_detector, check_isolator
-from fdir.models.detectors import DETECTORS, ChiSquareDetector
+from fdir.models.detectors import DETECTORS, ChiSquareDetector, canonical_json
 from fdir.models.features import FeatureSpec, FittedFeatures, targets
 from fdir.models.isolators import ISOLATORS
 from fdir.service.dataset import plan, run_pass
@@ -262,6 +262,33 @@ def test_a_forest_converts_to_the_graph_of_the_forest_itself(tables):
     assert to_onnx(forest, X.shape[1]) == direct.SerializeToString() == to_onnx(forest,
                                                                                 X.shape[1])
     assert forest.bootstrap and len(forest.estimators_samples_) == 5
+
+
+def test_a_forest_card_written_before_bootstrap_fraction_loads_at_the_full_bootstrap(tables):
+    """A parameter added later (`legacy_params`): a card without it loads at the value the
+    models had before (a full bootstrap), with the version it had; the new default (a quarter
+    of the rows a tree) is another version; a fraction outside (0, 1] is refused."""
+    X = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
+    sensors = np.vstack([tables["nominal"][1], tables["anomalous"][1]])
+    kinds = np.concatenate([tables["nominal"][2], tables["anomalous"][2]])
+    full = ISOLATORS["random-forest"](n_estimators=5, bootstrap_fraction=None).fit(
+        X, sensors, kinds, feature_names=tables["names"])
+    state, files = full.export()
+    del state["params"]["bootstrap_fraction"]  # as an earlier export wrote it
+    loaded = ISOLATORS["random-forest"].load(state, files)
+    assert loaded.bootstrap_fraction is None and loaded.version == full.version
+    params = {k: v for k, v in full.get_params().items() if k != "bootstrap_fraction"}
+    # the version an earlier export gave this model, from the parameters it had then
+    assert full.version == hashlib.sha256(canonical_json(
+        {"name": full.name, "params": params, "state": full.state_digest()}).encode()
+    ).hexdigest()[:12]
+    quarter = ISOLATORS["random-forest"](n_estimators=5).fit(X, sensors, kinds,
+                                                             feature_names=tables["names"])
+    assert quarter.bootstrap_fraction == 0.25 and quarter.version != full.version
+    assert quarter.sensor_outputs_[0].estimator.max_samples == 0.25
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="bootstrap_fraction"):
+            ISOLATORS["random-forest"](bootstrap_fraction=bad)
 
 
 def test_a_changed_bundle_is_refused(fitted, tables, tmp_path):
