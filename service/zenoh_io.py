@@ -49,12 +49,30 @@ def config(listen: list[str] | None = None, connect: list[str] | None = None,
             raise ConfigError(f"cannot load Zenoh config {config_file}: {why}") from None
     c.insert_json5("mode", json.dumps(mode))
     for option, endpoints in (("listen", listen), ("connect", connect)):
+        for endpoint in endpoints or []:
+            _check_port(option, endpoint)
         if endpoints or config_file is None:
             try:
                 c.insert_json5(f"{option}/endpoints", json.dumps(list(endpoints or [])))
             except zenoh.ZError as exc:
                 raise ConfigError(f"--{option} {' '.join(endpoints)}: {reason(exc)}") from None
     return c
+
+
+_PORTED = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def _check_port(option: str, endpoint: str):
+    """An IP endpoint without a port is refused here: Zenoh takes it, and a peer then retries
+    connecting to it forever without a word."""
+    protocol, _, address = endpoint.split("#")[0].split("?")[0].partition("/")
+    if protocol not in _PORTED:
+        return
+    port = re.search(r":(\d+)$", address)
+    if port is None or int(port.group(1)) > 65535:
+        free = " (port 0: a free one)" if option == "listen" else ""
+        raise ConfigError(f"--{option} {endpoint}: give a port, as in "
+                          f"{protocol}/127.0.0.1:7447{free}")
 
 
 def reason(exc: Exception) -> str:

@@ -416,3 +416,8 @@ def test_a_bad_or_busy_zenoh_endpoint_is_one_plain_line(tmp_path):
         line = one_line_error(fdir("diagnose", "--listen", endpoint, "--db", db, "--create-db"),
                               f"cannot listen on {endpoint}", "in use", "--listen")
     assert ".cargo" not in line
+    # an IP endpoint without a port: a peer would retry it forever without a word
+    one_line_error(fdir("estimator", "--connect", "tcp/127.0.0.1"),
+                   "--connect tcp/127.0.0.1", "give a port", "tcp/127.0.0.1:7447")
+    one_line_error(fdir("router", "--listen", "tcp/[::1]:70000"),
+                   "--listen tcp/[::1]:70000", "give a port", "port 0")
