@@ -137,9 +137,10 @@ class DiagnoseService:
         self.pipeline.resume(sensor)
         if sensor:
             log.info("taking over %d open alert(s) left by a previous diagnosis", len(sensor))
-        self._emit([self.pipeline.closing_event(
-            alert, "the diagnosis restarted; its telemetry watch starts afresh")
-            for alert in open_alerts if alert["sensor"] not in telemetry.SENSORS])
+        with self.lock:
+            self._emit([self.pipeline.closing_event(
+                alert, "the diagnosis restarted; its telemetry watch starts afresh")
+                for alert in open_alerts if alert["sensor"] not in telemetry.SENSORS])
 
     @property
     def session(self) -> str:
@@ -171,9 +172,10 @@ class DiagnoseService:
             if self.shadow is not None:
                 self.shadow.saw(key, message, out, self.pipeline,
                                 self.pipeline.samples > samples)
+            # stored in the order they were made, as the housekeeping tick's are (`tick`)
+            self._emit(taken + gap_events + out.events)
         if estimate:
             self.samples_by_satellite[message["satellite"]] += 1
-        self._emit(taken + gap_events + out.events)
         if out.diagnosed is not None:
             self.command_sender.submit(out.diagnosed["satellite"], out.commands,
                                        lambda: self._diagnosed(out.diagnosed, arrived))
@@ -193,8 +195,7 @@ class DiagnoseService:
             self.bus.prepare([telemetry.key(satellite, kind) for kind in ("diagnosed", "alerts")])
             self.bus.expect([telemetry.key(satellite, kind) for kind in self._received])
         with self.lock:
-            events = self.watch.liveliness(satellite, role, alive, self.clock())
-        self._emit(events)
+            self._emit(self.watch.liveliness(satellite, role, alive, self.clock()))
 
     def _take_satellite(self, satellite: str) -> list[dict]:
         """Under the lock, sharded: serve `satellite` from now on; the closing events of the
@@ -260,6 +261,10 @@ class DiagnoseService:
             log.info("process %s (session %s) %s", name, session, "alive" if alive else "gone")
 
     def _emit(self, events: list[dict]):
+        """Under the lock: store, publish and log `events`. Every thread emits while holding
+        the lock that made its events, so the store gets them in the order they were made:
+        a gap the housekeeping tick opened, emitted after the lock, reached the store after
+        the reading thread's closing of it, and stayed open there (a 5 s SIGSTOP did it)."""
         for event in events:
             self.events.append(event)
             if self.store is not None:
@@ -339,9 +344,6 @@ class DiagnoseService:
                            for e in self.pipeline.close_unresumed(
                                sat, f"no estimate from {sat} within {self.resume_timeout_s:g} "
                                     "s of the diagnosis restarting")]
-            # stored before the lock is let go: a gap opened here and closed at once by the
-            # reading thread's next estimate reached the store closed-then-opened otherwise,
-            # and stayed open there (a 5 s SIGSTOP of the diagnosis did it)
             self._emit(events)
         self.log_counters()
         if self.store is not None:
