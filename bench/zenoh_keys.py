@@ -122,10 +122,14 @@ def main(argv=None) -> int:
     publisher = ctx.Process(target=_publisher,
                             args=(hub, args.keys, warmup_s + args.duration_s + 2.0, stop))
     publisher.start()
-    rows = sorted(results.get(timeout=120) for _ in subscribers)
-    stop.set()
-    for p in [publisher, *subscribers, router]:
-        p.join(timeout=20)
+    try:
+        rows = sorted(results.get(timeout=120) for _ in subscribers)
+    finally:
+        stop.set()
+        for p in [publisher, *subscribers, router]:
+            p.join(timeout=20)
+            if p.is_alive():
+                p.kill()
     print(f"{args.keys} keys a second through a router, {args.duration_s:g} s; "
           "subscriber CPU in % of one core")
     for variant, by_thread, messages in rows:

@@ -60,6 +60,10 @@ class Bus(Protocol):
         """Get ready to receive on `keys`, which a wildcard subscription or a server covers
         (a fleet's satellites as they appear)."""
 
+    @property
+    def expected(self) -> set[str]:
+        """The keys `expect` was given."""
+
     def subscribe(self, key_expr: str, handler: Handler,
                   accept: Callable[[str], bool] | None = None) -> Handle:
         """handler(key, message) for every message on a matching key; with `accept`, only
@@ -112,6 +116,7 @@ class InMemoryBus:
 
     def __init__(self):
         self.dropped: Counter = Counter()
+        self._expected: set[str] = set()
         self._subscribers: list[_Entry] = []
         self._servers: list[_Entry] = []
         self._watchers: list[_Entry] = []
@@ -139,7 +144,11 @@ class InMemoryBus:
         pass  # nothing is declared in memory
 
     def expect(self, keys) -> None:
-        pass
+        self._expected.update(keys)  # nothing to declare in memory; kept for `expected`
+
+    @property
+    def expected(self) -> set[str]:
+        return set(self._expected)
 
     def subscribe(self, key_expr: str, handler: Handler,
                   accept: Callable[[str], bool] | None = None) -> _Entry:

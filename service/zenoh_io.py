@@ -69,9 +69,10 @@ def _check_port(option: str, endpoint: str):
     if protocol not in _PORTED:
         return
     port = re.search(r":(\d+)$", address)
-    if port is None or int(port.group(1)) > 65535:
+    lowest = 0 if option == "listen" else 1
+    if port is None or not lowest <= int(port.group(1)) <= 65535:
         free = " (port 0: a free one)" if option == "listen" else ""
-        raise ConfigError(f"--{option} {endpoint}: give a port, as in "
+        raise ConfigError(f"--{option} {endpoint}: give a port from {lowest} to 65535, as in "
                           f"{protocol}/127.0.0.1:7447{free}")
 
 
@@ -243,6 +244,10 @@ class ZenohBus:
             if key not in self._expected:
                 self._expected[key] = self.session.declare_keyexpr(key)
 
+    @property
+    def expected(self) -> set[str]:
+        return set(self._expected)
+
     def wants(self, key: str) -> bool:
         return True  # a subscriber anywhere on the network may want it (a recorder, say)
 
@@ -360,4 +365,9 @@ class ZenohBus:
             except zenoh.ZError:
                 pass
         self._publishers.clear()
+        for keyexpr in self._expected.values():
+            try:
+                self.session.undeclare(keyexpr)
+            except zenoh.ZError:
+                pass
         self._expected.clear()

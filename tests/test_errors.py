@@ -420,4 +420,6 @@ def test_a_bad_or_busy_zenoh_endpoint_is_one_plain_line(tmp_path):
     one_line_error(fdir("estimator", "--connect", "tcp/127.0.0.1"),
                    "--connect tcp/127.0.0.1", "give a port", "tcp/127.0.0.1:7447")
     one_line_error(fdir("router", "--listen", "tcp/[::1]:70000"),
-                   "--listen tcp/[::1]:70000", "give a port", "port 0")
+                   "--listen tcp/[::1]:70000", "port from 0 to 65535", "port 0")
+    one_line_error(fdir("estimator", "--connect", "tcp/127.0.0.1:0"),
+                   "--connect tcp/127.0.0.1:0", "port from 1 to 65535")

@@ -94,10 +94,11 @@ def test_keys_a_process_expects_arrive_once_each_on_its_wildcard_subscription():
     got = []
     memory.subscribe(telemetry.all_satellites("sensors"), lambda k, m: got.append(k))
     memory.publish(expected[0], {"n": 1})
-    assert got == [expected[0]]
+    assert got == [expected[0]] and memory.expected == set(expected)
     with buses(2) as (sender, receiver):
         receiver.expect(expected)
         receiver.expect(expected[:1])
+        assert receiver.expected == set(expected)
         receiver.subscribe(telemetry.all_satellites("sensors"), lambda k, m: None)
         token = receiver.declare_alive("fdir/@v1/test/alive/receiver")  # after subscribing
         wait_alive(sender, "fdir/@v1/test/alive/receiver")
@@ -109,6 +110,28 @@ def test_keys_a_process_expects_arrive_once_each_on_its_wildcard_subscription():
         until(lambda: receiver.dropped["schema"] >= 1, 10, "the last message")
         token.close()
         assert receiver.dropped == {"not_json": 4, "schema": 1}, receiver.dropped
+
+
+def test_the_diagnosis_and_the_estimator_expect_the_keys_they_will_receive():
+    """The estimator expects its satellites' sensors and commands from the start; a diagnosis
+    expects a satellite's estimates (and, measuring latency, its samples) once the
+    satellite's estimator comes alive, not before."""
+    from fdir.service.estimator import EstimatorService
+    from fdir.simulator.scenario import from_dict
+
+    bus = InMemoryBus()
+    diagnose = DiagnoseService(bus, measure_latency=True)
+    assert bus.expected == set()
+    EstimatorService(bus, [from_dict({"satellite": {"id": "sat-e"}, "run": {"duration_s": 5}})])
+    assert bus.expected == {telemetry.key("sat-e", "sensors"),
+                            telemetry.key("sat-e", "command/exclude"),
+                            telemetry.key("sat-e", "estimate")}
+    bus.declare_alive(telemetry.liveliness_key("sat-f", "satellite"))
+    assert telemetry.key("sat-f", "estimate") not in bus.expected
+    bus.declare_alive(telemetry.liveliness_key("sat-f", "estimator"))
+    assert {telemetry.key("sat-f", "estimate"), telemetry.key("sat-f", "sensors")} <= \
+        bus.expected
+    diagnose.close()
 
 
 def test_utc_matches_the_standard_library():
