@@ -8,7 +8,8 @@ the LOF reference, the regression's A, B, c), `detector.onnx` for a scikit-learn
 version, the detector and isolator with their hyper-parameters and exported state, the
 feature specification, the training data, library versions, validation metrics, creation
 time, the decision rule (`decision.persistence`: alarm on k anomalous verdicts of the last
-n, models/served.py) and, for every file, its size, sha256 and declared shapes (the ONNX input width, each
+n, models/served.py; `decision.frozen_repeats`, if set: the frozen-value check of the raw
+readings, models/frozen_reading.py) and, for every file, its size, sha256 and declared shapes (the ONNX input width, each
 array's shape). `load` checks all of it against the files and refuses a mismatch with a
 `BundleError` naming the file; the loaded detector and isolator predict through onnxruntime
 (isotree for the extended forest).
@@ -29,6 +30,7 @@ import numpy as np
 
 from .detectors import DETECTORS, canonical_json
 from .features import FittedFeatures
+from .frozen_reading import FrozenReading
 from .isolators import ISOLATORS
 
 FORMAT = "fdir-bundle/1"
@@ -224,6 +226,12 @@ def load(path) -> Bundle:
             and all(isinstance(v, int) for v in persistence) and 1 <= persistence[0] <= persistence[1]):
         raise BundleError(f"{path / CARD}: decision.persistence {persistence!r} is not [k, n] "
                           f"with 1 <= k <= n")
+    repeats = card.get("decision", {}).get("frozen_repeats")
+    try:
+        if repeats is not None:
+            FrozenReading(repeats)
+    except ValueError as exc:
+        raise BundleError(f"{path / CARD}: decision.frozen_repeats: {exc}") from None
     if bundle_version(features, detector, isolator, card.get("decision")) != card["version"]:
         raise BundleError(f"{path / CARD}: the bundle loads as version "
                           f"{bundle_version(features, detector, isolator, card.get('decision'))}"

@@ -4,6 +4,10 @@ that step), it computes the bundle's features (FeatureStream), its detector's ve
 when the detector alarms, its isolator's sensors; and returns a `baseline.Decision`, as the
 χ² baseline does, so that alerts, exclusion commands and recovery are the same code.
 
+A bundle whose card sets `decision.frozen_repeats` also runs the frozen-value check of the raw
+readings (models/frozen_reading.py) beside its detector: a sensor frozen for that many steps
+is implicated at once, whatever the detector says.
+
 The bundle alarms when its detector's verdict has been anomalous on at least k of the last n
 steps (the card's `decision.persistence`, [k, n]; [1, 1] alarms on every anomalous verdict),
 so that a lone outlying sample of a nominal pass does not raise an alert, at the price of
@@ -25,6 +29,7 @@ from fdir.telemetry import SENSORS
 
 from .baseline import Decision
 from .bundle import Bundle, load
+from .frozen_reading import READINGS, FrozenReading
 
 THRESHOLD = 0.5
 NEEDS = ("sensors", "actuators", "estimate")
@@ -37,6 +42,22 @@ def persistence(card: dict) -> tuple[int, int]:
     """(k, n) of a bundle's card: alarm on k anomalous verdicts of the last n."""
     k, n = card.get("decision", {}).get("persistence", DEFAULT_PERSISTENCE)
     return int(k), int(n)
+
+
+def frozen_check(card: dict) -> FrozenReading | None:
+    """The frozen-value check a bundle's card asks for (`decision.frozen_repeats`), if any."""
+    repeats = card.get("decision", {}).get("frozen_repeats")
+    return None if repeats is None else FrozenReading(repeats)
+
+
+def frozen_table(card: dict, p) -> np.ndarray | None:
+    """(T, 4) bool: the card's frozen-value check over a pass's readings (service/passes.py's
+    Pass), None when the card has none."""
+    check = frozen_check(card)
+    if check is None:
+        return None
+    readings = {sensor: getattr(p, field) for sensor, field in READINGS.items()}
+    return check.transform(readings, p.sensor_valid)
 
 
 def is_bundle(path) -> bool:
@@ -64,6 +85,7 @@ class ServedBundle:
         self._named = [(i, NAMED_FEATURES[c]) for i, c in enumerate(bundle.features.names)
                        if c in NAMED_FEATURES]
         self.features: dict[str, float] = {}
+        self.frozen = frozen_check(bundle.card)
         bundle.detector.reset()
 
     @classmethod
@@ -87,6 +109,8 @@ class ServedBundle:
             return False
         self.stream = previous.stream
         self._recent.extend(previous._recent)
+        if self.frozen is not None and previous.frozen is not None:
+            self.frozen.adopt(previous.frozen)
         return True
 
     def update(self, step: dict) -> Decision:
@@ -98,10 +122,14 @@ class ServedBundle:
         tested = [s for s in SENSORS
                   if s in estimate["innovations"] and estimate["innovations"][s]["valid"]]
         self.alarmed = sum(self._recent) >= self.k
+        frozen = () if self.frozen is None else self.frozen.update(step["sensors"])
+        implicated_here = (*verdict.implicated, *frozen)
         if not self.alarmed:
+            if frozen:
+                return decision(tested, implicated_here, np.zeros(len(SENSORS)))
             return decision(tested, verdict.implicated)
         scores, implicated, _ = self.bundle.isolator.assess_one(row)
-        return decision(tested, verdict.implicated, scores, implicated)
+        return decision(tested, implicated_here, scores, implicated)
 
 
 def decision(tested, detector_implicated, isolator_scores=None, isolator_implicated=()) \
@@ -118,7 +146,8 @@ def decision(tested, detector_implicated, isolator_scores=None, isolator_implica
     statistic = {s: float(probability[s]) for s in tested}
     for s in implicated:
         statistic[s] = max(statistic[s], THRESHOLD)
-    ranked = sorted(set(implicated), key=lambda s: -statistic[s])
+    # ties in SENSORS order, not a set's (which changes with the process's hash seed)
+    ranked = sorted(set(implicated), key=lambda s: (-statistic[s], SENSORS.index(s)))
     return Decision(statistic=statistic, failing=set(ranked),
                     isolated=ranked[0] if ranked else None, threshold=THRESHOLD,
                     implicated=tuple(ranked))
@@ -133,11 +162,13 @@ def persistent(anomalous: np.ndarray, k: int, n: int) -> np.ndarray:
     return window >= k
 
 
-def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray):
+def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray,
+                    frozen: np.ndarray | None = None):
     """A whole stream's Decisions at once, equal to `ServedBundle.update` fed its steps in
     order from a fresh start: X is the stream's feature table (FittedFeatures.table, equal to
     the FeatureStream's rows), `tested` (T, 4) bool the sensors with a valid innovation at
-    each step. The detector scores the table in one run (a stateful one steps through it),
+    each step, `frozen` (T, 4) bool the card's frozen-value check over the stream
+    (`frozen_table`; None: no check). The detector scores the table in one run (a stateful one steps through it),
     the isolator runs once over the alarmed rows. Returns (decisions, verdicts) with
     verdicts the detector's (score, anomalous) per step."""
     detector = bundle.detector
@@ -159,9 +190,14 @@ def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray):
     if len(rows):
         isolator_scores[rows], isolator_implicated[rows] = bundle.isolator.assess(X[rows])
     names = np.array(SENSORS)
-    decisions = [
-        decision(names[tested[i]].tolist(), implicated_by_detector[i], isolator_scores[i],
-                 names[isolator_implicated[i]].tolist()) if on[i]
-        else decision(names[tested[i]].tolist(), implicated_by_detector[i])
-        for i in range(len(X))]
+    if frozen is None:
+        frozen = np.zeros((len(X), len(SENSORS)), dtype=bool)
+    decisions = []
+    for i in range(len(X)):
+        by_detector = (*implicated_by_detector[i], *names[frozen[i]].tolist())
+        if on[i] or frozen[i].any():
+            decisions.append(decision(names[tested[i]].tolist(), by_detector, isolator_scores[i],
+                                      names[isolator_implicated[i]].tolist()))
+        else:
+            decisions.append(decision(names[tested[i]].tolist(), by_detector))
     return decisions, (scores, anomalous)

@@ -683,6 +683,19 @@ def _persistence(text: str) -> tuple[int, int] | None:
     return k, n
 
 
+def _frozen_repeats(text: str) -> int | None:
+    """An argparse type: N >= 2 repeats, or 0 for no frozen-value check (None)."""
+    try:
+        repeats = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if repeats == 0:
+        return None
+    if repeats < 2:
+        raise argparse.ArgumentTypeError(f"{text}: give 2 or more repeats, or 0 for none")
+    return repeats
+
+
 def _output_file(text: str) -> str:
     """An argparse type: a file to write, in a folder that exists (refused before a long run
     rather than after it)."""
@@ -765,7 +778,7 @@ def _train(args) -> int:
                  features=[f.strip() for f in args.features.split(",") if f.strip()],
                  validation_seeds=args.validation_seeds, persistence=args.persistence,
                  seeds=args.seeds, calibrated=not args.no_calibrate, quiet=args.quiet,
-                 jobs=args.jobs)
+                 jobs=args.jobs, frozen_repeats=args.frozen_repeats)
     figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
                         for k, v in card["validation"]["detector"].items() if k != "samples")
     print(f"{card['name']} {card['version']} written to {args.out} in "
@@ -1076,6 +1089,10 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--no-calibrate", action="store_true",
                       help="keep the detector's fitted threshold (by default it is chosen "
                            "for the best event-wise F0.5 on the validation passes)")
+    node.add_argument("--frozen-repeats", type=_frozen_repeats, default=3, metavar="N",
+                      help="beside the detector, implicate a sensor whose reading has been "
+                           "exactly the same on N valid samples in a row (a stuck sensor; "
+                           "models/frozen_reading.py); 0: no such check (default: 3)")
     node.add_argument("--out", required=True, help="bundle directory to write")
     reading_jobs(node)
     node.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -54,7 +54,7 @@ from tqdm import tqdm
 
 from fdir.models import bundle as bundles
 from fdir.models.baseline import InnovationChiSquare
-from fdir.models.served import ServedBundle, table_decisions
+from fdir.models.served import ServedBundle, frozen_table, table_decisions
 from fdir.models.scoring import (alarm_onsets, correct_isolation, delay_summary,
                                  detection_delays_s, event_counts, event_scores,
                                  per_30_orbits, EventCounts)
@@ -168,7 +168,8 @@ def table_bundle(loaded: bundles.Bundle, p: Pass) -> Outputs:
     out = Outputs(len(p))
     started = time.perf_counter()
     X, _ = loaded.features.table(p)
-    decisions, (out.score, out.verdicts) = table_decisions(loaded, X, tested(p))
+    decisions, (out.score, out.verdicts) = table_decisions(loaded, X, tested(p),
+                                                           frozen_table(loaded.card, p))
     machine = AlertMachine(f"{loaded.name}@{loaded.version}", lambda sensor: sensor,
                            AlertPolicy())
     for i, decision in enumerate(decisions):

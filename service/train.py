@@ -23,6 +23,7 @@ from tqdm import tqdm
 from fdir.models import bundle
 from fdir.models.detectors import DETECTORS
 from fdir.models.features import FeatureSpec, FittedFeatures, targets
+from fdir.models.frozen_reading import FrozenReading
 from fdir.models.isolators import ISOLATORS
 from fdir.models.scoring import EventCounts, detection_delays_s, event_counts, event_scores
 from fdir.models.served import persistent
@@ -174,7 +175,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
           detector_params: dict | None = None, isolator_params: dict | None = None,
           persistence: tuple[int, int] | None = (1, 1), seeds=None,
           max_error_deg: float | None = None, calibrated: bool = True,
-          quiet: bool = False, jobs: int = 1) -> dict:
+          quiet: bool = False, jobs: int = 1, frozen_repeats: int | None = 3) -> dict:
     """Fit features, detector and isolator on a dataset (its passes of `seeds`, default all)
     and write a bundle that alarms on `persistence` = (k, n): k anomalous verdicts of the
     last n (None: the calibration chooses among PERSISTENCE_CHOICES); returns its card. With `max_error_deg`, the detector and the isolator learn from
@@ -183,7 +184,9 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
     active or not, and those steps describe a lost filter rather than the anomaly. With
     `calibrated`, the detector's threshold (and a persistence None) is then chosen for the best
     event-wise F0.5 on the validation passes (`calibrate`). `jobs` processes read the
-    passes."""
+    passes. With `frozen_repeats` (None: off), the bundle also implicates a sensor whose
+    reading repeats exactly that many times in a row (models/frozen_reading.py), a check that
+    needs no training and is not part of the validation metrics."""
     if detector not in DETECTORS:
         raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
     if isolator not in ISOLATORS:
@@ -198,6 +201,11 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
     for k, n in choices:
         if not 1 <= k <= n:
             raise TrainError(f"persistence {k}/{n}: give k/n with 1 <= k <= n")
+    try:
+        if frozen_repeats is not None:
+            FrozenReading(frozen_repeats)
+    except ValueError as exc:
+        raise TrainError(f"frozen-value check: {exc}") from None
     if detector == "innovation-chi2" and "nis" not in spec.features:
         # known before the passes are read: refused at once, in one line
         raise TrainError("the innovation-chi2 detector needs the nis features: add nis to "
@@ -271,6 +279,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
             "max_error_deg": max_error_deg, "samples_fitted": int(len(y)),
             "calibration": calibration,
             "timings_s": {k: round(v, 3) for k, v in timings.items()},
-        }, validation=metrics, decision={"persistence": [k, n]})
+        }, validation=metrics, decision={"persistence": [k, n], **(
+            {} if frozen_repeats is None else {"frozen_repeats": frozen_repeats})})
         done("export")
     return card
