@@ -20,6 +20,7 @@ samples/s, training seconds.
                             [--detectors ...] [--isolators random-forest] [--train oracle]
                             [--oracle-delay-steps 5]
                             [--features nis,window] [--persistence auto] [--max-error-deg X]
+                            [--frozen-repeats 3]
 """
 
 from __future__ import annotations
@@ -90,6 +91,8 @@ def main(argv=None):
                         help="the training oracle's delay (fdir dataset --oracle-delay-steps)")
     parser.add_argument("--max-error-deg", type=float,
                         help="learn from the steps whose estimate is within this of the truth")
+    parser.add_argument("--frozen-repeats", type=int, default=3,
+                        help="the bundles' frozen-value check (0: none; default 3)")
     parser.add_argument("--out", default="/tmp/fdir-bench-learned")
     args = parser.parse_args(argv)
     out = Path(args.out)
@@ -120,7 +123,7 @@ def main(argv=None):
             train(data if args.train == "oracle" else free, detector, isolator, bundle,
                   features=wanted, seeds=training_seeds, persistence=persistence,
                   detector_params=accepted or None, max_error_deg=args.max_error_deg,
-                  quiet=True)
+                  quiet=True, frozen_repeats=args.frozen_repeats or None)
             trained_s = time.perf_counter() - started
             summary = evaluate(bundle, held_out, baseline=baseline is None,
                                quiet=True, closed_loop_recovery="reset")
@@ -148,7 +151,8 @@ def main(argv=None):
           f"{samples} samples of "
           f"{len(args.scenarios)} scenarios, and {args.nominal_orbits:g} anomaly-free orbits "
           f"({quiet_samples} samples, seed {NOMINAL_SEED}); features {args.features}, "
-          f"persistence {args.persistence}, detector parameters {extra or 'default'}, trained "
+          f"persistence {args.persistence}, frozen-value check "
+          f"{args.frozen_repeats or 'none'}, detector parameters {extra or 'default'}, trained "
           f"on the {args.train} dataset (oracle {late} steps late), max error {args.max_error_deg or '-'} deg; mean "
           f"attitude error of the held-out passes without FDIR {without:.2f} deg")
     print("| " + " | ".join(header) + " |")

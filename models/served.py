@@ -105,12 +105,12 @@ class ServedBundle:
         Returns whether the features carried over; if not, they start afresh here."""
         if not isinstance(previous, ServedBundle):
             return False
+        if self.frozen is not None and previous.frozen is not None:
+            self.frozen.adopt(previous.frozen)  # raw readings: whatever the features
         if previous.bundle.features.to_json() != self.bundle.features.to_json():
             return False
         self.stream = previous.stream
         self._recent.extend(previous._recent)
-        if self.frozen is not None and previous.frozen is not None:
-            self.frozen.adopt(previous.frozen)
         return True
 
     def update(self, step: dict) -> Decision:
@@ -123,13 +123,13 @@ class ServedBundle:
                   if s in estimate["innovations"] and estimate["innovations"][s]["valid"]]
         self.alarmed = sum(self._recent) >= self.k
         frozen = () if self.frozen is None else self.frozen.update(step["sensors"])
-        implicated_here = (*verdict.implicated, *frozen)
         if not self.alarmed:
+            # the frozen sensors alone: what the detector implicates waits for its rule
             if frozen:
-                return decision(tested, implicated_here, np.zeros(len(SENSORS)))
+                return decision(tested, frozen, np.zeros(len(SENSORS)))
             return decision(tested, verdict.implicated)
         scores, implicated, _ = self.bundle.isolator.assess_one(row)
-        return decision(tested, implicated_here, scores, implicated)
+        return decision(tested, (*verdict.implicated, *frozen), scores, implicated)
 
 
 def decision(tested, detector_implicated, isolator_scores=None, isolator_implicated=()) \
@@ -194,10 +194,13 @@ def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray,
         frozen = np.zeros((len(X), len(SENSORS)), dtype=bool)
     decisions = []
     for i in range(len(X)):
-        by_detector = (*implicated_by_detector[i], *names[frozen[i]].tolist())
-        if on[i] or frozen[i].any():
-            decisions.append(decision(names[tested[i]].tolist(), by_detector, isolator_scores[i],
-                                      names[isolator_implicated[i]].tolist()))
+        frozen_i = names[frozen[i]].tolist()
+        if on[i]:
+            decisions.append(decision(names[tested[i]].tolist(),
+                                      (*implicated_by_detector[i], *frozen_i),
+                                      isolator_scores[i], names[isolator_implicated[i]].tolist()))
+        elif frozen_i:
+            decisions.append(decision(names[tested[i]].tolist(), frozen_i, isolator_scores[i]))
         else:
-            decisions.append(decision(names[tested[i]].tolist(), by_detector))
+            decisions.append(decision(names[tested[i]].tolist(), implicated_by_detector[i]))
     return decisions, (scores, anomalous)

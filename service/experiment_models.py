@@ -6,8 +6,9 @@ the training scenarios; for each group the features are fitted and the feature t
 once (service/train.py's split by seed and epoch: the largest seed validates; with one seed
 the training passes calibrate too), each detector
 it needs is fitted and calibrated (train.calibrate, with the persistence rule) and each
-isolator fitted once, and a bundle (models/bundle.py, what `fdir train` writes) is saved for
-every (detector, isolator) pair flown. A group whose bundles are all on disk is not trained
+isolator fitted once, and a bundle (models/bundle.py, what `fdir train` writes, but without
+its frozen-value check: the report measures the thesis's methods) is saved for every
+(detector, isolator) pair flown. A group whose bundles are all on disk is not trained
 again; its timings are kept beside them.
 
 Run times: training seconds of each detector (fit and calibration) and isolator on this

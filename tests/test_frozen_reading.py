@@ -78,7 +78,8 @@ def test_a_stuck_magnetometer_is_frozen_within_two_steps_and_only_while_stuck(st
     assert not frozen[~active].any()  # a live sensor's noise never repeats
     assert not frozen[:, [j for j in range(len(SENSORS)) if j != MAG]].any()
     onset = np.flatnonzero(active)[0]
-    assert frozen[onset + 2, MAG] and frozen[onset + 2:][active[onset + 2:], MAG].all()
+    # the stuck model repeats the reading before the fault: the third equal one is onset + 1
+    assert not frozen[onset, MAG] and frozen[onset + 1:][active[onset + 1:], MAG].all()
     check = FrozenReading(3)
     streamed = np.array([[s in frozen_now for s in SENSORS]
                          for frozen_now in map(check.update, _sensors(stuck_dir, p))])
@@ -97,12 +98,18 @@ def test_a_bundle_with_the_check_implicates_the_stuck_sensor_in_the_stream_and_t
     for name in ("verdicts", "alarms", "implicated", "isolated"):
         assert np.array_equal(getattr(table, name), getattr(streamed, name)), name
     onset = np.flatnonzero(p.sensor_anomalous[:, MAG])[0]
-    assert streamed.implicated[onset + 2, MAG] and not streamed.implicated[:onset, MAG].any()
+    assert streamed.implicated[onset + 1, MAG] and not streamed.implicated[:onset + 1, MAG].any()
     without = tmp_path / "none"
     train(dataset, "decision-tree", "decision-tree", without, features=["nis"], quiet=True,
           persistence=(3, 5), frozen_repeats=None)
     plain = bundle.load(without)
     assert "frozen_repeats" not in plain.card["decision"] and plain.version != loaded.version
+    assert not stream_bundle(plain, p).implicated[onset + 1, MAG]  # the check, not the tree
+    card = json.loads((out / "model.json").read_text())
+    card["decision"]["frozen_repeats"] = 1
+    (out / "model.json").write_text(json.dumps(card))
+    with pytest.raises(bundle.BundleError, match="frozen_repeats"):
+        bundle.load(out)
     with pytest.raises(TrainError, match="min_repeats"):
         train(dataset, "decision-tree", "decision-tree", tmp_path / "bad", quiet=True,
               frozen_repeats=1)
