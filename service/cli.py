@@ -383,6 +383,8 @@ def _diagnose(args) -> int:
         from .store import AlertStore
 
         _require_db(args)
+        # a bad endpoint or config file is refused before --create-db makes a store
+        zenoh_io.config(args.listen, args.connect, args.mode, args.zenoh_config)
         with ExitStack() as cleanup:  # closed in reverse: watcher, bus, session, store
             store = AlertStore(args.db, create=args.create_db)
             cleanup.callback(store.close)

@@ -409,6 +409,7 @@ def test_a_bad_or_busy_zenoh_endpoint_is_one_plain_line(tmp_path):
     line = one_line_error(fdir("diagnose", "--listen", "bogus-endpoint", "--db", db,
                                "--create-db"), "--listen bogus-endpoint", "<protocol>/<address>")
     assert "Json5Err" not in line and ".cargo" not in line
+    assert not db.exists()  # refused before --create-db made the store
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen(1)
