@@ -17,7 +17,7 @@ import sys
 
 import numpy as np
 
-from fdir.models.frozen_reading import READINGS, FrozenReading
+from fdir.models.frozen_reading import FrozenReading
 from fdir.service.passes import read_dataset
 from fdir.telemetry import SENSORS
 
@@ -39,15 +39,14 @@ def main(argv=None) -> int:
     for dataset in args.datasets:
         for p in read_dataset(dataset, jobs=args.jobs):
             samples += len(p)
-            readings = {s: getattr(p, field) for s, field in READINGS.items()}
             anomalous = p.sensor_anomalous
             for repeats in args.repeats:
-                frozen = FrozenReading(repeats).transform(readings, p.sensor_valid)
+                frozen = FrozenReading(repeats).transform_pass(p)
                 for j, sensor in enumerate(SENSORS):
                     inside = anomalous[:, j]
                     flagged[(repeats, sensor, "outside")] += int((frozen[:, j] & ~inside).sum())
                     flagged[(repeats, sensor, "inside")] += int((frozen[:, j] & inside).sum())
-            frozen = FrozenReading().transform(readings, p.sensor_valid)
+            frozen = FrozenReading().transform_pass(p)
             for j, sensor in enumerate(SENSORS):
                 stuck = np.zeros(len(p), dtype=bool)
                 for (kind, affects), active in zip(p.labels, p.label_active.T):

@@ -31,8 +31,11 @@ def _valid(sensors: dict, sensor: str) -> bool:
     return bool(sensors[f"{sensor}_valid"])
 
 
-def _flat(value) -> tuple:
-    return tuple(np.asarray(value, dtype=float).reshape(-1).tolist())
+def _flat(value: list) -> tuple:
+    """A reading as one tuple of numbers (the star tracker's two vectors run on), in plain
+    Python: this runs for every sensor of every served sample."""
+    return tuple(x for v in value for x in v) if value and isinstance(value[0], list) \
+        else tuple(value)
 
 
 class FrozenReading:
@@ -67,6 +70,11 @@ class FrozenReading:
             if self._run[sensor] >= self.min_repeats:
                 frozen.append(sensor)
         return tuple(frozen)
+
+    def transform_pass(self, p) -> np.ndarray:
+        """`transform` over a pass's arrays (service/passes.py's Pass)."""
+        return self.transform({s: getattr(p, field) for s, field in READINGS.items()},
+                              p.sensor_valid)
 
     def transform(self, readings: dict[str, np.ndarray], valid: np.ndarray) -> np.ndarray:
         """(T, 4) bool, SENSORS order: `update` over a pass from a fresh start, given each

@@ -29,7 +29,7 @@ from fdir.telemetry import SENSORS
 
 from .baseline import Decision
 from .bundle import Bundle, load
-from .frozen_reading import READINGS, FrozenReading
+from .frozen_reading import FrozenReading
 
 THRESHOLD = 0.5
 NEEDS = ("sensors", "actuators", "estimate")
@@ -54,10 +54,7 @@ def frozen_table(card: dict, p) -> np.ndarray | None:
     """(T, 4) bool: the card's frozen-value check over a pass's readings (service/passes.py's
     Pass), None when the card has none."""
     check = frozen_check(card)
-    if check is None:
-        return None
-    readings = {sensor: getattr(p, field) for sensor, field in READINGS.items()}
-    return check.transform(readings, p.sensor_valid)
+    return None if check is None else check.transform_pass(p)
 
 
 def is_bundle(path) -> bool:
@@ -194,13 +191,12 @@ def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray,
         frozen = np.zeros((len(X), len(SENSORS)), dtype=bool)
     decisions = []
     for i in range(len(X)):
-        frozen_i = names[frozen[i]].tolist()
+        tested_i, frozen_i = names[tested[i]].tolist(), names[frozen[i]].tolist()
         if on[i]:
-            decisions.append(decision(names[tested[i]].tolist(),
-                                      (*implicated_by_detector[i], *frozen_i),
+            decisions.append(decision(tested_i, (*implicated_by_detector[i], *frozen_i),
                                       isolator_scores[i], names[isolator_implicated[i]].tolist()))
         elif frozen_i:
-            decisions.append(decision(names[tested[i]].tolist(), frozen_i, isolator_scores[i]))
+            decisions.append(decision(tested_i, frozen_i, isolator_scores[i]))
         else:
-            decisions.append(decision(names[tested[i]].tolist(), implicated_by_detector[i]))
+            decisions.append(decision(tested_i, implicated_by_detector[i]))
     return decisions, (scores, anomalous)
