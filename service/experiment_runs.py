@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fdir.models import bundle as bundles
+
 from .passes import Pass
 
 
@@ -49,8 +51,14 @@ class FlownPass:
 
 
 def key(case: dict) -> str:
-    """The run's cache name: a hash of everything it is flown with."""
-    return hashlib.sha256(json.dumps(case, sort_keys=True).encode()).hexdigest()[:20]
+    """The run's cache name: a hash of everything it is flown with. A bundle is named by its
+    card's bytes as well as its folder, since retraining writes a new model to the same folder
+    and the runs flown with the old one must not be taken for its."""
+    identity = dict(case)
+    card = Path(str(case.get("detector"))) / bundles.CARD
+    if card.is_file():
+        identity["card_sha256"] = hashlib.sha256(card.read_bytes()).hexdigest()
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
 
 
 def per_orbit_means(errors: np.ndarray, steps_per_orbit: int) -> list[float]:

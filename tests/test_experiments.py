@@ -145,3 +145,19 @@ def test_isolation_from_the_truth_names_the_biased_sensor_at_100_and_never_at_0_
     assert right and set(right) == {("sun_sensor", True)}
     during = [sensor for sensor, active in wrong if active]
     assert during and "sun_sensor" not in during
+
+
+def test_a_run_flown_with_a_bundle_is_not_taken_for_the_run_of_its_retrained_successor(tmp_path):
+    from fdir.models.bundle import CARD
+    from fdir.service.experiment_runs import key
+
+    bundle = tmp_path / "models" / "rf"
+    bundle.mkdir(parents=True)
+    case = {"scenario": "panel_dipole.toml", "seed": 7, "orbits": 1.0,
+            "detector": str(bundle), "recovery": "reset"}
+    (bundle / CARD).write_text('{"version": "1.0.0-aaaa"}\n')
+    first = key(case)
+    assert key(case) == first
+    (bundle / CARD).write_text('{"version": "1.0.0-bbbb"}\n')
+    assert key(case) != first
+    assert key({**case, "detector": None}) == key({**case, "detector": None})
