@@ -26,7 +26,7 @@ from . import logs
 
 EXIT_STATUS = ("exit status: 0 done, 1 the run failed, 2 bad input, 130/143 stopped by "
                "SIGINT/SIGTERM after a clean stop")
-COMPILING = "compiling kernels (first run, about a minute)…"
+COMPILING = "compiling kernels (first run, one to three minutes)…"
 TICK_S = 0.25
 FLEET_SWITCH_INTERVAL_S = 0.0005
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
@@ -780,7 +780,8 @@ def _train(args) -> int:
                  features=[f.strip() for f in args.features.split(",") if f.strip()],
                  validation_seeds=args.validation_seeds, persistence=args.persistence,
                  seeds=args.seeds, calibrated=not args.no_calibrate, quiet=args.quiet,
-                 jobs=args.jobs, frozen_repeats=args.frozen_repeats)
+                 jobs=args.jobs, frozen_repeats=args.frozen_repeats,
+                 max_error_deg=args.max_error_deg)
     figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
                         for k, v in card["validation"]["detector"].items() if k != "samples")
     print(f"{card['name']} {card['version']} written to {args.out} in "
@@ -816,7 +817,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def reading_jobs(p):
         p.add_argument("--jobs", type=_POSITIVE_INT, default=os.cpu_count() or 1,
-                       help="processes reading the dataset's passes (default: one a core)")
+                       help="processes reading the dataset's passes, one a core by default")
 
     def run_length(p, orbits_default=None, what="run length"):
         group = p.add_mutually_exclusive_group()
@@ -1094,7 +1095,11 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--frozen-repeats", type=_frozen_repeats, default=3, metavar="N",
                       help="beside the detector, implicate a sensor whose reading has been "
                            "exactly the same on N valid samples in a row (a stuck sensor; "
-                           "models/frozen_reading.py); 0: no such check (default: 3)")
+                           "models/frozen_reading.py); 0: no such check")
+    node.add_argument("--max-error-deg", type=_POSITIVE_FLOAT, metavar="X",
+                      help="learn only from the steps whose estimate is within X degrees of "
+                           "the truth (for passes flown without FDIR, whose estimate diverges "
+                           "after an anomaly); default: every step")
     node.add_argument("--out", required=True, help="bundle directory to write")
     reading_jobs(node)
     node.add_argument("--quiet", action="store_true", help="no progress bar")

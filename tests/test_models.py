@@ -374,11 +374,13 @@ def test_fdir_train_command(dataset, tmp_path):
     done = subprocess.run(
         [sys.executable, "-m", "fdir.service.cli", "train", "--dataset", str(dataset),
          "--detector", "lof", "--isolator", "random-forest", "--features", "lof,nis",
-         "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+         "--max-error-deg", "45", "--out", str(out), "--quiet"],
+        capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "lof+random-forest" in done.stdout and str(out) in done.stdout
     card = json.loads((out / "model.json").read_text())
     assert card["features"]["features"] == ["lof", "nis"]
+    assert card["training"]["max_error_deg"] == 45.0
     assert bundle.load(out).detector.threshold_ == 2.0
 
     def fails(*args):
@@ -393,6 +395,8 @@ def test_fdir_train_command(dataset, tmp_path):
                                             "--features", "lof,magic", *common)
     assert "needs the nis features" in fails("--dataset", str(dataset), "--detector",
                                              "innovation-chi2", "--features", "lof", *common)
+    assert "--max-error-deg: 0 is not > 0" in fails("--dataset", str(dataset), "--detector",
+                                                     "svm", "--max-error-deg", "0", *common)
     assert "no pass has a validation seed [7]" in fails(
         "--dataset", str(dataset), "--detector", "svm", "--validation-seeds", "7", *common)
 
