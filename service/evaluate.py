@@ -22,6 +22,9 @@ The figures (models/scoring.py defines the event-wise ones):
   the event minus the event's start;
 * `false_alerts_per_30_orbits`: alarm onsets on the anomaly-free passes per 30 orbits of
   those passes (orbital periods from their scenario files, or `orbit_period_s`);
+* `missed_events` (pass, first and last step's time, kinds) and `false_alarm_runs` (pass,
+  times, sensors implicated): the events no alarm fell in and the alarm runs outside every
+  event, which the event figures count;
 * `by_kind`: per anomaly kind, the sample figures on the passes with that kind (its active
   steps against the anomaly-free ones), the event figures with that kind's runs as the events
   (false alarms and TNR over every pass, as ESA-ADB's label selection) and the delays.
@@ -57,7 +60,7 @@ from fdir.models.baseline import InnovationChiSquare
 from fdir.models.served import ServedBundle, frozen_table, table_decisions
 from fdir.models.scoring import (alarm_onsets, correct_isolation, delay_summary,
                                  detection_delays_s, event_counts, event_scores,
-                                 per_30_orbits, EventCounts)
+                                 per_30_orbits, runs, EventCounts)
 from fdir.telemetry import SENSORS
 
 from .alerts import AlertMachine, AlertPolicy
@@ -233,8 +236,25 @@ def orbit_periods_s(passes, orbit_period_s: float | None = None) -> dict:
     return periods
 
 
+def _listed(p, o: Outputs) -> tuple[list, list]:
+    """The pass's events no alarm fell in, and its alarm runs outside every event, each with
+    its first and last step's time, and the anomaly kinds or the sensors implicated: what an
+    engineer looks at to see why a score is what it is."""
+    name = getattr(p, "file", "") or p.scenario
+    missed = [{"pass": name, "start_s": float(p.t_s[start]), "end_s": float(p.t_s[end - 1]),
+               "kinds": sorted({kind for (kind, _), on in
+                                zip(p.labels, p.label_active[start:end].any(axis=0)) if on})}
+              for start, end in zip(*runs(p.anomalous)) if not o.alarms[start:end].any()]
+    false = [{"pass": name, "start_s": float(p.t_s[start]), "end_s": float(p.t_s[end - 1]),
+              "sensors": [sensor for sensor, on in
+                          zip(SENSORS, o.implicated[start:end].any(axis=0)) if on]}
+             for start, end in zip(*runs(o.alarms)) if not p.anomalous[start:end].any()]
+    return missed, false
+
+
 def score(passes, outputs, periods_s: dict) -> dict:
-    """Every figure (module docstring) of one diagnosis's `outputs` (one Outputs per pass)."""
+    """Every figure (module docstring) of one diagnosis's `outputs` (one Outputs per pass),
+    with the events it missed and its false alarm runs listed."""
     truth = np.concatenate([p.anomalous for p in passes]) if passes else np.zeros(0, bool)
     alarms = np.concatenate([o.alarms for o in outputs]) if outputs else np.zeros(0, bool)
     counts, delays = EventCounts(), []
@@ -256,8 +276,13 @@ def score(passes, outputs, periods_s: dict) -> dict:
         "detection_delay_s": delay_summary(np.concatenate(delays) if delays else []),
         "false_alerts_per_30_orbits": per_30_orbits(onsets, orbits) if clean else None,
         "false_alerts": {"onsets": onsets, "orbits": orbits, "passes": len(clean)},
+        "missed_events": [], "false_alarm_runs": [],
         "by_kind": {},
     }
+    for p, o in zip(passes, outputs):
+        missed, false = _listed(p, o)
+        summary["missed_events"] += missed
+        summary["false_alarm_runs"] += false
     kinds = sorted({kind for p in passes for kind, _ in p.labels})
     for kind in kinds:
         counts, delays, truth_k, alarms_k = EventCounts(), [], [], []
@@ -351,6 +376,7 @@ def _flown_pass(result, scenario, p: Pass, detector: str, folder: Path) -> Pass:
                            for kind, affects in p.labels]}
     flown = read_pass(path, entry)
     path.unlink()
+    flown.file = p.file  # named as the pass it flew again
     return flown
 
 

@@ -56,6 +56,28 @@ def test_an_alarm_run_into_an_event_detects_it_and_one_outside_is_a_false_alarm(
     assert detection_delays_s(anomalous, alarms, np.arange(10.0)).tolist() == [0.0]
 
 
+def test_the_summary_lists_the_events_missed_and_the_false_alarm_runs():
+    from fdir.service.evaluate import Outputs, score
+    from fdir.service.experiment_runs import FlownPass
+
+    # a bias on steps 1-2 (found), a reflection on 5-7 (missed); a sun-sensor alarm on 9
+    active = B([[0, 0], [1, 0], [1, 0], [0, 0], [0, 0], [0, 1], [0, 1], [0, 1], [0, 0], [0, 0]],
+               dtype=bool)
+    flown = FlownPass(scenario="two.toml", t_s=np.arange(10.0) * 2.0, sequence=np.arange(10),
+                      labels=[("bias", ("magnetometer",)), ("sun_reflection", ("sun_sensor",))],
+                      label_active=active)
+    out = Outputs(10)
+    out.alarms = bools(0, 1, 0, 0, 0, 0, 0, 0, 0, 1)
+    out.implicated[1, SENSORS.index("magnetometer")] = True
+    out.implicated[9, SENSORS.index("sun_sensor")] = True
+    summary = score([flown], [out], {})
+    assert summary["missed_events"] == [{"pass": "two.toml", "start_s": 10.0, "end_s": 14.0,
+                                         "kinds": ["sun_reflection"]}]
+    assert summary["false_alarm_runs"] == [{"pass": "two.toml", "start_s": 18.0,
+                                            "end_s": 18.0, "sensors": ["sun_sensor"]}]
+    assert summary["event"]["events"] == 2 and summary["event"]["false_alarms"] == 1
+
+
 def test_several_alarm_runs_in_one_event_count_once_and_events_at_both_edges():
     anomalous = bools(1, 1, 1, 1, 0, 0, 1, 1)
     alarms = bools(0, 1, 0, 1, 0, 0, 0, 1)
@@ -284,7 +306,8 @@ def test_fdir_evaluate_command(dataset, tree_bundle, tmp_path):
     assert written["model"]["name"] == "decision-tree+decision-tree"
     assert written["model"]["version"] == bundle.load(tree_bundle).version
     assert {"samples", "samples_per_second", "sample", "event", "isolation_f05",
-            "detection_delay_s", "false_alerts_per_30_orbits", "by_kind"} <= set(written)
+            "detection_delay_s", "false_alerts_per_30_orbits", "missed_events",
+            "false_alarm_runs", "by_kind"} <= set(written)
     assert set(written["event"]) >= {"precision", "recall", "f05"}
     assert "innovation_chi2" not in written
 

@@ -156,6 +156,11 @@ def test_evaluate_closed_loop_flies_each_pass_again_with_the_bundle(trained):
         assert block["sample"]["samples"] == sum(e["steps"] for e in held_out)
         assert {"event", "isolation_f05", "detection_delay_s", "false_alerts_per_30_orbits",
                 "by_kind"} <= set(block)
+        # what was missed or falsely alarmed is named by the pass that was flown again
+        listed = block["missed_events"] + block["false_alarm_runs"]
+        assert {m["pass"] for m in listed} <= {e["file"] for e in held_out}
+        assert len(block["missed_events"]) == (block["event"]["events"]
+                                               - block["event"]["true_positives"])
     # the held-out bias is an 8 degree one, which the baseline sees in the loop too
     assert in_loop["innovation_chi2"]["by_kind"]["bias"]["event"]["recall"] == 1.0
 
