@@ -2,6 +2,7 @@
 housekeeping on it: resumed alerts of a satellite that never comes back are closed with a
 reason."""
 
+import time
 from datetime import datetime, timedelta, timezone
 
 from fdir import telemetry
@@ -161,3 +162,41 @@ def test_resumed_alerts_of_a_satellite_that_never_returns_are_closed_with_a_reas
     assert len(published) == 1
     node.close()
     store.close()
+
+
+def test_a_busy_process_takes_one_sender_s_messages_on_several_keys_in_the_order_sent():
+    """The diagnosis joins a step's sensors, actuators and estimate from three subscriptions:
+    however long each message keeps it busy, one sender's messages come to its handlers in
+    the order they were sent (with a Python thread per subscription, as zenoh-python runs
+    callbacks by default, the sensors ran hundreds of steps ahead of the estimates)."""
+    from fdir.service.messages import step_messages
+    from fdir.simulator.scenario import from_dict
+    from fdir.simulator.simulation import Simulation
+
+    scenario = from_dict({"run": {"duration_s": 150}})
+    records = Simulation(scenario).run()
+    kinds = ("sensors", "estimate", "actuators")
+    sent = [(kind, i) for i in range(len(records)) for kind in kinds]
+    got = []
+
+    def busy(kind):
+        def handler(key, message):
+            got.append((kind, message["sequence"] if kind == "sensors"
+                        else message["source"]["sequence"]))
+            deadline = time.perf_counter() + 0.001
+            while time.perf_counter() < deadline:  # holds the GIL, as a model's Python does
+                pass
+        return handler
+
+    with buses(2) as (sender, receiver):
+        for kind in kinds:
+            receiver.subscribe(telemetry.key(scenario.satellite_id, kind), busy(kind))
+        token = receiver.declare_alive("fdir/@v1/test/alive/receiver")
+        wait_alive(sender, "fdir/@v1/test/alive/receiver")
+        for i in range(len(records)):
+            messages = step_messages(records, i, scenario.satellite_id, scenario.epoch, 1)
+            for kind in kinds:
+                sender.publish(telemetry.key(scenario.satellite_id, kind), messages[kind])
+        until(lambda: len(got) >= len(sent), 30, "every message")
+        token.close()
+    assert got == sent
