@@ -83,14 +83,26 @@ def bundle_version(features: FittedFeatures, detector, isolator,
     return h.hexdigest()[:12]
 
 
-def _clear(out_dir: Path):
-    """Make `out_dir` an empty place for a bundle: a bundle written before is replaced (the
-    files its card lists go), any other non-empty directory is refused."""
+def check_destination(out_dir) -> None:
+    """BundleError unless a bundle may be written at `out_dir`: a folder that does not exist
+    yet, an empty one, or one holding a bundle (which `save` replaces). Nothing is changed,
+    so a command can refuse a bad --out before it trains."""
+    out_dir = Path(out_dir)
     if not out_dir.exists():
-        out_dir.mkdir(parents=True)
         return
     if not out_dir.is_dir():
         raise BundleError(f"{out_dir}: exists and is not a directory")
+    if not (out_dir / CARD).exists() and any(out_dir.iterdir()):
+        raise BundleError(f"{out_dir}: not empty and not a bundle; choose a new --out directory")
+
+
+def _clear(out_dir: Path):
+    """Make `out_dir` an empty place for a bundle: a bundle written before is replaced (the
+    files its card lists go), any other non-empty directory is refused."""
+    check_destination(out_dir)
+    if not out_dir.exists():
+        out_dir.mkdir(parents=True)
+        return
     old_card = out_dir / CARD
     if old_card.exists():
         try:

@@ -169,6 +169,9 @@ def _simulate(args) -> int:
     if args.seed is not None:
         scenario.run.seed = args.seed
     duration = _run_length(scenario, args.orbits, args.duration_s)
+    from fdir.simulator.records import Records
+
+    Records.check_fits(math.ceil(duration / scenario.run.step_s))  # before the kernels load
     # a Simulation binds the live kernels as it is made; a batch run also needs the block
     kernels = (*_plant_kernels(), *_flight_kernels()) + ((closed_loop_block,) if args.fdir is None
                                                          else ())
@@ -638,11 +641,11 @@ def _demo(args) -> int:
 
     if args.port:  # refused before any process starts, as `fdir api` refuses it
         _listening("127.0.0.1", args.port).close()
+    scenario = load(str(args.scenario or DEFAULT_SCENARIO))  # a bad one refused at once
     # compiled (or loaded) here, where the message reaches the terminal, before the processes
     # start: they then load the kernels from the cache rather than each compile them at once,
     # with the message in their log only
     with _compiling(_log(args), *_plant_kernels(), *_flight_kernels(), closed_loop_block):
-        scenario = load(str(args.scenario or DEFAULT_SCENARIO))
         Simulation(scenario, duration_s=scenario.run.step_s).run(1)
     run_demo(args.scenario, orbits=args.orbits, speed=args.speed, recovery=args.recovery,
              serve=args.serve, record=args.record,
@@ -660,7 +663,9 @@ def _number(kind, zero: bool = False):
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not a {kind.__name__}") from None
-        if not math.isfinite(value) or not (value >= 0 if zero else value > 0):
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+        if not (value >= 0 if zero else value > 0):
             raise argparse.ArgumentTypeError(f"{text} is not {bound}")
         return value
     return parse
@@ -831,7 +836,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--scenario", help="scenario TOML file, or the name of a shipped one "
                      "(default: the thesis satellite)")
     run_length(sim)
-    sim.add_argument("--seed", type=int, help="overrides the scenario's [run] seed")
+    sim.add_argument("--seed", type=_NON_NEGATIVE_INT,
+                     help="overrides the scenario's [run] seed (>= 0)")
     sim.add_argument("--out", type=_output_file, help="write every step to this MCAP file")
     sim.add_argument("--summary-json", type=_output_file,
                      help="write the summary figures to this file")
@@ -1042,7 +1048,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="folder the report and its figures are written to")
     anomalies.add_argument("--orbits", type=_POSITIVE_FLOAT, default=30.0,
                            help="run length of each pass in orbits (> 0)")
-    anomalies.add_argument("--seed", type=int, default=1, help="noise seed of every pass")
+    anomalies.add_argument("--seed", type=_NON_NEGATIVE_INT, default=1,
+                           help="noise seed of every pass (>= 0)")
     anomalies.add_argument("--quiet", action="store_true", help="no progress bars")
     anomalies.set_defaults(handler=_report)
     experiments = which.add_parser(
@@ -1149,11 +1156,13 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     scenario, MCAP file, dataset or model bundle, a Zenoh endpoint that cannot be used,
     training or evaluation input that cannot be used, a refusal of the model registry."""
     return (UsageError, OSError) + _imported(
-        ("fdir.simulator.scenario", "ScenarioError"), ("fdir.service.mcap_io", "McapError"),
+        ("fdir.simulator.scenario", "ScenarioError"), ("fdir.simulator.records", "RunTooLong"),
+        ("fdir.service.mcap_io", "McapError"),
         ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"),
         ("fdir.models.bundle", "BundleError"), ("fdir.service.passes", "PassError"),
         ("fdir.service.train", "TrainError"), ("fdir.service.evaluate", "EvaluateError"),
-        ("fdir.models.vetting", "RegistryError"), ("fdir.service.store_backends", "BadStoreUrl"))
+        ("fdir.models.vetting", "RegistryError"), ("fdir.service.store_backends", "BadStoreUrl"),
+        ("fdir.service.store_backends", "NotAStore"))
 
 
 def main(argv: list[str] | None = None) -> int:

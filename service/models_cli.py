@@ -60,7 +60,7 @@ def add_parser(command, formatter_class, positive_float) -> None:
         where = p.add_mutually_exclusive_group()
         where.add_argument("--registry", help="registry folder (default: <db stem>.models/ "
                                               "beside --db)")
-        where.add_argument("--api", metavar="URL",
+        where.add_argument("--api", metavar="URL", type=_api_url,
                            help="a running `fdir api` instead of the folder, e.g. "
                                 "http://127.0.0.1:8000")
         p.add_argument("--db", help=f"alert store holding the registry's index, a SQLite file "
@@ -140,6 +140,15 @@ def _token(args) -> str:
                             f"token: set {TOKEN_ENV} or give --token-file (by default the API "
                             f"writes it to <db>.token)")
     return token.strip()
+
+
+def _api_url(text: str) -> str:
+    """An argparse type: an http(s) URL with a host (the API's)."""
+    parts = urllib.parse.urlsplit(text)
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise argparse.ArgumentTypeError(f"{text!r}: give the API's URL, e.g. "
+                                         "http://127.0.0.1:8000")
+    return text
 
 
 def _call(args, method: str, path: str, body: bytes | None = None,

@@ -37,6 +37,10 @@ class BadStoreUrl(ValueError):
     """A --db value that starts as a PostgreSQL URL but cannot be one."""
 
 
+class NotAStore(ValueError):
+    """A --db file that is not an SQLite database."""
+
+
 class StoreUnavailable(ConnectionError):
     """The PostgreSQL server of a store URL cannot be reached or refuses the connection."""
 
@@ -95,7 +99,12 @@ class Sqlite:
                                " --create-db to start with an empty one")
         self.db = sqlite3.connect(path, check_same_thread=False, timeout=BUSY_TIMEOUT_S)
         self.db.row_factory = sqlite3.Row
-        self.db.execute("PRAGMA journal_mode=WAL")
+        try:
+            self.db.execute("PRAGMA journal_mode=WAL")
+        except sqlite3.DatabaseError as exc:
+            self.db.close()
+            raise NotAStore(f"{path} is not an alert store ({exc}): give the path of a store, "
+                            "or a new path with --create-db") from None
         self.db.execute("PRAGMA synchronous=NORMAL")
 
     def version(self) -> int:

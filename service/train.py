@@ -210,6 +210,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         # known before the passes are read: refused at once, in one line
         raise TrainError("the innovation-chi2 detector needs the nis features: add nis to "
                          "--features")
+    bundle.check_destination(out_dir)  # refused before the minutes of training, not after
     dataset_dir = Path(dataset_dir)
     timings, started = {}, {}
     # no bar where stderr is not a terminal, and none left behind: an error stays one line

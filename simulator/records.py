@@ -10,6 +10,23 @@ from .flight_software import N_SENSORS, SAMPLE_SIZE
 from .frames import quat_angle_deg
 
 
+class RunTooLong(ValueError):
+    """A run whose records would not fit in the memory this machine has available."""
+
+
+def available_memory_bytes() -> int | None:
+    """The kernel's estimate of the memory available for a new allocation (Linux's
+    MemAvailable), or None where it does not say."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 @dataclass
 class Records:
     """Struct of arrays, one row per step. Step k's sample is sensed at t = k * step_s; its
@@ -43,6 +60,29 @@ class Records:
     @classmethod
     def allocate(cls, n: int, first_step: int, step_s: float, slots: int = 4,
                  labels: list | None = None) -> "Records":
+        """Zeroed records of n steps (`check_fits` first)."""
+        cls.check_fits(n, slots)
+        return cls._zeros(n, first_step, step_s, slots, labels)
+
+    @classmethod
+    def check_fits(cls, n: int, slots: int = 4) -> None:
+        """RunTooLong if the records of n steps would need more memory than this machine has
+        available: a run of a billion orbits is refused in a line, not by numpy's
+        allocator."""
+        needed, available = n * cls._bytes_per_step(slots), available_memory_bytes()
+        if available is not None and needed > available:
+            raise RunTooLong(f"a run of {n} steps needs {needed / 2**30:.3g} GiB for its "
+                             f"records, more than the {available / 2**30:.3g} GiB available "
+                             "here; give a shorter run (--orbits, --duration-s)")
+
+    @classmethod
+    def _bytes_per_step(cls, slots: int) -> int:
+        one = cls._zeros(1, 0, 1.0, slots, None)
+        return sum(v.nbytes for v in vars(one).values() if isinstance(v, np.ndarray))
+
+    @classmethod
+    def _zeros(cls, n: int, first_step: int, step_s: float, slots: int,
+               labels: list | None) -> "Records":
         z = np.zeros
         return cls(
             first_step=first_step, step_s=step_s, sample=z((n, SAMPLE_SIZE)),

@@ -150,6 +150,9 @@ def from_dict(data: dict, source: str = "<dict>") -> Scenario:
         raise ScenarioError(f"{source}: give run.orbits or run.duration_s, not both")
     if scenario.run.step_s <= 0 or scenario.run.substeps < 1:
         raise ScenarioError(f"{source}: run.step_s must be > 0 and run.substeps >= 1")
+    if scenario.run.seed < 0:
+        raise ScenarioError(f"{source}: run.seed must be >= 0 (the noise generator's seed), "
+                            f"got {scenario.run.seed}")
     _fill(scenario.initial, data.get("initial", {}), f"{source} [initial]")
     _fill(scenario.estimator, data.get("estimator", {}), f"{source} [estimator]")
     _fill(scenario.control, data.get("control", {}), f"{source} [control]")

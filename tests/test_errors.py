@@ -71,10 +71,40 @@ def test_a_bad_scenario_is_one_line(tmp_path, command, problem):
     ("demo", "--orbits", "-0.5"), ("dataset", "--scenarios", "x.toml", "--out", "d",
                                    "--orbits", "0"),
     ("report", "anomalies", "--orbits", "-3"), ("satellite", "--duration-s", "-5"),
-    ("satellite", "--orbits", "0"), ("simulate", "--orbits", "nan"),
+    ("satellite", "--orbits", "0"),
 ], ids=lambda a: " ".join(a))
 def test_a_run_length_not_above_zero_is_refused(args):
     one_line_error(fdir(*args), args[-2], "not > 0")
+
+
+@pytest.mark.parametrize("value", ["nan", "inf"])
+def test_a_run_length_that_is_not_finite_is_refused(value):
+    one_line_error(fdir("simulate", "--orbits", value), "--orbits", "not a finite number")
+
+
+def test_a_run_whose_records_would_not_fit_in_memory_is_refused_before_it_starts():
+    one_line_error(fdir("simulate", "--orbits", "1e9", "--quiet"), "GiB", "available",
+                   "shorter run")
+
+
+def test_a_negative_seed_is_refused(tmp_path):
+    one_line_error(fdir("simulate", "--seed", "-1"), "--seed", "not >= 0")
+    path = tmp_path / "seed.toml"
+    path.write_text("[run]\nseed = -4\n")
+    one_line_error(fdir("simulate", "--scenario", path), path.name, "run.seed must be >= 0")
+
+
+@pytest.mark.parametrize("command", [("diagnose",), ("api", "--port", "0"), ("models", "list")])
+def test_a_store_file_that_is_not_a_database_is_one_line(tmp_path, command):
+    db = tmp_path / "notes.txt"
+    db.write_text("these are my notes, not an alert store\n" * 100)
+    one_line_error(fdir(*command, "--db", db), db.name, "is not an alert store")
+    assert db.read_text().startswith("these are my notes")
+
+
+def test_an_api_address_that_is_not_a_url_is_refused_at_parse_time():
+    one_line_error(fdir("models", "list", "--api", "notaurl"), "--api", "notaurl",
+                   "http://127.0.0.1:8000")
 
 
 @pytest.mark.parametrize("option", ["--seeds", "--jobs"])

@@ -397,6 +397,13 @@ def test_fdir_train_command(dataset, tmp_path):
                                              "innovation-chi2", "--features", "lof", *common)
     assert "--max-error-deg: 0 is not > 0" in fails("--dataset", str(dataset), "--detector",
                                                      "svm", "--max-error-deg", "0", *common)
+    # refused before the passes are read and the models trained: one line, no log before it
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("mine")
+    assert "exists and is not a directory" in fails(
+        "--dataset", str(dataset), "--detector", "svm", "--isolator", "decision-tree",
+        "--out", str(not_a_folder))
+    assert not_a_folder.read_text() == "mine"
     assert "no pass has a validation seed [7]" in fails(
         "--dataset", str(dataset), "--detector", "svm", "--validation-seeds", "7", *common)
 
