@@ -153,15 +153,6 @@ class _Closer:
             close()
 
 
-def _direct(on_sample):
-    """`on_sample` run on the Zenoh thread that received the sample, not on a Python thread
-    of its subscriber's own (zenoh-python's default): with one thread each, the subscribers'
-    samples reached the dispatcher's queue in whatever order the GIL handed those threads
-    their turns, and a busy diagnosis saw one satellite's sensors run hundreds of steps
-    ahead of its estimates, more than its join waits for."""
-    return zenoh.handlers.Callback(on_sample, indirect=False)
-
-
 MAX_PAYLOAD_BYTES = 64 * 1024  # a message of ours is 0.5 to 4 KB
 MAX_QUEUED_BYTES = 64 * 1024 * 1024
 
@@ -301,7 +292,7 @@ class ZenohBus:
             if self._admit(key, len(sample.payload)):
                 self._queue.put(lambda k=key, p=sample.payload.to_bytes(): deliver(k, p))
 
-        sub = self.session.declare_subscriber(key_expr, _direct(on_sample))
+        sub = self.session.declare_subscriber(key_expr, on_sample)
         return self._keep(sub.undeclare)
 
     def serve(self, key_expr: str, server) -> _Closer:
@@ -350,8 +341,7 @@ class ZenohBus:
             alive = sample.kind == zenoh.SampleKind.PUT
             self._queue.put(lambda k=str(sample.key_expr): handler(k, alive))
 
-        sub = self.session.liveliness().declare_subscriber(key_expr, _direct(on_sample),
-                                                           history=True)
+        sub = self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
         return self._keep(sub.undeclare)
 
     def _keep(self, undeclare) -> _Closer:

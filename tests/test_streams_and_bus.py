@@ -164,27 +164,35 @@ def test_resumed_alerts_of_a_satellite_that_never_returns_are_closed_with_a_reas
     store.close()
 
 
-def test_a_busy_process_takes_one_sender_s_messages_on_several_keys_in_the_order_sent():
-    """The diagnosis joins a step's sensors, actuators and estimate from three subscriptions:
-    however long each message keeps it busy, one sender's messages come to its handlers in
-    the order they were sent (with a Python thread per subscription, as zenoh-python runs
-    callbacks by default, the sensors ran hundreds of steps ahead of the estimates)."""
+def test_a_busy_process_joins_every_step_of_a_burst_whatever_order_its_streams_arrive_in():
+    """The diagnosis joins a step's sensors, actuators and estimate from three subscriptions.
+    Over Zenoh each subscription's samples come on a Python thread of its own, and while the
+    handlers keep the process busy (holding the GIL, as a model's Python does) one stream
+    runs ahead of the others: a burst of 1 200 steps had a few hundred steps waiting for
+    parts at once, more than the 64 the join used to wait for. The join takes them all."""
+    from collections import Counter
+
+    from fdir.service.join import StepJoin
     from fdir.service.messages import step_messages
     from fdir.simulator.scenario import from_dict
     from fdir.simulator.simulation import Simulation
 
-    scenario = from_dict({"run": {"duration_s": 150}})
+    scenario = from_dict({"run": {"duration_s": 1200}})
     records = Simulation(scenario).run()
     kinds = ("sensors", "estimate", "actuators")
-    sent = [(kind, i) for i in range(len(records)) for kind in kinds]
-    got = []
+    dropped = Counter()
+    join = StepJoin(kinds, dropped)
+    joined, arrived, most_pending = [], [], [0]
 
     def busy(kind):
         def handler(key, message):
-            got.append((kind, message["sequence"] if kind == "sensors"
-                        else message["source"]["sequence"]))
+            arrived.append(kind)
+            step = join.add(kind, message)
+            if step is not None:
+                joined.append(step["sensors"]["sequence"])
+            most_pending[0] = max(most_pending[0], len(join._pending))
             deadline = time.perf_counter() + 0.001
-            while time.perf_counter() < deadline:  # holds the GIL, as a model's Python does
+            while time.perf_counter() < deadline:
                 pass
         return handler
 
@@ -197,6 +205,32 @@ def test_a_busy_process_takes_one_sender_s_messages_on_several_keys_in_the_order
             messages = step_messages(records, i, scenario.satellite_id, scenario.epoch, 1)
             for kind in kinds:
                 sender.publish(telemetry.key(scenario.satellite_id, kind), messages[kind])
-        until(lambda: len(got) >= len(sent), 30, "every message")
+        until(lambda: len(arrived) >= 3 * len(records), 60, "every message")
         token.close()
-    assert got == sent
+    assert sorted(joined) == list(range(len(records))) and not dropped, dropped
+    assert most_pending[0] > 3  # the streams did arrive out of step
+
+
+def test_the_join_waits_for_a_stream_hundreds_of_steps_behind_and_no_longer_than_its_bound():
+    from collections import Counter
+
+    from fdir.service.join import StepJoin
+
+    def part(kind, k):
+        return {"session": "s", "sequence": k} if kind == "sensors" else \
+            {"source": {"session": "s", "sequence": k}}
+
+    def burst(join, steps=500):
+        done = []
+        for kind in ("sensors", "actuators", "estimate"):  # each stream whole, one after another
+            for k in range(steps):
+                if join.add(kind, part(kind, k)) is not None:
+                    done.append(k)
+        return done
+
+    dropped = Counter()
+    assert burst(StepJoin(("sensors", "actuators", "estimate"), dropped)) == list(range(500))
+    assert not dropped
+    # with the bound the join had before, most of the burst is lost, and counted
+    done = burst(StepJoin(("sensors", "actuators", "estimate"), dropped, max_pending=64))
+    assert len(done) < 100 and dropped["join_missing_estimate"] > 400
