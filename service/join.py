@@ -2,11 +2,12 @@
 from it, matched on the sample's session and sequence (the sensors message's own, the
 others' `source`), whatever order they arrive in. Bounded: at most `max_pending` steps wait
 for their parts; the oldest incomplete one beyond that is dropped and counted by what it
-lacked (`join_missing_<kind>`). The bound, 1024 steps, is for bursts: zenoh-python hands each
-subscription's samples over on a Python thread of its own, and in a busy process the GIL's
-turns let one stream run hundreds of steps ahead of another (a replay at full speed into a
-diagnosis serving a model; tests/test_streams_and_bus.py measures it). Parts of a step already completed (or refused) are ignored
-(`join_late`), so a lock-step resend does not start a step again.
+lacked (`join_missing_<kind>`). The bound, 1024 steps, is for bursts: zenoh-python hands
+each subscription's samples over on a Python thread of its own, and in a busy process the
+GIL's turns let one stream run hundreds of steps ahead of another (a replay at full speed
+into a diagnosis serving a model; tests/test_streams_and_bus.py measures it). Parts of a step
+already completed (or refused) are ignored (`join_late`), so a lock-step resend does not
+start a step again.
 """
 
 from __future__ import annotations

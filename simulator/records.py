@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,16 @@ def available_memory_bytes() -> int | None:
     except (OSError, ValueError, IndexError):
         pass
     return None
+
+
+CHECKED_FROM_BYTES = 2**30
+"""Records smaller than this are allocated without asking the kernel what memory is free."""
+
+
+@functools.cache
+def _bytes_per_step(records: type, slots: int) -> int:
+    one = records._zeros(1, 0, 1.0, slots, None)
+    return sum(v.nbytes for v in vars(one).values() if isinstance(v, np.ndarray))
 
 
 @dataclass
@@ -69,16 +80,14 @@ class Records:
         """RunTooLong if the records of n steps would need more memory than this machine has
         available: a run of a billion orbits is refused in a line, not by numpy's
         allocator."""
-        needed, available = n * cls._bytes_per_step(slots), available_memory_bytes()
+        needed = n * _bytes_per_step(cls, slots)
+        if needed < CHECKED_FROM_BYTES:  # a step or a pass: no need to ask the kernel
+            return
+        available = available_memory_bytes()
         if available is not None and needed > available:
             raise RunTooLong(f"a run of {n} steps needs {needed / 2**30:.3g} GiB for its "
                              f"records, more than the {available / 2**30:.3g} GiB available "
                              "here; give a shorter run (--orbits, --duration-s)")
-
-    @classmethod
-    def _bytes_per_step(cls, slots: int) -> int:
-        one = cls._zeros(1, 0, 1.0, slots, None)
-        return sum(v.nbytes for v in vars(one).values() if isinstance(v, np.ndarray))
 
     @classmethod
     def _zeros(cls, n: int, first_step: int, step_s: float, slots: int,
