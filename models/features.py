@@ -29,14 +29,16 @@ equals it row for row over one pass.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from fdir.telemetry import SENSORS
 
-from .innovation_window import InnovationWindow
+from .innovation_window import InnovationWindow, capped
 from .lof import RollingLOF
+from .baseline import InnovationChiSquare
 from .nis import SensorNIS
 from .regression_innovation import RegressionInnovation, control_torque_nm
 
@@ -239,7 +241,6 @@ class FeatureStream:
 
     def __init__(self, fitted: FittedFeatures):
         self.fitted = fitted
-        self._nis = SensorNIS()
         self._window = fitted.spec.innovation_window()
         # private copies, so that streams of several satellites do not share state
         params, arrays = fitted.to_arrays()
@@ -253,52 +254,70 @@ class FeatureStream:
                 model.reset()
 
     def update(self, sensors: dict, actuators: dict, estimate: dict) -> np.ndarray:
-        """The feature row (f,) of one step."""
+        """The feature row (f,) of one step. The batch functions over one-row arrays would give
+        the same row; a step's 3-vectors are done in Python floats here, since numpy's
+        per-call cost on them was most of the served bundle's time."""
         spec = self.fitted.spec
-        magnetometer = np.asarray(sensors["magnetometer_T"], float)
-        sun = np.asarray(sensors["sun_sensor"], float)
-        horizon = np.asarray(sensors["horizon_sensor"], float)
-        wheel_speed = np.asarray(sensors["wheel_speed_rad_s"], float)
+        magnetometer = sensors["magnetometer_T"]
+        sun, horizon = sensors["sun_sensor"], sensors["horizon_sensor"]
         row = []
         if self._features.lof is not None:
-            score = self._features.lof.score_one(np.concatenate([magnetometer, sun, horizon]))
+            score = self._features.lof.score_one(np.array([*magnetometer, *sun, *horizon],
+                                                          dtype=float))
             if spec.lof_window is None:
                 row.append(score)
             else:
                 reference, own = score
                 row += [reference, 1.0 if np.isnan(own) else own]
         if self._features.regression is not None:
-            valid = np.array([[sensors["magnetometer_valid"], sensors["horizon_sensor_valid"],
-                               sensors["sun_sensor_valid"], len(sensors["star_tracker"]) == 2]])
-            X, Y, valid_x = _regression_inputs(
-                magnetometer[None], sun[None], horizon[None], wheel_speed[None], valid,
-                np.asarray(actuators["wheel_torque_nm"], float)[None],
-                np.asarray(actuators["magnetorquer_dipole_am2"], float)[None])
-            e, savma = self._features.regression.update(X[0], Y[0], valid_x[0])
-            row += [savma, *_block_norms(e[None])[0]]
-        if "nis" in spec.features:
-            nis, _ = self._nis.update(estimate)
-            row += list(_nis_columns(nis[None])[0])
-        if "window" in spec.features:
-            mean_nis, bias = self._window.update(*_innovation_arrays(estimate))
-            row += [*mean_nis, *bias]
+            row += self._regression_row(sensors, actuators)
+        if "nis" in spec.features or "window" in spec.features:
+            row += self._innovation_row(estimate)
         if "raw" in spec.features:
-            row += [*magnetometer, *sun, *horizon, *wheel_speed]
+            row += [*magnetometer, *sun, *horizon, *sensors["wheel_speed_rad_s"]]
         return np.asarray(row, dtype=float)
 
+    def _innovation_row(self, estimate: dict) -> list:
+        """The `nis` and `window` columns of one step, each valid sensor's NIS computed once
+        for both (SensorNIS's and the window's are the same closed form)."""
+        residual, covariance = [None] * len(SENSORS), [None] * len(SENSORS)
+        valid, nis = [False] * len(SENSORS), [None] * len(SENSORS)
+        for j, sensor in enumerate(SENSORS):
+            entry = estimate["innovations"].get(sensor)
+            if entry is not None and entry["valid"]:
+                residual[j], covariance[j] = entry["residual"], entry["covariance"]
+                valid[j], nis[j] = True, InnovationChiSquare.nis(entry["residual"],
+                                                                  entry["covariance"])
+        row = []
+        if "nis" in self.fitted.spec.features:
+            has = [on and v == v for v, on in zip(nis, valid)]  # v == v: not NaN
+            row += [min(v, NIS_CAP) if on else 0.0 for v, on in zip(nis, has)]
+            row += [1.0 if on else 0.0 for on in has]
+        if "window" in self.fitted.spec.features:
+            mean_nis, bias = self._window.push(
+                residual, covariance, [capped(v) if on else 0.0 for v, on in zip(nis, valid)],
+                valid)
+            row += [*mean_nis, *bias]
+        return row
 
-def _innovation_arrays(estimate: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(residual (4, 3), covariance (4, 3, 3), valid (4,)) of one estimate message, as
-    service.passes.Pass holds them: NaN for a sensor the message leaves out."""
-    residual = np.full((len(SENSORS), 3), np.nan)
-    covariance = np.full((len(SENSORS), 3, 3), np.nan)
-    valid = np.zeros(len(SENSORS), dtype=bool)
-    for j, sensor in enumerate(SENSORS):
-        entry = estimate["innovations"].get(sensor)
-        if entry is not None:
-            residual[j], covariance[j], valid[j] = entry["residual"], entry["covariance"], \
-                entry["valid"]
-    return residual, covariance, valid
+    def _regression_row(self, sensors: dict, actuators: dict) -> list:
+        """SAVMA and the innovation's block norms of one step: `_regression_inputs` and
+        `_block_norms` over one row, m x B as numpy's cross product computes it."""
+        b = [float(v) for v in sensors["magnetometer_T"]]
+        m = [float(v) for v in actuators["magnetorquer_dipole_am2"]]
+        by_sensor = {"magnetometer": sensors["magnetometer_valid"],
+                     "sun_sensor": sensors["sun_sensor_valid"],
+                     "horizon_sensor": sensors["horizon_sensor_valid"]}
+        X = np.array([*b, *sensors["sun_sensor"], *sensors["horizon_sensor"],
+                      *sensors["wheel_speed_rad_s"]], dtype=float)
+        valid = np.array([bool(by_sensor[s]) for s in _LOF_SENSORS for _ in range(3)]
+                         + [True] * 3)
+        Y = np.array([*actuators["wheel_torque_nm"], m[1] * b[2] - m[2] * b[1],
+                      m[2] * b[0] - m[0] * b[2], m[0] * b[1] - m[1] * b[0]], dtype=float)
+        e, savma = self._features.regression.update(X, Y, valid)
+        e = e.tolist()
+        return [savma, *(math.sqrt(e[i] * e[i] + e[i + 1] * e[i + 1] + e[i + 2] * e[i + 2])
+                         for i in range(0, len(e), 3))]
 
 
 def targets(pass_or_passes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -56,7 +56,12 @@ def _quadratic_one(v, S) -> float:
     """`_inverse_quadratic` of one 3-vector and 3 x 3 matrix given as lists: the baseline's
     own NIS in Python floats (the streaming path, where numpy's per-call cost on 3 x 3
     arrays would be most of the time), capped alike."""
-    q = _nis(v, S)
+    return capped(_nis(v, S))
+
+
+def capped(q: float) -> float:
+    """A one-step NIS as the window holds it: CAP where it is not finite, else within
+    [0, CAP]."""
     return min(max(q, 0.0), CAP) if math.isfinite(q) else CAP
 
 
@@ -118,24 +123,32 @@ class InnovationWindow:
         """(mean NIS (4,), mean-innovation statistic (4,)) after one step's residuals (4, 3),
         covariances (4, 3, 3) and valid flags (4,)."""
         residual, covariance = np.asarray(residual, float), np.asarray(covariance, float)
+        nis = [_quadratic_one(residual[m].tolist(), covariance[m].tolist()) if valid[m]
+               else 0.0 for m in range(len(SENSORS))]
+        mean_nis, bias = self.push(residual, covariance, nis, valid)
+        return np.array(mean_nis), np.array(bias)
+
+    def push(self, residual, covariance, nis, valid) -> tuple[list, list]:
+        """`update`, as lists, with each valid sensor's one-step NIS given, capped as `_quadratic_one`
+        caps it (the feature stream has it already); residual[m] and covariance[m] (lists
+        or arrays) are read only where valid[m]."""
         i, j = self._k % self.nis_window, self._k % self.bias_window
         rows = (self._nis[i], self._nis_n[i], self._e[j], self._S[j], self._e_n[j])
         for row in rows:
             row[:] = 0.0
         for m in range(len(SENSORS)):
             if valid[m]:
-                e, S = residual[m], covariance[m]
-                self._e[j, m], self._S[j, m] = e, S
-                self._nis[i, m] = _quadratic_one(e.tolist(), S.tolist())
+                self._e[j, m], self._S[j, m] = residual[m], covariance[m]
+                self._nis[i, m] = nis[m]
                 self._nis_n[i, m] = self._e_n[j, m] = 1.0
         self._k += 1
         n_nis, nis_sum = self._nis_n.sum(0).tolist(), self._nis.sum(0).tolist()
         n_e, e_sum, S_sum = self._e_n.sum(0).tolist(), self._e.sum(0).tolist(), \
             self._S.sum(0).tolist()
-        return (np.array([min(nis_sum[m] / n_nis[m], CAP) if n_nis[m] > 0 else 0.0
-                          for m in range(len(SENSORS))]),
-                np.array([_quadratic_one(e_sum[m], S_sum[m]) if n_e[m] > 0 else 0.0
-                          for m in range(len(SENSORS))]))
+        return ([min(nis_sum[m] / n_nis[m], CAP) if n_nis[m] > 0 else 0.0
+                 for m in range(len(SENSORS))],
+                [_quadratic_one(e_sum[m], S_sum[m]) if n_e[m] > 0 else 0.0
+                 for m in range(len(SENSORS))])
 
     def transform(self, residual, covariance, valid) -> tuple[np.ndarray, np.ndarray]:
         """(mean NIS (T, 4), mean-innovation statistic (T, 4)) over a pass: residuals

@@ -319,9 +319,22 @@ def test_nis_streaming_from_messages_equals_batch_from_the_reader(dataset, passe
 
 # --- windowed innovation tests ----------------------------------------------------------------
 
+def _innovation_arrays(estimate: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(residual (4, 3), covariance (4, 3, 3), valid (4,)) of one estimate message, as
+    service.passes.Pass holds them: NaN for a sensor the message leaves out."""
+    residual = np.full((len(SENSORS), 3), np.nan)
+    covariance = np.full((len(SENSORS), 3, 3), np.nan)
+    valid = np.zeros(len(SENSORS), dtype=bool)
+    for j, sensor in enumerate(SENSORS):
+        entry = estimate["innovations"].get(sensor)
+        if entry is not None:
+            residual[j], covariance[j], valid[j] = entry["residual"], entry["covariance"], \
+                entry["valid"]
+    return residual, covariance, valid
+
+
 def test_innovation_window_streaming_from_messages_equals_batch_and_a_direct_sum(dataset,
                                                                                   passes):
-    from fdir.models.features import _innovation_arrays
     from fdir.models.innovation_window import CAP, InnovationWindow
 
     reflection = passes[0]
