@@ -760,6 +760,17 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
+    def parse_args(self, args=None, namespace=None):
+        # argparse hands a command's unknown options up to the top parser, whose error
+        # would point at `fdir --help` rather than the command's own help
+        parsed, extras = self.parse_known_args(args, namespace)
+        if extras:
+            prog = " ".join(filter(None, (self.prog, getattr(parsed, "command", None),
+                                          getattr(parsed, "report", None))))
+            self.exit(2, f"{prog}: unrecognized arguments: {' '.join(extras)} "
+                         f"(see {prog} --help)\n")
+        return parsed
+
 
 def _log_interval(parser) -> None:
     parser.add_argument("--log-interval-s", type=_POSITIVE_FLOAT, default=10.0,

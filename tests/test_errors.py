@@ -102,6 +102,14 @@ def test_a_store_file_that_is_not_a_database_is_one_line(tmp_path, command):
     assert db.read_text().startswith("these are my notes")
 
 
+@pytest.mark.parametrize("argv, unknown", [(("demo", "--seed", "3"), "--seed 3"),
+                                           (("report", "anomalies", "--bogus"), "--bogus")])
+def test_an_unknown_option_points_at_its_commands_help(argv, unknown):
+    prog = "fdir " + " ".join(argv[:-len(unknown.split())])
+    one_line_error(fdir(*argv), f"{prog}: unrecognized arguments: {unknown}",
+                   f"(see {prog} --help)")
+
+
 def test_an_api_address_that_is_not_a_url_is_refused_at_parse_time():
     one_line_error(fdir("models", "list", "--api", "notaurl"), "--api", "notaurl",
                    "http://127.0.0.1:8000")
