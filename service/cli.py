@@ -233,6 +233,9 @@ def _dataset(args) -> int:
 
     from fdir.simulator.scenario import load
 
+    from .dataset import clear_destination
+
+    clear_destination(args.out)
     for scenario in args.scenarios:  # a bad one is one line before the bar, not after it
         load(scenario)
     total = len(plan(args.scenarios, args.seeds, first_seed=args.first_seed))
@@ -1168,7 +1171,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     training or evaluation input that cannot be used, a refusal of the model registry."""
     return (UsageError, OSError) + _imported(
         ("fdir.simulator.scenario", "ScenarioError"), ("fdir.simulator.records", "RunTooLong"),
-        ("fdir.service.mcap_io", "McapError"),
+        ("fdir.service.mcap_io", "McapError"), ("fdir.service.dataset", "DatasetError"),
         ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"),
         ("fdir.models.bundle", "BundleError"), ("fdir.service.passes", "PassError"),
         ("fdir.service.train", "TrainError"), ("fdir.service.evaluate", "EvaluateError"),

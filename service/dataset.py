@@ -36,6 +36,10 @@ YEAR_DAYS = 365.25
 log = logging.getLogger("fdir.dataset")
 
 
+class DatasetError(ValueError):
+    """A destination a dataset cannot be written to, with why."""
+
+
 @dataclass(frozen=True)
 class PassPlan:
     index: int
@@ -122,6 +126,34 @@ def _warn_never_struck(entry: dict) -> None:
 def _worker_ignores_sigint():
     # a terminal's Ctrl-C reaches the workers too; the parent alone stops the pool
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def clear_destination(out_dir) -> None:
+    """Make `out_dir` a place for a new dataset, as `fdir dataset` does before it flies: a
+    folder that does not exist or is empty is taken, a dataset written there before is
+    replaced (its index and the passes it lists are removed, so none is left outside the new
+    index), anything else is refused (DatasetError)."""
+    out_dir = Path(out_dir)
+    if not out_dir.exists():
+        return
+    if not out_dir.is_dir():
+        raise DatasetError(f"{out_dir}: exists and is not a directory")
+    index = out_dir / "index.json"
+    if not index.exists():
+        if any(out_dir.iterdir()):
+            raise DatasetError(f"{out_dir}: not empty and not a dataset; choose a new --out "
+                               f"directory")
+        return
+    try:
+        listed = [out_dir / Path(entry["file"]).name
+                  for entry in json.loads(index.read_text())["passes"]]
+    except (ValueError, KeyError, TypeError):
+        raise DatasetError(f"{index}: not a dataset index; choose a new --out directory") \
+            from None
+    log.warning("replacing the dataset in %s (%d passes)", out_dir, len(listed))
+    for path in listed:
+        path.unlink(missing_ok=True)
+    index.unlink()
 
 
 def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: int = 1,

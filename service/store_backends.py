@@ -75,7 +75,12 @@ def check_url(url: str) -> tuple[str, str]:
 
 
 def _without_password(url: str) -> str:
-    parts = urlsplit(url)
+    try:
+        parts = urlsplit(url)
+    except ValueError:  # not even a URL: its password, if any, goes by hand
+        scheme, sep, rest = url.partition("://")
+        userinfo, at, host = rest.rpartition("@")
+        return f"{scheme}{sep}{userinfo.split(':', 1)[0]}{at}{host}" if at else url
     if "@" not in parts.netloc:
         return url
     userinfo, host = parts.netloc.rsplit("@", 1)
@@ -94,10 +99,19 @@ class Sqlite:
 
     def __init__(self, path: Path, create: bool):
         self.where = str(path)
+        if path.is_dir():
+            raise NotAStore(f"{path} is a directory, not an alert store: give the path of a "
+                            "store, or a new file path with --create-db")
         if not create and not path.is_file():
             raise StoreMissing(f"no alert store at {path}: check the path, or pass"
                                " --create-db to start with an empty one")
-        self.db = sqlite3.connect(path, check_same_thread=False, timeout=BUSY_TIMEOUT_S)
+        if not path.parent.is_dir():
+            raise StoreMissing(f"cannot create the alert store {path}: the folder "
+                               f"{path.parent} does not exist")
+        try:
+            self.db = sqlite3.connect(path, check_same_thread=False, timeout=BUSY_TIMEOUT_S)
+        except sqlite3.Error as exc:
+            raise NotAStore(f"cannot open the alert store {path} ({exc})") from None
         self.db.row_factory = sqlite3.Row
         try:
             self.db.execute("PRAGMA journal_mode=WAL")

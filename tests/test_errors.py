@@ -123,6 +123,25 @@ def test_an_empty_or_idle_dataset_is_refused(tmp_path, option):
     assert not out.exists()
 
 
+def test_a_dataset_replaces_the_one_in_its_folder_and_refuses_any_other_folder(tmp_path):
+    out, notes = tmp_path / "d", tmp_path / "notes"
+
+    def dataset(folder, seeds):
+        return fdir("dataset", "--scenarios", EXAMPLES / "dropout.toml", "--seeds", seeds,
+                    "--orbits", "0.002", "--out", folder, "--quiet")
+
+    assert dataset(out, 2).returncode == 0
+    again = dataset(out, 1)
+    assert again.returncode == 0 and "replacing the dataset" in again.stderr
+    index = json.loads((out / "index.json").read_text())
+    # no pass of the first dataset is left outside the new index
+    assert sorted(p.name for p in out.glob("*.mcap")) == [e["file"] for e in index["passes"]]
+    notes.mkdir()
+    (notes / "mine.txt").write_text("keep me")
+    one_line_error(dataset(notes, 1), "notes", "not empty and not a dataset")
+    assert [p.name for p in notes.iterdir()] == ["mine.txt"]
+
+
 def test_a_dataset_without_scenarios_is_refused(tmp_path):
     one_line_error(fdir("dataset", "--scenarios", "--out", tmp_path / "d"), "--scenarios")
 
@@ -172,11 +191,21 @@ def test_a_store_that_does_not_exist_is_refused_unless_created(tmp_path, command
     assert not db.exists()
 
 
-@pytest.mark.parametrize("problem", ["malformed", "no database", "unreachable"])
+@pytest.mark.parametrize("where", ["no folder", "a folder"])
+@pytest.mark.parametrize("command", [("diagnose",), ("api", "--port", "0"), ("models", "list")])
+def test_a_store_that_cannot_be_created_there_is_one_line(tmp_path, command, where):
+    db = tmp_path / "missing" / "a.db" if where == "no folder" else tmp_path
+    words = ["folder", "does not exist"] if where == "no folder" else ["is a directory"]
+    one_line_error(fdir(*command, "--db", db, "--create-db"), db, *words)
+    assert not (tmp_path / "missing").exists()
+
+
+@pytest.mark.parametrize("problem", ["malformed", "not a host", "no database", "unreachable"])
 @pytest.mark.parametrize("command", [("diagnose",), ("api", "--port", "0"), ("models", "list")])
 def test_a_postgresql_store_that_cannot_be_used_is_one_line(command, problem):
     port = _free_port()  # nothing listens there
     url = {"malformed": "postgresql://fdir:hunter2@127.0.0.1:port/alerts",
+           "not a host": "postgresql://fdir:hunter2@[bad/alerts",
            "no database": f"postgresql://fdir:hunter2@127.0.0.1:{port}",
            "unreachable": f"postgresql://fdir:hunter2@127.0.0.1:{port}/alerts"}[problem]
     words = ["cannot connect to the PostgreSQL store", f"127.0.0.1:{port}/alerts"] \
