@@ -161,10 +161,19 @@ def _flight_kernels():
     return context_step, context_buffered_step
 
 
+def _recovery(args, enabled: bool, needs: str, default: str) -> str:
+    """--recovery's value, refused where the option that puts FDIR in the loop is not given
+    (it would be ignored without a word)."""
+    if args.recovery is not None and not enabled:
+        raise UsageError(f"--recovery {args.recovery} applies with {needs} only")
+    return args.recovery or default
+
+
 def _simulate(args) -> int:
     from fdir.simulator.scenario import load
     from fdir.simulator.simulation import Simulation, closed_loop_block
 
+    recovery = _recovery(args, args.fdir is not None, "--fdir", "ignore")
     scenario = load(args.scenario)
     if args.seed is not None:
         scenario.run.seed = args.seed
@@ -180,7 +189,7 @@ def _simulate(args) -> int:
         if args.fdir is None:
             # one throwaway step, so that the timed run does not include compilation
             Simulation(scenario, duration_s=scenario.run.step_s).run(1)
-    desc = "simulate" if args.fdir is None else f"simulate, FDIR {args.fdir}/{args.recovery}"
+    desc = "simulate" if args.fdir is None else f"simulate, FDIR {args.fdir}/{recovery}"
     writer = None
     if args.out and args.fdir is None:
         from .mcap_io import RunWriterThread
@@ -200,7 +209,7 @@ def _simulate(args) -> int:
             else:
                 from .loop import fly
 
-                result = fly(scenario, args.fdir, args.recovery, duration_s=duration,
+                result = fly(scenario, args.fdir, recovery, duration_s=duration,
                              progress=progress)
                 records, summary = result.records, result.summary
     except BaseException:  # Ctrl-C included: no file that looks whole
@@ -235,6 +244,7 @@ def _dataset(args) -> int:
 
     from .dataset import clear_destination
 
+    recovery = _recovery(args, args.fdir is not None, "--fdir oracle", "reset")
     clear_destination(args.out)
     for scenario in args.scenarios:  # a bad one is one line before the bar, not after it
         load(scenario)
@@ -243,7 +253,7 @@ def _dataset(args) -> int:
     with logging_redirect_tqdm(), tqdm(total=total, unit="pass", desc="dataset",
                                        disable=args.quiet) as bar:
         index = build_dataset(args.scenarios, args.seeds, args.out, jobs=args.jobs,
-                              orbits=args.orbits, fdir=args.fdir, recovery=args.recovery,
+                              orbits=args.orbits, fdir=args.fdir, recovery=recovery,
                               first_seed=args.first_seed,
                               oracle_delay_steps=args.oracle_delay_steps,
                               progress=lambda entry: bar.update(1))
@@ -712,6 +722,21 @@ def _output_file(text: str) -> str:
     folder = Path(text).parent
     if not folder.is_dir():
         raise argparse.ArgumentTypeError(f"cannot write {text}: folder {folder} does not exist")
+    if Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"cannot write {text}: it is a directory; give a file "
+                                         f"name")
+    return text
+
+
+def _plot_file(text: str) -> str:
+    """An argparse type: an output file whose extension matplotlib can write."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    _output_file(text)
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if Path(text).suffix.lstrip(".").lower() not in formats:
+        raise argparse.ArgumentTypeError(f"cannot plot to {text}: give a file ending in "
+                                         f"{', '.join('.' + f for f in sorted(formats))}")
     return text
 
 
@@ -811,9 +836,10 @@ def _train(args) -> int:
 def _evaluate(args) -> int:
     from .evaluate import evaluate
 
+    recovery = _recovery(args, args.closed_loop, "--closed-loop", "reset")
     summary = evaluate(args.model, args.dataset, seeds=args.seeds, baseline=args.baseline,
                        orbit_period_s=args.orbit_period_s, quiet=args.quiet,
-                       closed_loop_recovery=args.recovery if args.closed_loop else None,
+                       closed_loop_recovery=recovery if args.closed_loop else None,
                        stream=args.stream, jobs=args.jobs)
     text = json.dumps(summary, indent=2)
     print(text)
@@ -855,7 +881,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", type=_output_file, help="write every step to this MCAP file")
     sim.add_argument("--summary-json", type=_output_file,
                      help="write the summary figures to this file")
-    sim.add_argument("--plot", type=_output_file,
+    sim.add_argument("--plot", type=_plot_file,
                      help="write a PNG of estimation and pointing error")
     # the names alone: service.loop would import every service to parse the arguments
     from fdir.models import IN_PROCESS_DETECTORS as DETECTOR_CHOICES
@@ -865,8 +891,9 @@ def build_parser() -> argparse.ArgumentParser:
                           f"code over an in-memory bus): {', '.join(DETECTOR_CHOICES)}, or a "
                           f"model bundle folder (fdir train); oracle = perfect detection from "
                           f"the truth labels, in-process only; default: no diagnosis")
-    sim.add_argument("--recovery", default="ignore", choices=("ignore", "reset", "combination"),
-                     help="the estimator's recovery with --fdir (thesis chapter 7)")
+    sim.add_argument("--recovery", choices=("ignore", "reset", "combination"),
+                     help="the estimator's recovery with --fdir (thesis chapter 7; default "
+                          "ignore)")
     sim.add_argument("--quiet", action="store_true", help="no progress bars")
     sim.set_defaults(handler=_simulate)
 
@@ -885,8 +912,8 @@ def build_parser() -> argparse.ArgumentParser:
     data.add_argument("--fdir", choices=("oracle",),
                       help="fly every pass with perfect detection and isolation in the loop "
                            "(training data where the estimate stays healthy); default: no FDIR")
-    data.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
-                      help="the oracle's recovery")
+    data.add_argument("--recovery", choices=("ignore", "reset", "combination"),
+                      help="the oracle's recovery with --fdir oracle (default reset)")
     data.add_argument("--oracle-delay-steps", type=_NON_NEGATIVE_INT, default=0,
                       help="the oracle detects this many steps late, so that the passes show "
                            "each anomaly's onset with the sensor still in the filter")
@@ -1140,8 +1167,9 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--closed-loop", action="store_true",
                       help="also fly every pass again with the bundle in the loop (and the "
                            "baseline, with --baseline): attitude_error_deg")
-    node.add_argument("--recovery", default="reset", choices=("ignore", "reset", "combination"),
-                      help="the estimator's recovery mode in the closed-loop runs")
+    node.add_argument("--recovery", choices=("ignore", "reset", "combination"),
+                      help="the estimator's recovery mode in the --closed-loop runs (default "
+                           "reset)")
     node.add_argument("--stream", action="store_true",
                       help="serve each pass one step at a time, as the diagnosis service "
                            "does, rather than over its feature table at once (slower; the "

@@ -162,6 +162,30 @@ def test_an_output_file_in_a_folder_that_does_not_exist_is_refused_before_the_ru
     one_line_error(fdir(*args, missing / "out"), args[-1], f"folder {missing} does not exist")
 
 
+@pytest.mark.parametrize("args", [("simulate", "--out"), ("record", "--out"),
+                                  ("demo", "--summary-json")], ids=" ".join)
+def test_an_output_file_that_is_a_directory_is_refused_before_the_run(tmp_path, args):
+    one_line_error(fdir(*args, tmp_path), args[-1], "is a directory")
+    assert list(tmp_path.parent.glob(f"{tmp_path.name}.part")) == []
+
+
+def test_a_plot_file_matplotlib_cannot_write_is_refused_before_the_run(tmp_path):
+    one_line_error(fdir("simulate", "--duration-s", "5", "--plot", tmp_path / "x.txt"),
+                   "--plot", "x.txt", ".png")
+    assert not (tmp_path / "x.txt").exists()
+
+
+@pytest.mark.parametrize("args, needs", [
+    (("simulate", "--duration-s", "5"), "--fdir"),
+    (("dataset", "--scenarios", "nominal", "--out", "d"), "--fdir oracle"),
+    (("evaluate", "--model", "m", "--dataset", "d"), "--closed-loop")],
+    ids=["simulate", "dataset", "evaluate"])
+def test_a_recovery_without_fdir_in_the_loop_is_refused(tmp_path, args, needs):
+    one_line_error(fdir(*args, "--recovery", "reset", cwd=tmp_path), "--recovery reset",
+                   f"applies with {needs} only")
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("port", ["99999", "-1", "http"])
 def test_a_port_out_of_range_is_refused_at_parse_time(port):
     one_line_error(fdir("api", f"--port={port}"), "--port", port)
