@@ -35,6 +35,7 @@ from .isolators import ISOLATORS
 
 FORMAT = "fdir-bundle/1"
 CARD = "model.json"
+INTEGRITY = "card_digest"
 _LIBRARIES = ("numpy", "scikit-learn", "skl2onnx", "onnx", "onnxruntime", "isotree")
 
 
@@ -152,8 +153,18 @@ def save(out_dir, features: FittedFeatures, detector, isolator, training: dict,
         "libraries": library_versions(),
         "files": described,
     }
-    (out_dir / CARD).write_text(json.dumps(card, indent=2, default=float) + "\n")
+    card = json.loads(json.dumps(card, default=float))  # as `load` will read it
+    card[INTEGRITY] = card_digest(card)
+    (out_dir / CARD).write_text(json.dumps(card, indent=2) + "\n")
     return card
+
+
+def card_digest(card: dict) -> str:
+    """sha256 of the card's content but this digest: `load` checks it last, so that an edit
+    every other check lets through (a detector's threshold, a validation figure) is refused
+    too. A card written before the digest existed has none and is not checked for it."""
+    content = {k: v for k, v in card.items() if k != INTEGRITY}
+    return hashlib.sha256(canonical_json(content).encode()).hexdigest()
 
 
 @dataclass
@@ -248,4 +259,7 @@ def load(path) -> Bundle:
         raise BundleError(f"{path / CARD}: the bundle loads as version "
                           f"{bundle_version(features, detector, isolator, card.get('decision'))}"
                           f", the card says {card['version']}")
+    if INTEGRITY in card and card[INTEGRITY] != card_digest(card):
+        raise BundleError(f"{path / CARD}: edited after training (its content no longer "
+                          f"matches its {INTEGRITY} digest); train the bundle again")
     return Bundle(path=path, card=card, features=features, detector=detector, isolator=isolator)

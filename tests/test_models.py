@@ -328,6 +328,12 @@ def test_a_changed_bundle_is_refused(fitted, tables, tmp_path):
     (path / "model.json").write_text(json.dumps(changed))
     with pytest.raises(bundle.BundleError, match="detector loads as version"):
         bundle.load(path)
+    for edit in ({"detector": {**card["detector"], "threshold": 5.0}},
+                 {"validation": {"detector": {"f05": 1.0}}}, {"training": {"seeds": [1]}}):
+        # edits every other check lets through: the threshold is no part of any version
+        (path / "model.json").write_text(json.dumps({**card, **edit}))
+        with pytest.raises(bundle.BundleError, match="edited after training"):
+            bundle.load(path)
     (path / "model.json").write_text(json.dumps(card))
     assert bundle.load(path).version == card["version"]
     with pytest.raises(bundle.BundleError, match="no model card"):

@@ -87,8 +87,8 @@ def snapshot(registry: Registry) -> dict:
 
 def tampered(source, out, name: str, data: bytes | None = None, card=None):
     """A copy of the bundle `source` with file `name` replaced by `data` (the card's sha256,
-    size and input shape following it, so that only the content can be refused) and the card
-    passed through `card`."""
+    size and input shape following it, and its own digest, so that only the content can be
+    refused) and the card passed through `card`."""
     shutil.copytree(source, out)
     described = json.loads((out / bundle.CARD).read_text())
     if data is not None:
@@ -100,6 +100,7 @@ def tampered(source, out, name: str, data: bytes | None = None, card=None):
             described["files"][name] = entry
     if card is not None:
         card(described)
+    described[bundle.INTEGRITY] = bundle.card_digest(described)
     (out / bundle.CARD).write_text(json.dumps(described))
     return out
 
