@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 import numpy as np
-from sgp4.api import WGS72, Satrec
+from sgp4.api import SGP4_ERRORS, WGS72, Satrec
 from sgp4.exporter import export_tle
 
 from . import time as timescale
@@ -41,10 +41,23 @@ class Orbit:
     """An SGP4 orbit. `propagate` gives TEME position [m] and velocity [m/s] at given times."""
 
     def __init__(self, satrec: Satrec):
+        """ValueError when SGP4 cannot fly `satrec` from its epoch on (its initialisation
+        failed, or the mean motion is not positive)."""
+        if satrec.error:
+            raise ValueError(f"SGP4 refuses it ({SGP4_ERRORS.get(satrec.error, satrec.error)})")
+        if not satrec.no_kozai > 0:
+            raise ValueError(f"SGP4 refuses it (mean motion {satrec.no_kozai!r} is not > 0)")
         self.satrec = satrec
 
     @classmethod
     def from_tle(cls, line1: str, line2: str) -> "Orbit":
+        """ValueError for lines that are not a TLE's (sgp4's C parser reads any text)."""
+        for number, line, columns in ((1, line1, 64), (2, line2, 68)):
+            text = line.rstrip()
+            if not (text.startswith(f"{number} ") and len(text) >= columns and text.isascii()
+                    and text.isprintable()):
+                raise ValueError(f"line {number} is not a TLE line {number} (printable ASCII, "
+                                 f"69 columns, starting '{number} '): {line!r}")
         return cls(Satrec.twoline2rv(line1.rstrip(), line2.rstrip(), WGS72))
 
     @classmethod
