@@ -37,7 +37,8 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Literal
 
-from fastapi import Depends, FastAPI, HTTPException, Path as PathParam, Query
+from fastapi import Depends, FastAPI, HTTPException, Path as PathParam, Query, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from fastapi_offline import FastAPIOffline
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -109,6 +110,23 @@ def _errors(*codes: int) -> dict:
     return {c: {"model": Problem, "description": described[c]} for c in codes}
 
 
+def known_query_only(request: Request) -> None:
+    """422, in the form of FastAPI's own validation errors, for a query parameter the
+    endpoint does not take: a misspelt filter (?satelite=) would otherwise be ignored, and
+    the whole history answered as if it had matched."""
+    taken, dependants = set(), [request.scope["route"].dependant]
+    while dependants:
+        dependant = dependants.pop()
+        taken.update(p.alias for p in dependant.query_params)
+        dependants += dependant.dependencies
+    unknown = sorted(set(request.query_params) - taken)
+    if unknown:
+        raise RequestValidationError([
+            {"type": "extra_forbidden", "loc": ("query", name),
+             "input": request.query_params[name], "msg": f"unknown query parameter; {request.url.path} takes "
+                    f"{', '.join(sorted(taken))}"} for name in unknown])
+
+
 def create_app(db_path: str | Path, token: str | None = None,
                token_file: str | Path | None = None, create: bool = False,
                stale_after_s: float = 5.0, registry_root: str | Path | None = None,
@@ -148,7 +166,7 @@ def create_app(db_path: str | Path, token: str | None = None,
         return Response(report.model_dump_json(), media_type="application/json",
                         status_code=200 if report.status == "ok" else 503)
 
-    @app.get("/alerts", response_model=AlertPage)
+    @app.get("/alerts", response_model=AlertPage, dependencies=[Depends(known_query_only)])
     def alerts(satellite: str | None = Query(None, max_length=TEXT_MAX, pattern=NO_NUL),
                sensor: str | None = Query(None, max_length=TEXT_MAX, pattern=NO_NUL),
                severity: Severity | None = Query(
@@ -172,6 +190,11 @@ def create_app(db_path: str | Path, token: str | None = None,
                limit: int = Query(100, ge=1, le=1000),
                offset: int = Query(0, ge=0, le=SQL_INTEGER_MAX)):
         """The alert history by the filters given (all of them together), paginated."""
+        if since_t_s is not None and until_t_s is not None and since_t_s > until_t_s:
+            raise RequestValidationError([{
+                "type": "value_error", "loc": ("query", "since_t_s"), "input": since_t_s,
+                "msg": f"since_t_s {since_t_s:g} is after until_t_s {until_t_s:g}: no time is "
+                       f"both"}])
         items, total = store.alerts(satellite, sensor, severity, status, since_t_s, until_t_s,
                                     limit, offset, kind, model, peak_severity)
         return {"total": total, "limit": limit, "offset": offset, "items": items}

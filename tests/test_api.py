@@ -207,6 +207,13 @@ def test_query_bounds_answer_422_never_500(db):
         assert httpx.get(f"{base}/alerts", params={"model": "test"}).json()["total"] == 4
         assert httpx.get(f"{base}/alerts", params={"model": "rf@1"}).json()["total"] == 0
         assert status(model="x" * 201) == 422
+        typo = httpx.get(f"{base}/alerts", params={"satelite": "sat-1", "status": "open"})
+        assert typo.status_code == 422
+        assert typo.json()["detail"][0]["loc"] == ["query", "satelite"]
+        assert "satellite" in typo.json()["detail"][0]["msg"]
+        backwards = httpx.get(f"{base}/alerts", params={"since_t_s": 900, "until_t_s": 100})
+        assert backwards.status_code == 422 and "after until_t_s" in backwards.text
+        assert status(since_t_s=100, until_t_s=100) == 200
 
 
 def test_every_error_status_is_declared_with_its_model(sqlite_db):
