@@ -5,6 +5,7 @@ opens the files as they are. Any MCAP file reads the same whatever its chunks' c
 
 from __future__ import annotations
 
+import logging
 import struct
 import threading
 from datetime import datetime
@@ -18,12 +19,13 @@ from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
-from mcap.writer import CompressionType, Writer
 
 from fdir import telemetry
 
 from .mcap_writer import ChunkWriter
 from .messages import block_payloads
+
+log = logging.getLogger("fdir.mcap")
 
 CHUNK_STEPS = 1024
 """Steps a chunk of a batch run holds: four messages each, about 3 MB before compression."""
@@ -33,37 +35,62 @@ class McapError(ValueError):
     """An MCAP file that cannot be read (missing, empty, truncated or corrupt), with why."""
 
 
-class McapRecorder:
-    """Writes telemetry messages to an MCAP file; use as a context manager so the file is
-    finished (summary and footer written) however the block ends."""
+CHUNK_BYTES = 1 << 20
+"""Payload a recording's chunk holds at most before it is written (the mcap library's
+default chunk size)."""
 
-    def __init__(self, path: str | Path):
+
+class McapRecorder:
+    """Writes telemetry messages to an MCAP file a chunk at a time: a chunk is written, and
+    the file flushed to the operating system, when CHUNK_BYTES of payload wait or `flush` is
+    called (fdir record does every second), so a process killed mid-recording leaves a file
+    that holds every chunk written (the mcap library's reader, and read_messages, read it as
+    truncated). Use as a context manager so the file is finished (summary and footer
+    written) however the block ends."""
+
+    def __init__(self, path: str | Path, chunk_bytes: int = CHUNK_BYTES):
         self.path = Path(path)
+        self.chunk_bytes = chunk_bytes
         self._stream = open(self.path, "wb")
-        self._writer = Writer(self._stream, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="fdir")
+        self._writer = ChunkWriter(self._stream)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._pending: list[tuple[int, int, int, bytes]] = []  # channel, sequence, time, data
+        self._pending_bytes = 0
+        self._stream.flush()  # the header: an empty recording is a file that says what it is
 
     def channel(self, topic: str, kind: str) -> int:
         if topic not in self._channels:
             if kind not in self._schemas:
-                self._schemas[kind] = self._writer.register_schema(
-                    name=telemetry.SCHEMAS[kind]["$id"], encoding="jsonschema",
-                    data=telemetry.schema_bytes(kind))
-            self._channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=self._schemas[kind])
+                self._schemas[kind] = self._writer.schema(
+                    telemetry.SCHEMAS[kind]["$id"], "jsonschema", telemetry.schema_bytes(kind))
+            self._channels[topic] = self._writer.channel(topic, "json", self._schemas[kind])
         return self._channels[topic]
 
     def write(self, topic: str, kind: str, payload: bytes, log_time_ns: int, sequence: int = 0):
-        self._writer.add_message(self.channel(topic, kind), log_time=log_time_ns, data=payload,
-                                 publish_time=log_time_ns, sequence=sequence)
+        self._pending.append((self.channel(topic, kind), sequence, log_time_ns, payload))
+        self._pending_bytes += len(payload)
+        if self._pending_bytes >= self.chunk_bytes:
+            self.flush()
+
+    def flush(self):
+        """Write what waits as one chunk (if anything does) and flush the file."""
+        if self._pending:
+            channels, sequences, times, payloads = zip(*self._pending)
+            self._pending, self._pending_bytes = [], 0
+            self._writer.add_chunk(np.array(channels, dtype=np.uint16),
+                                   np.array(sequences, dtype=np.uint32),
+                                   np.array(times, dtype=np.int64), list(payloads))
+        self._stream.flush()
 
     def close(self):
         if self._stream.closed:
             return
-        self._writer.finish()
-        self._stream.close()
+        try:
+            self.flush()
+            self._writer.finish()
+        finally:
+            self._stream.close()
 
     def __enter__(self):
         return self
@@ -202,11 +229,20 @@ class RunWriterThread:
         self._part.unlink(missing_ok=True)
 
 
-def read_messages(path: str | Path, log_time_order: bool = True) \
+def read_messages(path: str | Path, log_time_order: bool = True, partial: bool = True,
+                  warn: bool = True, need_telemetry: bool = True) \
         -> Iterator[tuple[str, str, bytes, int]]:
     """(topic, schema name, payload bytes, log time ns) of every message, in log-time order,
     or with `log_time_order` False in the file's order (cheaper: no merge of the chunks).
-    Raises McapError when the file cannot be opened or read to its end."""
+
+    A file cut short (a recorder killed, a copy interrupted: no summary or footer at its
+    end) is read front to back, in the file's order (which is log-time order in the files
+    fdir writes), and gives the messages of every record before the cut, its whole chunks;
+    then, with `warn`, one WARNING says that it is truncated and how many messages were read.
+    Without `partial` such a file is an McapError (a dataset's pass must be whole).
+
+    Raises McapError when the file cannot be opened, holds nothing readable, or (with
+    `need_telemetry`) holds no message on an fdir topic (fdir/@v1/...)."""
     try:
         stream = open(path, "rb")
     except OSError as exc:
@@ -214,18 +250,56 @@ def read_messages(path: str | Path, log_time_order: bool = True) \
     with stream:
         # the reader's errors (mcap's own, and struct or decompression errors of a corrupt
         # chunk) are all about the file's bytes, never about the caller's code
+        ordered = log_time_order and _finished(stream)
+        messages = _in_log_time_order(stream) if ordered else _in_file_order(stream)
+        count, found, others = 0, not need_telemetry, set()
         try:
-            if not log_time_order:
-                yield from _in_file_order(stream)
-                return
-            reader = make_reader(stream)
-            messages = reader.iter_messages(log_time_order=log_time_order)
-            for schema, channel, message in messages:
-                yield channel.topic, schema.name if schema else "", message.data, message.log_time
+            for message in messages:
+                if not found:
+                    found = telemetry.parse_key(message[0]) is not None
+                    others.add(message[0])
+                yield message
+                count += 1
         except Exception as exc:
-            reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-            raise McapError(f"{path} is not a readable MCAP file ({' '.join(reason.split())}); "
-                            "an empty, truncated or unfinished recording?") from exc
+            if ordered or not partial or count == 0:
+                raise McapError(f"{path} is not a readable MCAP file ({_reason(exc)}); an "
+                                "empty, truncated or unfinished recording?") from exc
+            if warn:
+                log.warning("%s is truncated (%s): read %d messages, the whole chunks before "
+                            "the cut; what followed is lost", path, _reason(exc), count,
+                            extra={"file": str(path), "messages_read": count})
+        if not found:
+            raise McapError(_no_telemetry(path, count, others))
+
+
+def _reason(exc: Exception) -> str:
+    reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    return " ".join(reason.split())
+
+
+def _no_telemetry(path, count: int, topics) -> str:
+    if not count:
+        return f"{path} holds no fdir telemetry: no messages"
+    shown = sorted(topics)
+    more = f" and {len(shown) - 3} more" if len(shown) > 3 else ""
+    return (f"{path} holds no fdir telemetry (no topic under fdir/@{telemetry.VERSION}/): "
+            f"{count} messages on {', '.join(shown[:3])}{more}")
+
+
+def _finished(stream) -> bool:
+    """Does the file end with a footer and its summary (a recording finished)?"""
+    try:
+        make_reader(stream).get_summary()
+        return True
+    except Exception:
+        return False
+    finally:
+        stream.seek(0)
+
+
+def _in_log_time_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
+    for schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
+        yield channel.topic, schema.name if schema else "", message.data, message.log_time
 
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
@@ -268,8 +342,17 @@ def _in_file_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
 
 
 def scan(path: str | Path) -> dict[str, int]:
-    """Read the whole file once: messages by topic. Raises McapError as read_messages does."""
+    """Read the whole file once: messages by fdir topic. Messages on other topics are left
+    out, with a warning; a file whose messages are all on other topics raises McapError
+    (read_messages' reasons too, and its warning for a truncated file). A file without
+    messages gives {}."""
     topics: dict[str, int] = {}
-    for topic, _, _, _ in read_messages(path):
+    for topic, _, _, _ in read_messages(path, log_time_order=False, need_telemetry=False):
         topics[topic] = topics.get(topic, 0) + 1
-    return topics
+    others = {t: n for t, n in topics.items() if telemetry.parse_key(t) is None}
+    if others and len(others) == len(topics):
+        raise McapError(_no_telemetry(path, sum(others.values()), others))
+    if others:
+        log.warning("%s: %d messages on topics not fdir's left out: %s", path,
+                    sum(others.values()), ", ".join(sorted(others)[:3]))
+    return {t: n for t, n in topics.items() if t not in others}

@@ -126,8 +126,9 @@ def read_pass(path: str | Path, entry: dict | None = None) -> Pass:
     by_kind: dict[str, dict] = {"sensors": {}, "actuators": {}, "estimate": {}, "truth": {}}
     satellite = None
     try:
-        # rows are keyed by sample, so the file's order will do
-        for topic, _, payload, _ in read_messages(path, log_time_order=False):
+        # rows are keyed by sample, so the file's order will do; a pass cut short is
+        # refused (not partial), not trained on in part: its whole chunks are whole steps
+        for topic, _, payload, _ in read_messages(path, log_time_order=False, partial=False):
             parsed = parse_key(topic)
             if parsed is None or parsed[1] not in by_kind:
                 continue

@@ -5,6 +5,7 @@ decodes through the wire codec; the chunks are zstd-compressed; files in the old
 uncompressed ones, still read, replay and diagnose offline the same."""
 
 import dataclasses
+import functools
 import json
 import subprocess
 import sys
@@ -249,8 +250,17 @@ def test_reading_in_file_order_gives_what_the_mcap_library_reads(run, tmp_path, 
                      message.log_time)
                     for schema, channel, message in
                     make_reader(stream).iter_messages(log_time_order=False)]
-    assert list(read_messages(path, log_time_order=False)) == expected and len(expected) >= 50
+    # the unchunked file's topics are not fdir's
+    read = functools.partial(read_messages, need_telemetry=layout != "unchunked")
+    assert list(read(path, log_time_order=False)) == expected and len(expected) >= 50
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[:len(path.read_bytes()) // 2])
     with pytest.raises(McapError):
-        list(read_messages(cut, log_time_order=False))
+        list(read(cut, log_time_order=False, partial=False))
+    # read partially: what comes before the cut, in order, or nothing readable at all
+    try:
+        partial = list(read(cut, log_time_order=False))
+    except McapError as exc:
+        assert "not a readable MCAP file" in str(exc)
+    else:
+        assert 0 < len(partial) < len(expected) and partial == expected[:len(partial)]
