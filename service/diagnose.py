@@ -7,7 +7,11 @@ then the sample's `diagnosed` watermark is published, so a lock-step satellite, 
 it, flies its next step with the command applied. At start it takes over the alerts a
 previous diagnosis left open in the store (`resumed`), and closes, with the reason, those
 whose satellite sends nothing for `resume_timeout_s`. The latency of a command is measured
-from the arrival here of the sensor sample it answers to its reply.
+from the arrival here of the sensor sample it answers to its reply. While a satellite has a
+`replay` liveliness token (`fdir replay` of a recorded pass), its commands are stored and
+never sent nor answered, as `fdir diagnose --from` leaves them, so the two reach the same
+verdicts; the token comes and goes on the same dispatcher thread as the samples, in the
+order they arrived.
 
 Where the commands are sent (service/command_sender.py): with `command_threads=0` (the
 default, for in-memory runs) in line, on the thread that fed the message, so that when the
@@ -64,6 +68,8 @@ from .shard import Membership, Shard, health_component, token_key
 
 log = logging.getLogger("fdir.diagnose")
 ARRIVALS_KEPT = 100_000
+REPLAY_ROLE = "replay"
+"""The liveliness role `fdir replay` declares for each satellite of the file it replays."""
 
 
 class DiagnoseService:
@@ -93,6 +99,7 @@ class DiagnoseService:
         self.samples_by_satellite: Counter = Counter()
         self.watch = TelemetryWatch(self.pipeline.sender, gap_s)
         self.processes: dict[str, set] = {}  # process name -> sessions alive
+        self.replaying: Counter = Counter()  # satellite -> replay tokens alive
         self._started = self._ticked = self.clock()
         self._counters_saved = 0.0
         self._rate_log = RateLog(log, log_interval_s, clock)
@@ -177,6 +184,9 @@ class DiagnoseService:
         if estimate:
             self.samples_by_satellite[message["satellite"]] += 1
         if out.diagnosed is not None:
+            if out.commands and self.replaying[out.diagnosed["satellite"]] > 0:
+                self._not_sent(out.commands)
+                out.commands = []
             self.command_sender.submit(out.diagnosed["satellite"], out.commands,
                                        lambda: self._diagnosed(out.diagnosed, arrived))
         if self.shadow is not None and self.shadow.pending:
@@ -189,6 +199,10 @@ class DiagnoseService:
         parts = key.split("/")
         satellite, role = parts[2], parts[4]
         log.info("%s %s %s", satellite, role, "alive" if alive else "gone")
+        if role == REPLAY_ROLE:
+            with self.lock:
+                self.replaying[satellite] = max(0, self.replaying[satellite] + (1 if alive else -1))
+            return
         if alive and role == "estimator":
             # declared now, before its samples: declared on a fleet's first samples, the
             # publishers held them back by seconds
@@ -283,6 +297,21 @@ class DiagnoseService:
         self.bus.publish(telemetry.key(diagnosed["satellite"], "diagnosed"), diagnosed)
         if self.metrics is not None:
             self.metrics.decision_latency.observe(time.perf_counter() - arrived)
+
+    def _not_sent(self, commands: list[dict]):
+        """Commands decided on replayed telemetry: stored, never sent nor answered, as
+        `fdir diagnose --from` leaves them (the estimates are a recording; no estimator
+        can apply them, and one asked again and again would only add commands)."""
+        for command in commands:
+            if self.store is not None:
+                self.store.record_command(command)
+            with self.lock:
+                self.replies["not_sent"] += 1
+                self.sent.append((command, "not_sent"))
+            if self.metrics is not None:
+                self.metrics.commands.labels(command["action"], "not_sent").inc()
+            log.info("command %s %s %s: not sent (replayed telemetry)", command["action"],
+                     command["satellite"], command["sensor"])
 
     def _send(self, command: dict):
         """One command: the query, then its reply (or its absence) processed."""
