@@ -27,6 +27,7 @@ import json
 import logging
 import multiprocessing
 import platform
+import shlex
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -68,7 +69,6 @@ DEGRADE_SEED = 7
 LOOP_RECOVERY = "reset"  # the learned sections' recovery (the recovery section says why)
 ORACLE_DELAY_STEPS = 5
 PERSISTENCE = (3, 5)
-REGENERATE = "fdir report experiments --out docs/reports/experiments --jobs 2"
 
 
 @dataclass(frozen=True)
@@ -260,7 +260,8 @@ def experiments_report(out_dir, cfg: Config = Config(), jobs: int = 1,
             features = _features_section(features_data, models, out_dir, cfg)
             results = experiment_text.assemble(
                 done, timings, best, features, training_data, cfg, section_s,
-                sum(section_s.values()), _machine(), config_json(cfg), _names())
+                sum(section_s.values()), _machine(),
+                config_json(cfg, command(out_dir, cfg, jobs)), _names())
             bar.update(1)
         finally:
             runner.close()
@@ -343,8 +344,22 @@ def _plots(out_dir: Path, results: dict):
         plot_bars(out_dir / figure["png"], figure)
 
 
-def config_json(cfg: Config) -> dict:
+_OPTIONS = {"orbits": "--orbits", "learned_orbits": "--learned-orbits", "seeds": "--seeds",
+            "train_orbits": "--train-orbits", "timing_samples": "--timing-samples"}
+
+
+def command(out_dir, cfg: Config, jobs: int) -> str:
+    """The command that writes this report again: its folder, the options that differ from
+    their defaults, and its processes."""
+    default = Config()
+    words = ["fdir report experiments --out", shlex.quote(str(out_dir))]
+    words += [f"{option} {getattr(cfg, field):g}" for field, option in _OPTIONS.items()
+              if getattr(cfg, field) != getattr(default, field)]
+    return " ".join(words + [f"--jobs {jobs}"])
+
+
+def config_json(cfg: Config, regenerate: str) -> dict:
     return {**asdict(cfg), "training_scenarios": list(TRAINING), "eval_seed": EVAL_SEED,
             "degrade_seed": DEGRADE_SEED, "loop_recovery": LOOP_RECOVERY,
             "oracle_delay_steps": ORACLE_DELAY_STEPS, "persistence": list(PERSISTENCE),
-            "features": list(ALL_FEATURES), "regenerate": REGENERATE}
+            "features": list(ALL_FEATURES), "regenerate": regenerate}
