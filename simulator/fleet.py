@@ -52,7 +52,7 @@ def read_tle_file(path: Path) -> list[tuple[str | None, str, str]]:
     sets; blank lines are skipped)."""
     try:
         lines = [line.rstrip() for line in Path(path).read_text().splitlines() if line.strip()]
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise FleetError(f"cannot read TLE file {path}: {exc}") from exc
     sets, i = [], 0
     while i < len(lines):

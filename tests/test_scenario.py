@@ -179,6 +179,7 @@ BAD_VALUES = [
     ("run = 3", ["[run] must be a table"]),
     ("[fleet]\ncount = 2\n[[fleet.satellite]]\nindex = 5", ["index 5", "2 satellites"]),
     ('[fleet]\ntle_file = "nowhere.tle"', ["cannot read TLE file", "nowhere.tle"]),
+    ('[fleet]\ntle_file = "utf16.tle"', ["cannot read TLE file", "utf16.tle", "utf-8"]),
 ]
 
 
@@ -187,6 +188,7 @@ def test_a_bad_value_is_refused_naming_the_field_the_value_and_what_is_allowed(t
                                                                                words):
     path = tmp_path / "bad.toml"
     path.write_text(text + "\n")
+    (tmp_path / "utf16.tle").write_bytes("\ufeff".encode("utf-16-le"))
     with pytest.raises(sc.ScenarioError) as refused:
         sc.load(path)
     assert all(word in str(refused.value) for word in words), str(refused.value)
