@@ -39,7 +39,9 @@ def bad_mcaps(tmp_path_factory):
     files = {"missing": folder / "missing.mcap", "empty": folder / "empty.mcap",
              "truncated": folder / "truncated.mcap", "garbage": folder / "garbage.mcap"}
     files["empty"].write_bytes(b"")
-    files["truncated"].write_bytes(whole[: len(whole) // 2])
+    # cut inside its only chunk: nothing whole is left to read (a file cut after whole
+    # chunks reads up to the cut, with a warning: tests/test_record_replay.py)
+    files["truncated"].write_bytes(whole[:2500])
     files["garbage"].write_bytes(bytes(range(256)) * 40)
     return files
 
