@@ -62,6 +62,7 @@ from fdir import telemetry
 
 from .command_sender import CommandSender
 from .health import RateLog, TelemetryWatch, counts
+from .logs import Throttle
 from .pipeline import DiagnosisPipeline
 from .shadow import Shadow
 from .shard import Membership, Shard, health_component, token_key
@@ -103,6 +104,7 @@ class DiagnoseService:
         self._started = self._ticked = self.clock()
         self._counters_saved = 0.0
         self._rate_log = RateLog(log, log_interval_s, clock)
+        self._unanswered = Throttle(log_interval_s, clock)  # a refused or unanswered command
         if metrics is not None:
             metrics.bind(self)
         self.membership = None if shard is None else Membership(shard, takeover_s, self.clock())
@@ -350,9 +352,17 @@ class DiagnoseService:
                 self.metrics.command_latency.observe(latency / 1e3)
         if self.store is not None:
             self.store.record_reply(command["command_id"], status, reason, latency)
-        (log.info if status == "ack" else log.warning)(
-            "command %s %s %s: %s (%s)", command["action"], command["satellite"],
-            command["sensor"], status, reason)
+        if status == "ack":
+            log.info("command %s %s %s: ack (%s)", command["action"], command["satellite"],
+                     command["sensor"], reason)
+            return
+        with self.lock:
+            held = self._unanswered((command["action"], command["satellite"], command["sensor"],
+                                     status))
+        if held is not None:
+            log.warning("command %s %s %s: %s (%s)%s", command["action"], command["satellite"],
+                        command["sensor"], status, reason,
+                        f"; {held} more since the last line" if held else "")
 
     def tick(self):
         """Housekeeping, from the process's main loop: the telemetry watch's alerts, closing

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import time
 from datetime import datetime, timezone
 
 FORMATS = ("text", "json")
@@ -72,3 +73,23 @@ def add_argument(parser) -> None:
     parser.add_argument("--log-format", choices=FORMATS, default="text",
                         help="log lines on stderr: text for people, json (one object a line) "
                              "for a log collector")
+
+
+class Throttle:
+    """One line a key every `interval_s`, with the count held back since: a condition repeated
+    many times a second (a command no estimator answers, sent again and again) logs a line
+    now and then, not a flood."""
+
+    def __init__(self, interval_s: float = 10.0, clock=time.monotonic):
+        self.interval_s, self.clock = interval_s, clock
+        self._last: dict = {}  # key -> (when its last line went out, lines held back since)
+
+    def __call__(self, key) -> int | None:
+        """None: hold this line back; else the number held back since the key's last line."""
+        now = self.clock()
+        last = self._last.get(key)
+        if last is not None and now - last[0] < self.interval_s:
+            self._last[key] = (last[0], last[1] + 1)
+            return None
+        self._last[key] = (now, 0)
+        return 0 if last is None else last[1]

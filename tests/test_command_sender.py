@@ -10,11 +10,13 @@ never blocked and overlapping queries would be seen overlapping."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
 from fdir import telemetry
 from fdir.service.diagnose import DiagnoseService
+from fdir.service.logs import Throttle
 from fdir.service.pipeline import DiagnosisPipeline
 from fdir.service.store import AlertStore
 
@@ -97,7 +99,8 @@ def _sender_threads() -> list[str]:
     return [t.name for t in threading.enumerate() if t.name.startswith("commands-")]
 
 
-def test_an_unanswered_command_holds_back_its_own_satellite_only(tmp_path):
+def test_an_unanswered_command_holds_back_its_own_satellite_only(tmp_path, caplog):
+    caplog.set_level(logging.WARNING, logger="fdir.diagnose")
     store = AlertStore(tmp_path / "alerts.db")
     with buses(3) as (est, diag, ground):
         silent = Queries(est.session, "sat-a")
@@ -158,6 +161,10 @@ def test_an_unanswered_command_holds_back_its_own_satellite_only(tmp_path):
             until(lambda: len(marks.of("sat-a")) == 4, 10, "the watermark drained at close")
             assert [s for c, s in diagnose.sent if c["satellite"] == "sat-a"] == \
                 ["no_reply", "no_reply"]
+            # the second within the log interval is held back, not logged again
+            unanswered = [r.getMessage() for r in caplog.records
+                          if "command exclude sat-a sun_sensor: no_reply" in r.getMessage()]
+            assert len(unanswered) == 1, unanswered
         finally:
             diagnose.close()
             for token in tokens:
@@ -273,3 +280,17 @@ def test_a_command_that_could_not_be_sent_is_sent_again(tmp_path):
     finally:
         diagnose.close()
         store.close()
+
+
+def test_the_throttle_lets_one_line_a_key_through_each_interval_and_counts_the_rest():
+    now = [0.0]
+    throttle = Throttle(10.0, clock=lambda: now[0])
+    assert throttle("a") == 0 and throttle("b") == 0
+    for t in (1.0, 2.0, 9.9):
+        now[0] = t
+        assert throttle("a") is None
+    now[0] = 10.0
+    assert throttle("a") == 3  # the three held back since its last line
+    assert throttle("b") == 0
+    now[0] = 15.0
+    assert throttle("a") is None
