@@ -123,7 +123,8 @@ def known_query_only(request: Request) -> None:
     if unknown:
         raise RequestValidationError([
             {"type": "extra_forbidden", "loc": ("query", name),
-             "input": request.query_params[name], "msg": f"unknown query parameter; {request.url.path} takes "
+             "input": request.query_params[name],
+             "msg": f"unknown query parameter; {request.url.path} takes "
                     f"{', '.join(sorted(taken))}"} for name in unknown])
 
 

@@ -34,7 +34,7 @@ from .auth import json_body_only
 ARCHIVE_OVERHEAD_BYTES = 2**20  # tar headers and padding, zip directories
 VERSION_MAX = 2**63 - 1
 NOT_FOUND = ("unknown_model", "unknown_version")
-CONFLICT = ("no_previous", "not_set")
+CONFLICT = ("no_previous", "not_set", "alias_moved")
 Alias = Literal["production", "shadow"]
 Kind = Literal["production_only", "shadow_only", "different_sensors"]
 assert tuple(Kind.__args__) == KINDS

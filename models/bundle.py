@@ -196,8 +196,8 @@ def _read_files(path: Path, card: dict) -> dict:
             raise BundleError(f"{file}: listed in {CARD} but missing") from None
         if _sha256(data) != entry["sha256"]:
             raise BundleError(f"{file}: sha256 {_sha256(data)[:12]}... differs from the card's "
-                              f"{entry['sha256'][:12]}...; the bundle was changed after "
-                              f"training, train it again")
+                              f"{entry['sha256'][:12]}...; the file was changed after the "
+                              f"bundle was written")
         if "input_shape" in entry and _onnx_input_width(data) != entry["input_shape"]:
             raise BundleError(f"{file}: input shape {_onnx_input_width(data)}, the card "
                               f"declares {entry['input_shape']}")

@@ -283,8 +283,19 @@ class Registry:
         check_alias(alias)
         by, reason = _text("by", by), _text("reason", reason)
         self.version(name, version)
+        self._servable(name, version)
         with self.store.transaction() as db:
             return self._moved(db, name, alias, int(version), by, reason)
+
+    def _servable(self, name: str, version: int) -> None:
+        """RegistryError unless `name@version`'s stored copy loads: an alias never moves to a
+        version every diagnosis would refuse (files changed in the registry folder)."""
+        try:
+            self.load(name, version)
+        except bundle.BundleError as exc:
+            raise RegistryError("corrupt_version", f"{name}@{version} cannot be served: its "
+                                f"stored copy does not load ({' '.join(str(exc).split())}); "
+                                f"register the bundle again") from None
 
     def _moved(self, db, name, alias, to_version, by, reason) -> dict:
         current = db.execute("SELECT version, move_id FROM model_aliases WHERE name = ? AND"
@@ -315,12 +326,19 @@ class Registry:
         check_alias(alias)
         by, reason = _text("by", by), _text("reason", reason)
         self.versions(name)
+        last_sql = ("SELECT * FROM alias_moves WHERE name = ? AND alias = ?"
+                    " ORDER BY id DESC LIMIT 1")
+        before = self.store.query(last_sql, (name, alias))
+        if before and before[0]["from_version"] is not None:
+            self._servable(name, before[0]["from_version"])  # outside: it reads the store
         with self.store.transaction() as db:
-            last = db.execute("SELECT * FROM alias_moves WHERE name = ? AND alias = ?"
-                              " ORDER BY id DESC LIMIT 1", (name, alias)).fetchone()
+            last = db.execute(last_sql, (name, alias)).fetchone()
             if last is None or last["from_version"] is None:
                 raise RegistryError("no_previous", f"{alias} of {name} has pointed at no "
                                     f"version before this one: nothing to roll back to")
+            if last["id"] != before[0]["id"]:
+                raise RegistryError("alias_moved", f"{alias} of {name} moved while rolling "
+                                    f"back; look at its history and roll back again")
             return self._moved(db, name, alias, last["from_version"], by, reason)
 
     def clear(self, name: str, alias: str, by: str, reason: str) -> dict:

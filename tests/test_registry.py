@@ -281,6 +281,11 @@ def test_every_load_checks_the_stored_files(bundles, registry):
     detector.write_bytes(original[:-1] + bytes([original[-1] ^ 1]))
     with pytest.raises(bundle.BundleError, match="detector.onnx: sha256 .* differs"):
         registry.load("nis-tree", 1)
+    # no alias moves to a version that does not load, and nothing is recorded
+    with pytest.raises(RegistryError, match="nis-tree@1 cannot be served.*register") as refused:
+        registry.move("nis-tree", "production", 1, "alice", "promote")
+    assert refused.value.reason == "corrupt_version"
+    assert registry.alias_version("nis-tree") is None and registry.history("nis-tree") == []
     detector.write_bytes(original)
     card = folder / bundle.CARD
     text = card.read_text()
