@@ -68,6 +68,8 @@ class DiagnoseSnapshot(BaseModel):
     status: Literal["ok", "degraded"]
     problems: list[str] = []
     session: str | None = None
+    model_version: str | None = None
+    shadow_version: str | None = None
     shard: ShardSnapshot | None = None
     satellites: dict[str, SatelliteHealth] = {}
     processes: dict[str, ProcessHealth] = {}
@@ -93,6 +95,11 @@ class DiagnoseHealth(BaseModel):
                                                      "summed over the snapshots read)")
     shard: str | None = Field(None, description="I/N of a sharded worker")
     session: str | None = None
+    model_version: str | None = Field(
+        None, description="The model it serves (all workers: the one they all serve; None if "
+                          "they differ)")
+    shadow_version: str | None = Field(None, description="The model it runs in shadow, if any "
+                                                         "(all workers: as model_version)")
     members: list[int] | None = Field(None, description="The shards a sharded worker counts "
                                                         "as live")
     workers: int = Field(1, description="How many diagnosis processes reported (1 for one)")
@@ -137,6 +144,8 @@ class _Worker:
         self.health.status = self.snapshot.status
         self.health.counters = self.snapshot.counters
         self.health.session = self.snapshot.session
+        self.health.model_version = self.snapshot.model_version
+        self.health.shadow_version = self.snapshot.shadow_version
         if self.snapshot.shard is not None:
             self.health.members = self.snapshot.shard.members
 
@@ -262,7 +271,7 @@ def _deployment_problems(workers: list[_Worker]) -> list[str]:
 
 def _together(workers: list[_Worker], stale_after_s: float) -> DiagnoseHealth:
     """Every worker as one: present if any, fresh if all, the worst status, the oldest
-    report, the counters summed."""
+    report, the counters summed, the model versions where all serve the same."""
     together = DiagnoseHealth(present=bool(workers), fresh=bool(workers),
                               stale_after_s=stale_after_s, workers=len(workers))
     if not workers:
@@ -279,6 +288,9 @@ def _together(workers: list[_Worker], stale_after_s: float) -> DiagnoseHealth:
         for name, value in worker.health.counters.items():
             counters[name] = counters.get(name, 0) + value
     together.counters = counters
+    for field in ("model_version", "shadow_version"):
+        served = {getattr(w.health, field) for w in workers if w.snapshot is not None}
+        setattr(together, field, served.pop() if len(served) == 1 else None)
     if len(workers) == 1:
         only = workers[0].health
         together.shard, together.session, together.members = \

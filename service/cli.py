@@ -460,6 +460,7 @@ def _diagnose(args) -> int:
                     interval_s=args.model_check_s, swap=node.shadow_start,
                     clear=node.shadow_stop, role="shadow", on_record=record).start()
                 cleanup.callback(shadow_watcher.close)
+                node.problem_sources += [watcher.problem, shadow_watcher.problem]
             try:
                 stop = _Stop()
                 where = "" if metrics is None else \

@@ -105,6 +105,8 @@ class DiagnoseService:
         self._counters_saved = 0.0
         self._rate_log = RateLog(log, log_interval_s, clock)
         self._unanswered = Throttle(log_interval_s, clock)  # a refused or unanswered command
+        # what else /health should hear of (a model watcher's refusal), each a problem or None
+        self.problem_sources: list = []
         if metrics is not None:
             metrics.bind(self)
         self.membership = None if shard is None else Membership(shard, takeover_s, self.clock())
@@ -402,6 +404,7 @@ class DiagnoseService:
         now = self.clock() if now is None else now
         with self.lock:
             problems = self.watch.problems(now)
+            problems += [p for p in (source() for source in self.problem_sources) if p]
             satellites = self.watch.snapshot(now)
             shadow = None if self.shadow is None else self.shadow.label
             shard = None if self.membership is None else {

@@ -97,6 +97,13 @@ class ModelWatcher:
         """Look now (an alias moved)."""
         self._wake.set()
 
+    def problem(self) -> str | None:
+        """What `/health` should say while the alias names a model this process refused."""
+        if self._refused is None:
+            return None
+        return (f"{self.role} {self._refused} refused ({self.failures[-1]['reason']}); "
+                f"{self.served or 'nothing'} served instead")
+
     def check(self) -> dict | None:
         """Ask the resolver once; swap if it names another model. Returns the swap's record."""
         noticed = time.perf_counter()
@@ -112,7 +119,10 @@ class ModelWatcher:
                 self.served, self._refused = None, None
             return None
         label, path = target
-        if label == self.served or label == self._refused:
+        if label == self.served:
+            self._refused = None  # the alias is back on what is served: nothing refused now
+            return None
+        if label == self._refused:
             return None
         try:
             if isinstance(path, Exception):

@@ -287,10 +287,14 @@ def test_health_without_a_diagnosis_report_is_degraded(db):
 def test_health_follows_the_diagnosis_snapshot(db):
     writer = AlertStore(db, create=False)
     with serving(create_app(db, token=TOKEN, stale_after_s=5.0)) as base:
-        writer.write_health("diagnose", snapshot(age_s=0.5))
+        writer.write_health("diagnose", {**snapshot(age_s=0.5), "model_version": "rf@2",
+                                         "shadow_version": None})
         ok = httpx.get(f"{base}/health")
         body = ok.json()
         assert ok.status_code == 200 and body["status"] == "ok" and body["problems"] == []
+        assert body["diagnose"]["model_version"] == "rf@2"
+        assert body["diagnoses"]["diagnose"]["model_version"] == "rf@2"
+        assert body["diagnose"]["shadow_version"] is None
         assert body["diagnose"]["present"] and body["diagnose"]["fresh"]
         assert 0.0 <= body["diagnose"]["age_s"] < 5.0
         assert 0.5 <= body["satellites"]["sat-1"]["last_sample_age_s"] < 5.5

@@ -15,6 +15,7 @@ from cli_helpers import one_line_error
 from fdir import telemetry
 from fdir.models import bundle
 from fdir.models.served import ServedBundle
+from fdir.models.vetting import RegistryError
 from fdir.service.join import StepJoin
 from fdir.service.loop import fly
 from fdir.service.mcap_io import read_messages
@@ -315,15 +316,28 @@ def test_diagnose_follows_the_production_alias_without_dropping_a_sample(trained
         stored = registry.path("diag", 3) / "model.json"
         os.chmod(stored, 0o644)
         stored.write_text(stored.read_text().replace('"decision"', '"decision" '))
-        registry.move("diag", "production", 3, by="test", reason="a broken copy")
+        with pytest.raises(RegistryError, match="diag@3 cannot be served"):
+            registry.move("diag", "production", 3, by="test", reason="a broken copy")
+        # the copy broken after the alias moved there: recorded as a move would record it
+        with registry.store.transaction() as db:
+            registry._moved(db, "diag", "production", 3, "test", "a broken copy")
         deadline = time.monotonic() + 10.0
         while not watcher.failures and time.monotonic() < deadline:
             threading.Event().wait(0.01)
         assert [f["label"] for f in watcher.failures] == ["diag@3"]
         assert watcher.served == "diag@2"
+        service.problem_sources.append(watcher.problem)
+        health = service.health()
+        assert health["status"] == "degraded" and health["model_version"].startswith("diag@2")
+        assert any(p.startswith("model diag@3 refused") and "diag@2 served instead" in p
+                   for p in health["problems"]), health["problems"]
         for topic, message in messages[2 * quarter:3 * quarter]:
             bus.publish(topic, message)
         registry.rollback("diag", "production", by="test")  # back to 2: nothing to swap
+        deadline = time.monotonic() + 10.0
+        while watcher.problem() is not None and time.monotonic() < deadline:
+            threading.Event().wait(0.01)
+        assert watcher.problem() is None and service.health()["status"] == "ok"
         registry.move("diag", "production", 1, by="test", reason="back to the tree")
         assert serving("diag@1")
         for topic, message in messages[3 * quarter:]:
