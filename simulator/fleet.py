@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from sgp4.api import WGS72, Satrec
+from sgp4.api import Satrec
 
 from .orbit import Orbit
 
@@ -131,12 +131,10 @@ def expand(scenario, count: int | None = None) -> list:
             member.tle = (line1, line2)
             member.elements = {}
             try:
-                member.epoch = Orbit.from_tle(line1, line2).epoch
+                member.epoch = Orbit.from_tle(line1, line2).flyable().epoch
             except ValueError as exc:
                 raise FleetError(f"{config.tle_file}: element set {i + 1} is not valid: {exc}") \
                     from exc
-            if Satrec.twoline2rv(line1, line2, WGS72).error:
-                raise FleetError(f"{config.tle_file}: element set {i + 1} is not valid")
         else:
             member.tle = None
             member.elements = dict(base_elements)

@@ -41,13 +41,19 @@ class Orbit:
     """An SGP4 orbit. `propagate` gives TEME position [m] and velocity [m/s] at given times."""
 
     def __init__(self, satrec: Satrec):
-        """ValueError when SGP4 cannot fly `satrec` from its epoch on (its initialisation
-        failed, or the mean motion is not positive)."""
-        if satrec.error:
-            raise ValueError(f"SGP4 refuses it ({SGP4_ERRORS.get(satrec.error, satrec.error)})")
-        if not satrec.no_kozai > 0:
-            raise ValueError(f"SGP4 refuses it (mean motion {satrec.no_kozai!r} is not > 0)")
         self.satrec = satrec
+
+    def flyable(self) -> "Orbit":
+        """This orbit, or ValueError when SGP4 cannot fly it from its epoch on (its
+        initialisation failed, or the mean motion is not positive). Not checked on
+        construction: a reference element set may fail there by design (the SGP4
+        verification cases)."""
+        error = self.satrec.error
+        if error:
+            raise ValueError(f"SGP4 refuses it ({SGP4_ERRORS.get(error, error)})")
+        if not self.satrec.no_kozai > 0:
+            raise ValueError(f"SGP4 refuses it (mean motion {self.satrec.no_kozai!r} is not > 0)")
+        return self
 
     @classmethod
     def from_tle(cls, line1: str, line2: str) -> "Orbit":

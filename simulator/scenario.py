@@ -64,9 +64,10 @@ class Scenario:
     source: str = "<defaults>"
 
     def orbit(self) -> Orbit:
+        """The orbit flown; ValueError for one SGP4 cannot fly."""
         if self.tle is not None:
-            return Orbit.from_tle(*self.tle)
-        return Orbit.from_elements(MeanElements(epoch=self.epoch, **self.elements))
+            return Orbit.from_tle(*self.tle).flyable()
+        return Orbit.from_elements(MeanElements(epoch=self.epoch, **self.elements)).flyable()
 
     def duration_s(self, orbits: float | None = None, duration_s: float | None = None) -> float:
         """Run length: explicit arguments first, then [run] duration_s or orbits, else 2 orbits."""
@@ -284,7 +285,7 @@ def from_dict(data: dict, source: str = "<dict>") -> Scenario:
     what = "orbit.tle is" if scenario.tle else "orbit: the mean elements are"
     try:
         flown = scenario.orbit()
-        Orbit.from_tle(*flown.tle())  # as uplinked (satellite.uplinked_orbit)
+        Orbit.from_tle(*flown.tle()).flyable()  # as uplinked (satellite.uplinked_orbit)
     except ValueError as exc:
         raise ScenarioError(f"{source}: {what} not a valid element set: {exc}") from exc
     if scenario.tle:
