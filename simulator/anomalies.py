@@ -18,6 +18,7 @@ the end of the run.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -95,8 +96,9 @@ def parse(table: dict, where: str) -> AnomalySpec:
     for key in ("start_s", "start_orbit", "duration_s"):
         if key in table:
             value = table[key]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
-                raise AnomalyError(f"{where}: {key} must be a number >= 0, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                    not math.isfinite(value) or value < 0:
+                raise AnomalyError(f"{where}: {key} must be a finite number >= 0, got {value!r}")
             setattr(spec, key, float(value))
     if spec.start_s is not None and spec.start_orbit is not None:
         raise AnomalyError(f"{where}: give start_s or start_orbit, not both")
@@ -120,13 +122,18 @@ def parse(table: dict, where: str) -> AnomalySpec:
     for key, default in PARAMETERS[kind].items():
         value = table.get(key, default)
         if key == "axis":
-            if value is not None and (not isinstance(value, list) or len(value) != 3
-                                      or not np.linalg.norm(np.asarray(value, float)) > 0):
-                raise AnomalyError(f"{where}: axis must be a non-zero [x, y, z]")
+            if value is not None and (
+                    not isinstance(value, list) or len(value) != 3
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                               and math.isfinite(v) for v in value)
+                    or not np.linalg.norm(np.asarray(value, float)) > 0):
+                raise AnomalyError(f"{where}: axis must be a non-zero [x, y, z] of finite "
+                                   f"numbers, got {value!r}")
         elif value is None:
             raise AnomalyError(f"{where}: {kind} needs {key}")
-        elif isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise AnomalyError(f"{where}: {key} must be a number, got {value!r}")
+        elif isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                not math.isfinite(value):
+            raise AnomalyError(f"{where}: {key} must be a finite number, got {value!r}")
         spec.params[key] = value
     if kind == "noise" and spec.params["noise_factor"] < 0:
         raise AnomalyError(f"{where}: noise_factor must be >= 0")

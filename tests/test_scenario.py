@@ -100,6 +100,16 @@ def test_anomaly_tables_are_checked():
         ({"kind": "panel_dipole", "max_current": 1.0}, "takes no key max_current"),
         ({"kind": "stuck", "sensor": "sun_sensor", "start_s": 1, "start_orbit": 1}, "not both"),
         ({"kind": "sun_reflection", "sensor": "sun_sensor"}, "takes no sensor key"),
+        ({"kind": "bias", "sensor": "sun_sensor", "bias_deg": float("nan")},
+         "bias_deg must be a finite number"),
+        ({"kind": "noise", "sensor": "sun_sensor", "noise_factor": float("inf")},
+         "noise_factor must be a finite number"),
+        ({"kind": "stuck", "sensor": "sun_sensor", "duration_s": float("nan")},
+         "duration_s must be a finite number >= 0"),
+        ({"kind": "stuck", "sensor": "sun_sensor", "start_s": float("inf")},
+         "start_s must be a finite number >= 0"),
+        ({"kind": "bias", "sensor": "sun_sensor", "bias_deg": 1.0,
+          "axis": [0.0, float("nan"), 1.0]}, "axis must be a non-zero"),
     ]:
         with pytest.raises(sc.ScenarioError) as info:
             sc.from_dict({"anomaly": [bad]})
