@@ -316,7 +316,11 @@ def _run(scenario, scenario_path, duration, speed, recovery, serve, record, summ
     text = json.dumps(summary, indent=2)
     print(text)
     if summary_json:
-        Path(summary_json).write_text(text + "\n")
+        try:
+            Path(summary_json).write_text(text + "\n")
+        except OSError as exc:  # the figures are printed above: the error names the file
+            raise OSError(f"cannot write the summary to {summary_json}: "
+                          f"{exc.strerror or exc}") from None
     paired = f"wall {wall:.1f} s; {len(with_fdir)} of {steps} steps paired with their truth"
     if keep:
         from .plots import plot_demo

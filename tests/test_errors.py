@@ -430,11 +430,12 @@ def _demo_to_its_end(tmp_path, *args):
 
 
 def test_an_error_after_the_live_loop_still_stops_every_child_and_removes_the_folder(tmp_path):
-    summary = tmp_path / "a-folder-not-a-file"
-    summary.mkdir()
+    # a summary file that opens and cannot be written (a directory is refused at parse time)
+    summary = "/dev/full"
     code, errors = _demo_to_its_end(tmp_path, "--orbits", "0.1", "--summary-json", summary)
     # stdout has the figures; stderr nothing but the log lines and the one error
-    assert code == 2 and len(errors) == 1 and str(summary) in errors[0], errors
+    assert code == 2 and len(errors) == 1 and errors[0].endswith(
+        f"cannot write the summary to {summary}: No space left on device"), errors
 
 
 def test_a_child_that_stops_during_the_live_loop_ends_the_demo_in_one_line(tmp_path):
