@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import sqlite3
 from contextlib import contextmanager
 from pathlib import Path
@@ -93,6 +94,11 @@ def open_backend(db, create: bool):
     return Postgres(str(db), create) if is_url(db) else Sqlite(Path(db), create)
 
 
+def _file_identity(path: Path) -> tuple[int, int]:
+    st = os.stat(path)
+    return st.st_dev, st.st_ino
+
+
 class Sqlite:
     dialect = "sqlite"
     errors = (sqlite3.Error,)
@@ -120,6 +126,20 @@ class Sqlite:
             raise NotAStore(f"{path} is not an alert store ({exc}): give the path of a store, "
                             "or a new path with --create-db") from None
         self.db.execute("PRAGMA synchronous=NORMAL")
+        self._path, self._identity = path, _file_identity(path)
+
+    def _still_at_its_path(self) -> None:
+        """sqlite3.OperationalError if the path no longer names the file opened (moved,
+        deleted or replaced since): writes would still reach the open file, where no other
+        process looks."""
+        try:
+            identity = _file_identity(self._path)
+        except FileNotFoundError:
+            identity = None
+        if identity != self._identity:
+            raise sqlite3.OperationalError(
+                f"{self._path} is no longer the file opened (moved, deleted or replaced "
+                f"since): restart this process on the store's path")
 
     def version(self) -> int:
         return self.db.execute("PRAGMA user_version").fetchone()[0]
@@ -149,6 +169,7 @@ class Sqlite:
 
     @contextmanager
     def write_within(self, timeout_s: float):
+        self._still_at_its_path()
         self.db.execute(f"PRAGMA busy_timeout = {int(timeout_s * 1e3)}")
         try:
             with self.db:

@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 from contextlib import contextmanager
+from pathlib import Path
 
 import httpx
 import pytest
@@ -385,6 +386,20 @@ def test_health_of_a_read_only_store_file_is_degraded(tmp_path, sqlite_db):
     assert answer.status_code == 503 and body["store"]["reachable"] is True
     assert body["store"]["writable"] is False
     assert any("readonly database" in p for p in body["problems"]), body["problems"]
+
+
+def test_health_of_a_store_file_moved_away_is_degraded(tmp_path, sqlite_db):
+    store = AlertStore(sqlite_db, create=False)
+    store.write_health("diagnose", snapshot())
+    store.close()
+    with serving(create_app(sqlite_db, token=TOKEN, stale_after_s=600.0)) as base:
+        assert httpx.get(f"{base}/health").status_code == 200
+        for suffix in ("", "-wal", "-shm"):
+            if Path(f"{sqlite_db}{suffix}").exists():
+                os.rename(f"{sqlite_db}{suffix}", tmp_path / f"moved.db{suffix}")
+        moved = httpx.get(f"{base}/health")
+        assert moved.status_code == 503 and moved.json()["store"]["writable"] is False
+        assert any("no longer the file opened" in p for p in moved.json()["problems"])
 
 
 def _metrics(base: str) -> dict:
