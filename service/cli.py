@@ -1200,6 +1200,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     training or evaluation input that cannot be used, a refusal of the model registry."""
     return (UsageError, OSError) + _imported(
         ("fdir.simulator.scenario", "ScenarioError"), ("fdir.simulator.records", "RunTooLong"),
+        ("fdir.simulator.orbit", "OrbitLost"),
         ("fdir.service.mcap_io", "McapError"), ("fdir.service.dataset", "DatasetError"),
         ("zenoh", "ZError"), ("fdir.service.zenoh_io", "ConfigError"),
         ("fdir.models.bundle", "BundleError"), ("fdir.service.passes", "PassError"),

@@ -37,6 +37,10 @@ class MeanElements:
     satnum: int = 99999
 
 
+class OrbitLost(ValueError):
+    """SGP4 cannot propagate an orbit to a time a run needs (decayed, or out of its range)."""
+
+
 class Orbit:
     """An SGP4 orbit. `propagate` gives TEME position [m] and velocity [m/s] at given times."""
 
@@ -110,6 +114,11 @@ class Orbit:
         fr = np.atleast_1d(np.asarray(fr, dtype=float))
         error, r_km, v_km_s = self.satrec.sgp4_array(jd, fr)
         if np.any(error):
-            code = int(error[np.nonzero(error)[0][0]])
-            raise ValueError(f"SGP4 failed with error code {code} (see sgp4.api.SGP4_ERRORS)")
+            first = np.nonzero(error)[0][0]
+            code = int(error[first])
+            after_s = ((jd[first] - self.satrec.jdsatepoch)
+                       + (fr[first] - self.satrec.jdsatepochF)) * 86400.0
+            raise OrbitLost(f"SGP4 cannot propagate the orbit {after_s:.0f} s after its epoch "
+                            f"({SGP4_ERRORS.get(code, code)}): the satellite has decayed, or "
+                            f"its elements (bstar, eccentricity) are beyond SGP4's range")
         return r_km * 1e3, v_km_s * 1e3

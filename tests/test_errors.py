@@ -84,6 +84,13 @@ def test_a_run_length_that_is_not_finite_is_refused(value):
     one_line_error(fdir("simulate", "--orbits", value), "--orbits", "not a finite number")
 
 
+def test_an_orbit_that_decays_within_the_run_is_one_line(tmp_path):
+    path = tmp_path / "decaying.toml"
+    path.write_text("[orbit]\nbstar = 10.0\n")  # drag that brings it down within minutes
+    one_line_error(fdir("simulate", "--scenario", path, "--orbits", "3", "--quiet"),
+                   "SGP4 cannot propagate the orbit", "s after its epoch", "decayed")
+
+
 def test_a_run_whose_records_would_not_fit_in_memory_is_refused_before_it_starts():
     one_line_error(fdir("simulate", "--orbits", "1e9", "--quiet"), "GiB", "available",
                    "shorter run")
