@@ -245,10 +245,10 @@ def _dataset(args) -> int:
     from .dataset import clear_destination
 
     recovery = _recovery(args, args.fdir is not None, "--fdir oracle", "reset")
-    clear_destination(args.out)
     for scenario in args.scenarios:  # a bad one is one line before the bar, not after it
         load(scenario)
     total = len(plan(args.scenarios, args.seeds, first_seed=args.first_seed))
+    clear_destination(args.out)  # once nothing else can refuse the run
     # the passes' warnings print above the bar instead of through it
     with logging_redirect_tqdm(), tqdm(total=total, unit="pass", desc="dataset",
                                        disable=args.quiet) as bar:
@@ -795,7 +795,8 @@ class _Parser(argparse.ArgumentParser):
         parsed, extras = self.parse_known_args(args, namespace)
         if extras:
             prog = " ".join(filter(None, (self.prog, getattr(parsed, "command", None),
-                                          getattr(parsed, "report", None))))
+                                          *(getattr(parsed, dest, None)
+                                            for dest in ("report", "action")))))
             self.exit(2, f"{prog}: unrecognized arguments: {' '.join(extras)} "
                          f"(see {prog} --help)\n")
         return parsed

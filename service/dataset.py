@@ -30,6 +30,7 @@ from fdir.simulator.scenario import load
 from fdir.simulator.simulation import Simulation
 
 from .mcap_io import write_run
+from .passes import DATASET_FORMAT
 
 YEAR_DAYS = 365.25
 
@@ -129,10 +130,10 @@ def _worker_ignores_sigint():
 
 
 def clear_destination(out_dir) -> None:
-    """Make `out_dir` a place for a new dataset, as `fdir dataset` does before it flies: a
-    folder that does not exist or is empty is taken, a dataset written there before is
-    replaced (its index and the passes it lists are removed, so none is left outside the new
-    index), anything else is refused (DatasetError)."""
+    """Make `out_dir` a place for a new dataset, as `fdir dataset` does once its arguments
+    are checked: a folder that does not exist or is empty is taken, a dataset written there
+    before is replaced (its index and the pass files it lists are removed, so none is left
+    outside the new index), anything else is refused (DatasetError) with nothing removed."""
     out_dir = Path(out_dir)
     if not out_dir.exists():
         return
@@ -144,15 +145,21 @@ def clear_destination(out_dir) -> None:
             raise DatasetError(f"{out_dir}: not empty and not a dataset; choose a new --out "
                                f"directory")
         return
+    refused = DatasetError(f"{index}: not an index fdir dataset wrote; choose a new --out "
+                           f"directory")
     try:
-        listed = [out_dir / Path(entry["file"]).name
-                  for entry in json.loads(index.read_text())["passes"]]
+        written = json.loads(index.read_text())
+        names = [entry["file"] for entry in written["passes"]]
     except (ValueError, KeyError, TypeError):
-        raise DatasetError(f"{index}: not a dataset index; choose a new --out directory") \
-            from None
-    log.warning("replacing the dataset in %s (%d passes)", out_dir, len(listed))
-    for path in listed:
-        path.unlink(missing_ok=True)
+        raise refused from None
+    # only pass files by their own name, each checked before any is removed
+    if written.get("format") != DATASET_FORMAT or not all(
+            isinstance(n, str) and n == Path(n).name and n.endswith(".mcap")
+            and not (out_dir / n).is_dir() and not (out_dir / n).is_symlink() for n in names):
+        raise refused
+    log.warning("replacing the dataset in %s (%d passes)", out_dir, len(names))
+    for name in names:
+        (out_dir / name).unlink(missing_ok=True)
     index.unlink()
 
 
@@ -191,6 +198,6 @@ def build_dataset(scenarios: list[str], seeds: int, out_dir: str | Path, jobs: i
                                              passes):
                 done(entry)
     entries.sort(key=lambda e: e["file"])
-    index = {"format": "fdir-dataset/1", "passes": entries}
+    index = {"format": DATASET_FORMAT, "passes": entries}
     (out_dir / "index.json").write_text(json.dumps(index, indent=2) + "\n")
     return index

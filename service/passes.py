@@ -30,6 +30,8 @@ from fdir.telemetry import SENSORS, parse_key
 
 from .mcap_io import read_messages
 
+DATASET_FORMAT = "fdir-dataset/1"
+"""The `format` of a dataset's index.json (service/dataset.py writes it)."""
 N_SENSORS = len(SENSORS)
 
 
@@ -108,8 +110,8 @@ def _load_index(dataset_dir: Path) -> dict:
                         f"`fdir dataset`?") from None
     except json.JSONDecodeError as exc:
         raise PassError(f"{path}: not JSON ({exc})") from None
-    if index.get("format") != "fdir-dataset/1":
-        raise PassError(f"{path}: format {index.get('format')!r}, expected 'fdir-dataset/1'")
+    if index.get("format") != DATASET_FORMAT:
+        raise PassError(f"{path}: format {index.get('format')!r}, expected {DATASET_FORMAT!r}")
     return index
 
 

@@ -149,6 +149,18 @@ def test_a_dataset_replaces_the_one_in_its_folder_and_refuses_any_other_folder(t
     (notes / "mine.txt").write_text("keep me")
     one_line_error(dataset(notes, 1), "notes", "not empty and not a dataset")
     assert [p.name for p in notes.iterdir()] == ["mine.txt"]
+    # an index that lists other files than passes: refused, nothing removed
+    (notes / "index.json").write_text(json.dumps({"format": "fdir-dataset/1", "passes": [
+        {"file": "pass-0000.mcap"}, {"file": "mine.txt"}]}))
+    (notes / "pass-0000.mcap").write_bytes(b"x")
+    one_line_error(dataset(notes, 1), "index.json", "not an index fdir dataset wrote")
+    assert sorted(p.name for p in notes.iterdir()) == ["index.json", "mine.txt",
+                                                       "pass-0000.mcap"]
+    # a bad scenario is refused before the dataset in --out is touched
+    before = sorted(p.name for p in out.iterdir())
+    one_line_error(fdir("dataset", "--scenarios", "no_such_scenario", "--out", out),
+                   "no_such_scenario")
+    assert sorted(p.name for p in out.iterdir()) == before
 
 
 def test_a_dataset_without_scenarios_is_refused(tmp_path):
