@@ -84,7 +84,7 @@ class ModelWatcher:
         self._on_record = on_record or (lambda record: None)
         self.swaps: list[dict] = []
         self.failures: list[dict] = []
-        self._refused: str | None = None
+        self._refused: tuple[str, str] | None = None  # (label, why), set at once
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="model-watch", daemon=True)
@@ -99,9 +99,10 @@ class ModelWatcher:
 
     def problem(self) -> str | None:
         """What `/health` should say while the alias names a model this process refused."""
-        if self._refused is None:
+        refused = self._refused
+        if refused is None:
             return None
-        return (f"{self.role} {self._refused} refused ({self.failures[-1]['reason']}); "
+        return (f"{self.role} {refused[0]} refused ({refused[1]}); "
                 f"{self.served or 'nothing'} served instead")
 
     def check(self) -> dict | None:
@@ -109,6 +110,7 @@ class ModelWatcher:
         noticed = time.perf_counter()
         target = self.resolve()
         if target is None:
+            self._refused = None  # the alias names nothing: nothing is refused either
             if self._clear is not None and self.served is not None:
                 with self.service.lock:
                     self._clear()
@@ -116,13 +118,13 @@ class ModelWatcher:
                             self.served)
                 self._on_record({"role": self.role, "outcome": "cleared", "from": self.served,
                                  "reason": "the alias points nowhere"})
-                self.served, self._refused = None, None
+                self.served = None
             return None
         label, path = target
         if label == self.served:
             self._refused = None  # the alias is back on what is served: nothing refused now
             return None
-        if label == self._refused:
+        if self._refused is not None and label == self._refused[0]:
             return None
         try:
             if isinstance(path, Exception):
@@ -132,8 +134,8 @@ class ModelWatcher:
             with self.service.lock:
                 report = self._swap(factory, label)
         except (BundleError, ValueError, OSError) as exc:
-            self._refused = label
             reason = " ".join(str(exc).split())
+            self._refused = (label, reason)
             self.failures.append({"label": label, "reason": reason})
             self._on_record({"role": self.role, "outcome": "refused", "from": self.served,
                              "to": label, "reason": reason})

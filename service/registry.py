@@ -336,7 +336,7 @@ class Registry:
             if last is None or last["from_version"] is None:
                 raise RegistryError("no_previous", f"{alias} of {name} has pointed at no "
                                     f"version before this one: nothing to roll back to")
-            if last["id"] != before[0]["id"]:
+            if not before or last["id"] != before[0]["id"]:
                 raise RegistryError("alias_moved", f"{alias} of {name} moved while rolling "
                                     f"back; look at its history and roll back again")
             return self._moved(db, name, alias, last["from_version"], by, reason)

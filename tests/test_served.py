@@ -387,3 +387,20 @@ def test_diagnose_serve_model_refuses_what_it_cannot_serve(tmp_path):
         str(tmp_path), timeout=60))
     assert "--model" in one_line_error(fdir(
         "diagnose", "--serve-model", "x", "--from", str(tmp_path / "pass.mcap"), timeout=60))
+
+
+def test_a_refused_model_stops_being_a_problem_once_its_alias_is_cleared():
+    import threading
+    from types import SimpleNamespace
+
+    from fdir.service.model_watch import ModelWatcher
+
+    target = {"now": ("m@2", ValueError("its detector.onnx does not load"))}
+    watcher = ModelWatcher(SimpleNamespace(lock=threading.Lock()), lambda: target["now"],
+                           served=None, clear=lambda: None, role="shadow")
+    assert watcher.check() is None
+    assert watcher.problem() == ("shadow m@2 refused (its detector.onnx does not load); "
+                                 "nothing served instead")
+    target["now"] = None  # the shadow alias cleared: nothing is refused any more
+    watcher.check()
+    assert watcher.problem() is None
