@@ -236,7 +236,8 @@ def _relations(scenario: Scenario, source: str):
             raise ScenarioError(f"{source}: satellite.{key} must be a direction (a non-zero "
                                 f"vector), got {list(getattr(craft, key))}")
     inertia = craft.inertia_kg_m2
-    if any(2 * moment > sum(inertia) for moment in inertia):
+    # a thin plate has one moment equal to the sum of the others: rounding is no violation
+    if any(moment > (sum(inertia) - moment) * (1 + 1e-9) for moment in inertia):
         raise ScenarioError(f"{source}: satellite.inertia_kg_m2 must be a rigid body's principal "
                             f"moments (each at most the sum of the other two), got {list(inertia)}")
     if craft.horizon_min_points > craft.horizon_limb_points:

@@ -249,6 +249,7 @@ def test_every_numeric_field_has_a_physical_range_its_default_is_within():
     {"orbit": {"eccentricity": 0, "inclination_deg": 180, "raan_deg": 360, "bstar": -1e-4}},
     {"satellite": {"horizon_min_points": 180, "horizon_limb_points": 180, "sun_sensor_fov_deg": 360,
                    "inertia_kg_m2": [0.3, 0.3, 0.6], "magnetometer_sigma_deg": 0}},
+    {"satellite": {"inertia_kg_m2": [0.02, 0.15, 0.17]}},  # a thin plate, 0.02 + 0.15 rounded
     {"initial": {"wheel_momentum_nms": [0.18, -0.18, 0], "attitude_error_deg": 180}},
     {"run": {"orbits": 0.5, "seed": 0}, "control": {"natural_frequency_rad_s": 0}},
 ])
