@@ -38,7 +38,6 @@ from fdir.telemetry import SENSORS
 
 from .innovation_window import InnovationWindow, capped
 from .lof import RollingLOF
-from .baseline import InnovationChiSquare
 from .nis import SensorNIS
 from .regression_innovation import RegressionInnovation, control_torque_nm
 
@@ -280,14 +279,9 @@ class FeatureStream:
     def _innovation_row(self, estimate: dict) -> list:
         """The `nis` and `window` columns of one step, each valid sensor's NIS computed once
         for both (SensorNIS's and the window's are the same closed form)."""
-        residual, covariance = [None] * len(SENSORS), [None] * len(SENSORS)
-        valid, nis = [False] * len(SENSORS), [None] * len(SENSORS)
-        for j, sensor in enumerate(SENSORS):
-            entry = estimate["innovations"].get(sensor)
-            if entry is not None and entry["valid"]:
-                residual[j], covariance[j] = entry["residual"], entry["covariance"]
-                valid[j], nis[j] = True, InnovationChiSquare.nis(entry["residual"],
-                                                                  entry["covariance"])
+        readings = SensorNIS.readings(estimate)
+        valid = [r is not None for r in readings]
+        nis = [r[0] if r else None for r in readings]
         row = []
         if "nis" in self.fitted.spec.features:
             has = [on and v == v for v, on in zip(nis, valid)]  # v == v: not NaN
@@ -295,8 +289,9 @@ class FeatureStream:
             row += [1.0 if on else 0.0 for on in has]
         if "window" in self.fitted.spec.features:
             mean_nis, bias = self._window.push(
-                residual, covariance, [capped(v) if on else 0.0 for v, on in zip(nis, valid)],
-                valid)
+                [r[1]["residual"] if r else None for r in readings],
+                [r[1]["covariance"] if r else None for r in readings],
+                [capped(v) if on else 0.0 for v, on in zip(nis, valid)], valid)
             row += [*mean_nis, *bias]
         return row
 

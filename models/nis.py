@@ -27,16 +27,25 @@ class SensorNIS:
 
     sensors = SENSORS
 
+    @staticmethod
+    def readings(estimate: dict) -> list:
+        """Per sensor, (NIS, its innovation entry) for a valid reading, or None: the one place
+        an estimate message's innovations are read a step at a time."""
+        innovations = estimate["innovations"]
+        out = []
+        for sensor in SENSORS:
+            entry = innovations.get(sensor)
+            out.append((_nis(entry["residual"], entry["covariance"]), entry)
+                       if entry is not None and entry["valid"] else None)
+        return out
+
     def update(self, estimate: dict) -> tuple[np.ndarray, np.ndarray]:
         """(NIS (4,), applied (4,) bool) of one estimate message."""
         nis = np.full(len(SENSORS), np.nan)
         applied = np.zeros(len(SENSORS), dtype=bool)
-        innovations = estimate["innovations"]
-        for j, sensor in enumerate(SENSORS):
-            entry = innovations.get(sensor)
-            if entry is not None and entry["valid"]:
-                nis[j] = _nis(entry["residual"], entry["covariance"])
-                applied[j] = entry["applied"]
+        for j, reading in enumerate(self.readings(estimate)):
+            if reading is not None:
+                nis[j], applied[j] = reading[0], reading[1]["applied"]
         return nis, applied
 
     def transform(self, residual, covariance, valid, applied) -> tuple[np.ndarray, np.ndarray]:
