@@ -1,7 +1,8 @@
 """How the SVM detector carries to another epoch, by feature groups: fitted on a dataset's
 training passes and scored on its validation passes (`fdir train`'s split by seed and epoch),
 the share of the validation's anomaly-free steps and of its anomalous steps where the SVM's
-decision function is above 0, its fitted threshold.
+decision function is above 0, its fitted threshold; with the features' tails compressed by
+the signed logarithm (the default, models/signed_log.py) and without, in the same run.
 
     python bench/svm_features.py --dataset DIR [--features lof,regression,nis,window nis,window ...]
 """
@@ -32,12 +33,16 @@ def main():
     for groups in args.features:
         fitted = FittedFeatures.fit(FeatureSpec(features=tuple(groups.split(","))), training)
         X, names = fitted.table(training)
-        detector = DETECTORS["svm"]().fit(X, targets(training)[0], feature_names=names)
-        scores = detector.score(fitted.table(validation)[0])
+        X_validation = fitted.table(validation)[0]
         anomalous = targets(validation)[0]
-        print(f"{groups}: decision function > 0 on {np.mean(scores[~anomalous] > 0):.2%} of "
-              f"{(~anomalous).sum()} anomaly-free and {np.mean(scores[anomalous] > 0):.2%} of "
-              f"{anomalous.sum()} anomalous validation steps")
+        for compress in ("signed-log", None):
+            detector = DETECTORS["svm"](compress=compress).fit(X, targets(training)[0],
+                                                               feature_names=names)
+            scores = detector.score(X_validation)
+            print(f"{groups}, compress {compress}: decision function > 0 on "
+                  f"{np.mean(scores[~anomalous] > 0):.2%} of {(~anomalous).sum()} anomaly-free "
+                  f"and {np.mean(scores[anomalous] > 0):.2%} of {anomalous.sum()} anomalous "
+                  "validation steps")
 
 
 if __name__ == "__main__":

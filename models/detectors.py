@@ -16,7 +16,8 @@ Families (thesis chapter 8):
 * supervised, trained on nominal and anomalous samples (thesis 8.1): `decision-tree` (CART,
   Gini index, eq 8.2), `random-forest` (bootstrap-aggregated CART trees voting, algorithms
   8.3-8.4; scikit-learn averages the trees' probabilities), `svm` (a support vector machine on
-  standardised features with an RBF kernel by default, eq 8.3-8.10; its score is the signed
+  standardised features with an RBF kernel by default, eq 8.3-8.10, the features' heavy tails
+  first compressed by a signed logarithm, models/signed_log.py; its score is the signed
   distance function w^T phi(x) + b);
 * unsupervised, trained on nominal samples only (a y given to `fit` selects its zeros; thesis
   8.2): `isolation-forest` (Liu, Ting & Zhou 2008; the score is s(x, n) = 2^(-E(h(x))/c(n)),
@@ -347,21 +348,31 @@ class SVMEstimator:
     square of the rows."""
 
     name = "svm"
+    legacy_params = {"compress": None}
+    COMPRESSIONS = (None, "signed-log")
 
     def __init__(self, C: float = 10.0, kernel: str = "rbf", gamma: str | float = "scale",
-                 class_weight: str | None = "balanced", max_samples: int | None = 3000):
+                 class_weight: str | None = "balanced", max_samples: int | None = 3000,
+                 compress: str | None = "signed-log"):
+        if compress not in self.COMPRESSIONS:
+            raise ValueError(f"compress {compress!r}: choose from {self.COMPRESSIONS}")
         self.C = C
         self.kernel = kernel
         self.gamma = gamma
         self.class_weight = class_weight
         self.max_samples = max_samples
+        self.compress = compress
 
     def _make(self):
         from sklearn.pipeline import Pipeline
         from sklearn.preprocessing import StandardScaler
         from sklearn.svm import SVC
 
-        return Pipeline([("scale", StandardScaler()),
+        from .signed_log import SignedLog
+
+        # the features' heavy tails compressed first (models/signed_log.py says why)
+        steps = [("compress", SignedLog())] if self.compress == "signed-log" else []
+        return Pipeline([*steps, ("scale", StandardScaler()),
                          ("svc", SVC(C=self.C, kernel=self.kernel, gamma=self.gamma,
                                      class_weight=self.class_weight))])
 

@@ -22,6 +22,10 @@ def to_onnx(estimator, n_features: int) -> bytes:
     from skl2onnx import convert_sklearn
     from skl2onnx.common.data_types import FloatTensorType
 
+    from .signed_log import register_onnx_converter
+
+    register_onnx_converter()
+
     estimator = _without_bootstrap_indices(estimator)
     final = estimator.steps[-1][1] if hasattr(estimator, "steps") else estimator
     options = {id(final): {"zipmap": False}} if hasattr(final, "classes_") else None

@@ -291,6 +291,48 @@ def test_a_forest_card_written_before_bootstrap_fraction_loads_at_the_full_boots
             ISOLATORS["random-forest"](bootstrap_fraction=bad)
 
 
+def test_the_signed_logarithm_exports_to_onnx_at_float32_precision():
+    """sign(x) ln(1 + |x|) through onnxruntime equals numpy's to float32 precision over 60
+    decades, tiny magnitudes included: ln(1 + x) in float32 is 0 for a regression innovation
+    of 1e-13, which the scaler after it then magnified into scores 5 apart."""
+    from sklearn.pipeline import Pipeline
+
+    from fdir.models.onnx_export import OnnxModel, to_onnx
+    from fdir.models.signed_log import SignedLog
+
+    magnitudes = np.logspace(-30, 30, 601).astype(np.float32).astype(float)
+    X = np.column_stack([magnitudes, -magnitudes, np.zeros_like(magnitudes),
+                         np.full_like(magnitudes, 1e-13)])
+    model = Pipeline([("compress", SignedLog())]).fit(X)
+    expected = model.transform(X)
+    got = OnnxModel(to_onnx(model, X.shape[1])).session.run(None, {
+        "X": X.astype(np.float32)})[0]
+    np.testing.assert_allclose(got, expected, rtol=4e-7, atol=0)
+    assert (got[:, 2] == 0).all() and (np.sign(got[:, 1]) == -1).all()
+
+
+def test_an_svm_card_written_before_compress_loads_uncompressed(tables):
+    """`compress` came after the first SVM exports: a card without it loads uncompressed with
+    the version it had; the default compresses (another version), and through ONNX too; an
+    unknown compression is refused."""
+    X = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
+    y = np.concatenate([np.zeros(len(tables["X_nominal"]), bool), tables["anomalous"][0]])
+    plain = DETECTORS["svm"](max_samples=800, compress=None).fit(X, y,
+                                                                feature_names=tables["names"])
+    state, files = plain.export()
+    del state["params"]["compress"]
+    loaded = DETECTORS["svm"].load(state, files)
+    assert loaded.compress is None and loaded.version == plain.version
+    compressed = DETECTORS["svm"](max_samples=800).fit(X, y, feature_names=tables["names"])
+    assert compressed.compress == "signed-log" and compressed.version != plain.version
+    assert not np.allclose(compressed.score(X), plain.score(X))
+    state, files = compressed.export()
+    np.testing.assert_allclose(DETECTORS["svm"].load(state, files).score(X),
+                               compressed.score(X), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="compress"):
+        DETECTORS["svm"](compress="log10")
+
+
 def test_a_changed_bundle_is_refused(fitted, tables, tmp_path):
     X_train = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
     y = np.concatenate([tables["nominal"][0], tables["anomalous"][0]])
