@@ -109,6 +109,18 @@ def _combined(r: dict) -> list[str]:
     return lines + _facts(s)
 
 
+P99_MIN_SAMPLES = 1000
+
+
+def _timing_rows(s: dict) -> int:
+    detectors = s["prediction"]["detectors"]
+    return min(t[way]["samples"] for t in detectors.values() for way in ("in_process", "served"))
+
+
+def _p99(timing: dict) -> float | None:
+    return timing["p99_ms"] if timing["samples"] >= P99_MIN_SAMPLES else None
+
+
 def _run_times(r: dict) -> list[str]:
     s = r["run_times"]
     m = s["machine"]
@@ -118,15 +130,18 @@ def _run_times(r: dict) -> list[str]:
              f"{s['training']['samples']} samples (features fitted in "
              f"{s['training']['features_fit_s']:.1f} s, table built in "
              f"{s['training']['table_s']:.1f} s). Prediction: one row at a time, as the "
-             "service feeds it; in process = the fitted scikit-learn / isotree object, "
+             "service feeds it, over the same "
+             f"{_timing_rows(s)} rows of a validation pass for every model"
+             f"{'' if _timing_rows(s) >= P99_MIN_SAMPLES else f' (too few for a p99: it needs {P99_MIN_SAMPLES})'}"
+             "; in process = the fitted scikit-learn / isotree object, "
              "served = the bundle read back (ONNX where it exports the model).", ""]
     rows = []
     for kind in ("detectors", "isolators"):
         for name, t in s["training"][kind].items():
             p = s["prediction"][kind][name]
             rows.append([kind[:-1], name, _f(t["training_s"], ".2f"),
-                         _f(p["in_process"]["p50_ms"]), _f(p["in_process"]["p99_ms"]),
-                         _f(p["served"]["p50_ms"]), _f(p["served"]["p99_ms"]),
+                         _f(p["in_process"]["p50_ms"]), _f(_p99(p["in_process"])),
+                         _f(p["served"]["p50_ms"]), _f(_p99(p["served"])),
                          "ONNX" if p["served_onnx"] else "its own format"])
     lines += _table(["kind", "model", "training [s]", "in process p50 [ms]", "p99",
                      "served p50 [ms]", "p99", "served as"], rows)

@@ -9,7 +9,8 @@ it needs is fitted and calibrated (train.calibrate, with the persistence rule) a
 isolator fitted once, and a bundle (models/bundle.py, what `fdir train` writes, but without
 its frozen-value check: the report measures the thesis's methods) is saved for every
 (detector, isolator) pair flown. A group whose bundles are all on disk is not trained
-again; its timings are kept beside them.
+again; its timings are kept beside them, and measured again (the models fitted again in
+memory, the bundles kept) when the report asks for another number of timing rows.
 
 Run times: training seconds of each detector (fit and calibration) and isolator on this
 machine, and the per-sample prediction time of each, one row at a time as the service feeds
@@ -57,6 +58,11 @@ class Group:
 def _done(group: Group, root: Path) -> bool:
     return (root / group.name / TIMINGS).exists() and all(
         (group.bundle(root, d, i) / bundles.CARD).exists() for d, i in group.pairs)
+
+
+def _timing_rows(path: Path) -> int | None:
+    """The rows a group's saved prediction times were measured over (None: unknown)."""
+    return json.loads(path.read_text()).get("prediction", {}).get("rows")
 
 
 def _timed(fn):
@@ -110,8 +116,9 @@ def _serves_onnx(model) -> bool:
     return hasattr(model, "to_onnx") or hasattr(model, "sensor_outputs_")
 
 
-def train_group(group: Group, passes, root: Path, persistence: tuple, timing_rows: int) -> dict:
-    """Fit and save one group's bundles (module docstring); returns its timings."""
+def _fit_group(group: Group, passes, persistence: tuple):
+    """The group's features, detectors (fitted and calibrated) and isolators, in memory, with
+    their training times."""
     chosen = [p for p in passes if group.scenarios is None
               or Path(p.scenario).stem in group.scenarios]
     if len({p.seed for p in chosen}) > 1:
@@ -141,15 +148,15 @@ def train_group(group: Group, passes, root: Path, persistence: tuple, timing_row
         isolators[name] = _export_once(model)
         timings["isolators"][name] = {"training_s": fit_s}
         log.info("report: %s %s isolator trained in %.1f s", group.name, name, fit_s)
-    for d, i in group.pairs:
-        bundles.save(group.bundle(root, d, i), fitted, detectors[d], isolators[i],
-                     training={"report": group.name, "features": list(group.features),
-                               "scenarios": sorted({Path(p.scenario).stem for p in training}),
-                               "seeds": sorted({p.seed for p in training}),
-                               "samples_fitted": int(len(y))},
-                     validation={}, decision={"persistence": list(persistence)})
+    return fitted, detectors, isolators, timings, training, validation, len(y)
+
+
+def _time_predictions(group: Group, root: Path, fitted, detectors, isolators, validation,
+                      timing_rows: int) -> dict:
+    """Per-sample prediction times of the group's models, in process and as served from its
+    bundles, over the first `timing_rows` rows of a validation pass."""
     rows = fitted.table(validation[0])[0][:timing_rows]
-    prediction = {"detectors": {}, "isolators": {}}
+    prediction = {"detectors": {}, "isolators": {}, "rows": int(len(rows))}
     for d, i in group.pairs:
         if d in prediction["detectors"] and i in prediction["isolators"]:
             continue
@@ -164,7 +171,43 @@ def train_group(group: Group, passes, root: Path, persistence: tuple, timing_row
                 "in_process": _per_sample_ms(isolators[i].assess_one, rows),
                 "served": _per_sample_ms(served.isolator.assess_one, rows),
                 "served_onnx": _serves_onnx(isolators[i])}
-    timings["prediction"] = prediction
+    return prediction
+
+
+def train_group(group: Group, passes, root: Path, persistence: tuple, timing_rows: int) -> dict:
+    """Fit and save one group's bundles (module docstring); returns its timings."""
+    fitted, detectors, isolators, timings, training, validation, samples = \
+        _fit_group(group, passes, persistence)
+    for d, i in group.pairs:
+        bundles.save(group.bundle(root, d, i), fitted, detectors[d], isolators[i],
+                     training={"report": group.name, "features": list(group.features),
+                               "scenarios": sorted({Path(p.scenario).stem for p in training}),
+                               "seeds": sorted({p.seed for p in training}),
+                               "samples_fitted": samples},
+                     validation={}, decision={"persistence": list(persistence)})
+    timings["prediction"] = _time_predictions(group, root, fitted, detectors, isolators,
+                                              validation, timing_rows)
+    (root / group.name / TIMINGS).write_text(json.dumps(timings, indent=1) + "\n")
+    return timings
+
+
+def retime_group(group: Group, passes, root: Path, persistence: tuple,
+                 timing_rows: int) -> dict:
+    """A trained group's run times measured again over `timing_rows` rows: its models fitted
+    again in memory (the in-process times need the fitted objects, which are never saved),
+    checked to be the saved ones by version, and timed; the bundles, and so the runs flown
+    with them, stay as they are."""
+    fitted, detectors, isolators, timings, _, validation, _ = \
+        _fit_group(group, passes, persistence)
+    for d, i in group.pairs:
+        card = json.loads((group.bundle(root, d, i) / bundles.CARD).read_text())
+        for kind, model in (("detector", detectors[d]), ("isolator", isolators[i])):
+            if card[kind]["version"] != model.version:
+                raise RuntimeError(f"{group.bundle(root, d, i)}: the {kind} fitted again is "
+                                   f"version {model.version}, the saved one "
+                                   f"{card[kind]['version']}: delete the report's cache/models")
+    timings["prediction"] = _time_predictions(group, root, fitted, detectors, isolators,
+                                              validation, timing_rows)
     (root / group.name / TIMINGS).write_text(json.dumps(timings, indent=1) + "\n")
     return timings
 
@@ -175,10 +218,14 @@ def train_groups(dataset_dir, groups, root, persistence=(3, 5), timing_rows: int
     root = Path(root)
     out, passes = {}, None
     for group in groups:
-        if not _done(group, root):
-            if passes is None:
-                passes = read_dataset(dataset_dir)
+        done = _done(group, root)
+        timed = done and _timing_rows(root / group.name / TIMINGS) == timing_rows
+        if not timed and passes is None:
+            passes = read_dataset(dataset_dir)
+        if not done:
             train_group(group, passes, root, persistence, timing_rows)
+        elif not timed:
+            retime_group(group, passes, root, persistence, timing_rows)
         out[group.name] = json.loads((root / group.name / TIMINGS).read_text())
         if progress is not None:
             progress(group.name)

@@ -78,7 +78,7 @@ class Config:
     seeds: int = 2
     train_orbits: float = 1.0
     features_orbits: float = 2.0
-    timing_samples: int = 300
+    timing_samples: int = 1000
 
 
 def _scenario(name: str) -> str:

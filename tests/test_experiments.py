@@ -128,6 +128,27 @@ def test_detection_from_the_truth_at_100_percent_raises_no_alert_without_an_anom
         assert row["alerts"] == 0 and row["accuracy"] == 1.0
 
 
+def test_other_timing_rows_time_the_models_again_and_fly_nothing_again(report):
+    """Run last of the tests on `report`: it rewrites it. Asked for another number of timing
+    rows, the report fits its models again in memory to time them, keeps the bundles (byte
+    for byte) and so every run flown with them, and gives no p99 under 1 000 rows."""
+    out, _ = report
+    cards = {p: p.read_bytes() for p in (out / "cache" / "models").rglob("model.json")}
+    runs = {p: p.stat().st_mtime_ns for p in (out / "cache" / "runs").glob("*.json")}
+    tiny = [("60" if a == "50" else a) for a in TINY]
+    done = fdir("report", "experiments", "--out", out, *tiny, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert cards and all(p.read_bytes() == data for p, data in cards.items())
+    assert all(p.stat().st_mtime_ns == mtime for p, mtime in runs.items())
+    prediction = json.loads((out / "results.json").read_text())["run_times"]["prediction"]
+    assert {t[way]["samples"] for kind in ("detectors", "isolators")
+            for t in prediction[kind].values() for way in ("in_process", "served")} == {60}
+    text = (out / "README.md").read_text()
+    assert "over the same 60 rows of a validation pass for every model (too few for a p99" in text
+    svm = next(line for line in text.splitlines() if line.startswith("| detector | svm |"))
+    assert svm.split(" | ")[4] == "n/a" and svm.split(" | ")[6] == "n/a"
+
+
 def test_a_bad_option_is_one_line(tmp_path):
     done = fdir("report", "experiments", "--out", tmp_path / "r", "--orbits", "-1")
     one_line_error(done, "--orbits")
