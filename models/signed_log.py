@@ -32,27 +32,32 @@ class SignedLog(TransformerMixin, BaseEstimator):
 def _shape(operator):
     from skl2onnx.common.data_types import FloatTensorType
 
-    n = operator.inputs[0].get_first_dimension()
-    operator.outputs[0].type = FloatTensorType([n, operator.raw_operator.n_features_in_])
+    # as wide as its input: the transform is entry by entry
+    operator.outputs[0].type = FloatTensorType(list(operator.inputs[0].type.shape))
 
 
 def _convert(scope, operator, container):
     """ln(1 + a) as Kahan computes it in float32 (Goldberg 1991, "What every computer
-    scientist should know about floating-point arithmetic", theorem 4): with u = 1 + a rounded,
-    a ln(u) / (u - 1), or a where u rounds to 1. ln(1 + a) itself loses the whole of a
-    column of values near 1e-13 (a regression innovation), which the scaler after it then
-    magnifies."""
+    scientist should know about floating-point arithmetic", theorem 4, proved there for
+    0 <= a < 3/4 and accurate above it, where ln(1 + a) loses nothing): with u = 1 + a
+    rounded, ln(u) a / (u - 1), or a where u rounds to 1. ln(1 + a) itself loses the whole of
+    a column of values near 1e-13 (a regression innovation), which the scaler after it then
+    magnifies. The quotient is formed before the product so that it cannot overflow, and a is
+    clipped to float32's largest: an input beyond it (a float64 cast to float32, or an
+    infinity) gives ln(FLT_MAX), 88.7, rather than inf or NaN."""
     from skl2onnx.algebra.onnx_ops import (OnnxAbs, OnnxAdd, OnnxDiv, OnnxEqual, OnnxLog,
-                                           OnnxMul, OnnxSign, OnnxSub, OnnxWhere)
+                                           OnnxMin, OnnxMul, OnnxSign, OnnxSub, OnnxWhere)
 
     opv = container.target_opset
     one = np.array([1], np.float32)
     x = operator.inputs[0]
-    a = OnnxAbs(x, op_version=opv)
+    a = OnnxMin(OnnxAbs(x, op_version=opv), np.array([np.finfo(np.float32).max], np.float32),
+                op_version=opv)
     u = OnnxAdd(a, one, op_version=opv)
     # where u = 1 the quotient is 0/0, not selected
-    kahan = OnnxDiv(OnnxMul(a, OnnxLog(u, op_version=opv), op_version=opv),
-                    OnnxSub(u, one, op_version=opv), op_version=opv)
+    kahan = OnnxMul(OnnxLog(u, op_version=opv),
+                    OnnxDiv(a, OnnxSub(u, one, op_version=opv), op_version=opv),
+                    op_version=opv)
     magnitude = OnnxWhere(OnnxEqual(u, one, op_version=opv), a, kahan, op_version=opv)
     y = OnnxMul(OnnxSign(x, op_version=opv), magnitude, op_version=opv,
                 output_names=operator.outputs[:1])

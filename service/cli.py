@@ -1114,8 +1114,7 @@ def build_parser() -> argparse.ArgumentParser:
                                   "validates; with 1 the training passes calibrate too)")
     experiments.add_argument("--train-orbits", type=_POSITIVE_FLOAT, default=1.0,
                              help="length of each training pass in orbits (> 0)")
-    experiments.add_argument("--timing-samples", type=_POSITIVE_INT,
-                             default=1000,
+    experiments.add_argument("--timing-samples", type=_POSITIVE_INT, default=1000,
                              help="rows each model's per-sample prediction time is measured "
                                   "on (a p99 is given from 1000)")
     experiments.add_argument("--jobs", type=_POSITIVE_INT, default=1,

@@ -110,11 +110,14 @@ def _combined(r: dict) -> list[str]:
 
 
 P99_MIN_SAMPLES = 1000
+"""The fewest timed rows a p99 is given from: the 10th largest of 1 000."""
 
 
-def _timing_rows(s: dict) -> int:
-    detectors = s["prediction"]["detectors"]
-    return min(t[way]["samples"] for t in detectors.values() for way in ("in_process", "served"))
+def _timed_rows(s: dict) -> int:
+    """The rows every model's prediction was timed over (the fewest, if they differ)."""
+    p = s["prediction"]
+    return min(t[way]["samples"] for kind in ("detectors", "isolators")
+               for t in p[kind].values() for way in ("in_process", "served"))
 
 
 def _p99(timing: dict) -> float | None:
@@ -124,16 +127,18 @@ def _p99(timing: dict) -> float | None:
 def _run_times(r: dict) -> list[str]:
     s = r["run_times"]
     m = s["machine"]
+    timed = _timed_rows(s)
+    few = "" if timed >= P99_MIN_SAMPLES else \
+        f" (too few for a p99: it is given from {P99_MIN_SAMPLES})"
     lines = ["## 6. Run times", "",
              f"Machine: {m['processor']}, {m['cpus']} CPUs, Python {m['python']}, "
              f"{m['system']}; shared with other work while it ran. Training on "
              f"{s['training']['samples']} samples (features fitted in "
              f"{s['training']['features_fit_s']:.1f} s, table built in "
              f"{s['training']['table_s']:.1f} s). Prediction: one row at a time, as the "
-             "service feeds it, over the same "
-             f"{_timing_rows(s)} rows of a validation pass for every model"
-             f"{'' if _timing_rows(s) >= P99_MIN_SAMPLES else f' (too few for a p99: it needs {P99_MIN_SAMPLES})'}"
-             "; in process = the fitted scikit-learn / isotree object, "
+             f"service feeds it, over the same {timed} rows of a validation pass (with one "
+             f"seed, a training pass) for every model{few}; in process = the fitted "
+             "scikit-learn / isotree object, "
              "served = the bundle read back (ONNX where it exports the model).", ""]
     rows = []
     for kind in ("detectors", "isolators"):

@@ -60,9 +60,10 @@ def _done(group: Group, root: Path) -> bool:
         (group.bundle(root, d, i) / bundles.CARD).exists() for d, i in group.pairs)
 
 
-def _timing_rows(path: Path) -> int | None:
-    """The rows a group's saved prediction times were measured over (None: unknown)."""
-    return json.loads(path.read_text()).get("prediction", {}).get("rows")
+def _saved_timing_rows(path: Path) -> int | None:
+    """The timing rows a group's saved prediction times were asked for (None: unknown); a
+    pass shorter than that gave fewer, counted in each time's `samples`."""
+    return json.loads(path.read_text()).get("prediction", {}).get("timing_rows")
 
 
 def _timed(fn):
@@ -118,7 +119,7 @@ def _serves_onnx(model) -> bool:
 
 def _fit_group(group: Group, passes, persistence: tuple):
     """The group's features, detectors (fitted and calibrated) and isolators, in memory, with
-    their training times."""
+    their training times, its training and validation passes."""
     chosen = [p for p in passes if group.scenarios is None
               or Path(p.scenario).stem in group.scenarios]
     if len({p.seed for p in chosen}) > 1:
@@ -138,17 +139,17 @@ def _fit_group(group: Group, passes, persistence: tuple):
         model = DETECTORS[name]()
         _, fit_s = _timed(lambda: model.fit(X, y, feature_names=names))
         _, calibrate_s = _timed(lambda: calibrate(fitted, model, validation, (persistence,)))
-        detectors[name] = _export_once(model)
+        detectors[name] = model
         timings["detectors"][name] = {"fit_s": fit_s, "calibrate_s": calibrate_s,
                                       "training_s": fit_s + calibrate_s}
-        log.info("report: %s %s trained in %.1f s", group.name, name, fit_s + calibrate_s)
+        log.info("report: %s %s fitted in %.1f s", group.name, name, fit_s + calibrate_s)
     for name in sorted({i for _, i in group.pairs}):
         model = ISOLATORS[name]()
         _, fit_s = _timed(lambda: model.fit(X, sensors, kinds, feature_names=names))
-        isolators[name] = _export_once(model)
+        isolators[name] = model
         timings["isolators"][name] = {"training_s": fit_s}
-        log.info("report: %s %s isolator trained in %.1f s", group.name, name, fit_s)
-    return fitted, detectors, isolators, timings, training, validation, len(y)
+        log.info("report: %s %s isolator fitted in %.1f s", group.name, name, fit_s)
+    return fitted, detectors, isolators, timings, training, validation
 
 
 def _time_predictions(group: Group, root: Path, fitted, detectors, isolators, validation,
@@ -156,7 +157,7 @@ def _time_predictions(group: Group, root: Path, fitted, detectors, isolators, va
     """Per-sample prediction times of the group's models, in process and as served from its
     bundles, over the first `timing_rows` rows of a validation pass."""
     rows = fitted.table(validation[0])[0][:timing_rows]
-    prediction = {"detectors": {}, "isolators": {}, "rows": int(len(rows))}
+    prediction = {"detectors": {}, "isolators": {}, "timing_rows": timing_rows}
     for d, i in group.pairs:
         if d in prediction["detectors"] and i in prediction["isolators"]:
             continue
@@ -176,14 +177,17 @@ def _time_predictions(group: Group, root: Path, fitted, detectors, isolators, va
 
 def train_group(group: Group, passes, root: Path, persistence: tuple, timing_rows: int) -> dict:
     """Fit and save one group's bundles (module docstring); returns its timings."""
-    fitted, detectors, isolators, timings, training, validation, samples = \
+    fitted, detectors, isolators, timings, training, validation = \
         _fit_group(group, passes, persistence)
+    # each export (its ONNX conversion the costly part) made once for all its bundles
+    detectors = {name: _export_once(m) for name, m in detectors.items()}
+    isolators = {name: _export_once(m) for name, m in isolators.items()}
     for d, i in group.pairs:
         bundles.save(group.bundle(root, d, i), fitted, detectors[d], isolators[i],
                      training={"report": group.name, "features": list(group.features),
                                "scenarios": sorted({Path(p.scenario).stem for p in training}),
                                "seeds": sorted({p.seed for p in training}),
-                               "samples_fitted": samples},
+                               "samples_fitted": timings["samples"]},
                      validation={}, decision={"persistence": list(persistence)})
     timings["prediction"] = _time_predictions(group, root, fitted, detectors, isolators,
                                               validation, timing_rows)
@@ -196,9 +200,9 @@ def retime_group(group: Group, passes, root: Path, persistence: tuple,
     """A trained group's run times measured again over `timing_rows` rows: its models fitted
     again in memory (the in-process times need the fitted objects, which are never saved),
     checked to be the saved ones by version, and timed; the bundles, and so the runs flown
-    with them, stay as they are."""
-    fitted, detectors, isolators, timings, _, validation, _ = \
-        _fit_group(group, passes, persistence)
+    with them, stay as they are, and so do the saved training times (those of the models
+    flown)."""
+    fitted, detectors, isolators, _, _, validation = _fit_group(group, passes, persistence)
     for d, i in group.pairs:
         card = json.loads((group.bundle(root, d, i) / bundles.CARD).read_text())
         for kind, model in (("detector", detectors[d]), ("isolator", isolators[i])):
@@ -206,27 +210,37 @@ def retime_group(group: Group, passes, root: Path, persistence: tuple,
                 raise RuntimeError(f"{group.bundle(root, d, i)}: the {kind} fitted again is "
                                    f"version {model.version}, the saved one "
                                    f"{card[kind]['version']}: delete the report's cache/models")
+    path = root / group.name / TIMINGS
+    timings = json.loads(path.read_text())
     timings["prediction"] = _time_predictions(group, root, fitted, detectors, isolators,
                                               validation, timing_rows)
-    (root / group.name / TIMINGS).write_text(json.dumps(timings, indent=1) + "\n")
+    path.write_text(json.dumps(timings, indent=1) + "\n")
     return timings
 
 
-def train_groups(dataset_dir, groups, root, persistence=(3, 5), timing_rows: int = 2000,
-                 progress=None) -> dict:
-    """Every group's bundles under `root` (trained where missing); {group: timings}."""
+def train_groups(dataset_dir, groups, root, persistence=(3, 5), timing_rows: int = 1000,
+                 progress=None) -> tuple[dict, float]:
+    """Every group's bundles under `root` (trained where missing, timed again where their
+    times were measured over other timing rows); ({group: timings}, the seconds spent timing
+    trained groups again)."""
     root = Path(root)
-    out, passes = {}, None
+    trained = {g.name: _done(g, root) for g in groups}
+    timed = {name: ok and _saved_timing_rows(root / name / TIMINGS) == timing_rows
+             for name, ok in trained.items()}
+    passes, retime_s = None, 0.0
+    if not all(timed.values()):
+        passes, read_s = _timed(lambda: read_dataset(dataset_dir))
+        if all(trained.values()):  # read only to time again
+            retime_s += read_s
+    out = {}
     for group in groups:
-        done = _done(group, root)
-        timed = done and _timing_rows(root / group.name / TIMINGS) == timing_rows
-        if not timed and passes is None:
-            passes = read_dataset(dataset_dir)
-        if not done:
+        if not trained[group.name]:
             train_group(group, passes, root, persistence, timing_rows)
-        elif not timed:
-            retime_group(group, passes, root, persistence, timing_rows)
+        elif not timed[group.name]:
+            _, seconds = _timed(lambda: retime_group(group, passes, root, persistence,
+                                                     timing_rows))
+            retime_s += seconds
         out[group.name] = json.loads((root / group.name / TIMINGS).read_text())
         if progress is not None:
             progress(group.name)
-    return out
+    return out, retime_s

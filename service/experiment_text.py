@@ -505,9 +505,13 @@ def _write_facts(results: dict, facts: Facts, names):
             pf=(f"{p('practical')}/event_f05", ".3f"),
             b=(f"{p('main')}/error_mean_deg", ".3f"), bf=(f"{p('main')}/event_f05", ".3f"))
     out = results["run_times"]["facts"]
-    say(out, "The whole report took {t} s: datasets {d} s, training {tr} s, runs {r} s.",
+    again = "timing again" in results["run_times"]["sections_s"]
+    say(out, "The whole report took {t} s: datasets {d} s, training {tr} s, runs {r} s"
+             + (", the trained models timed again over other timing rows {ta} s." if again
+                else "."),
         t=("/run_times/total_s", ".0f"), d=("/run_times/sections_s/datasets", ".0f"),
-        tr=("/run_times/sections_s/training", ".0f"), r=("/run_times/sections_s/runs", ".0f"))
+        tr=("/run_times/sections_s/training", ".0f"), r=("/run_times/sections_s/runs", ".0f"),
+        **({"ta": ("/run_times/sections_s/timing again", ".0f")} if again else {}))
     out = results["beyond"]["facts"]
     say(out, "Every pass above is flown with seed {s}, which no training pass has "
              "(training seeds {ts}), at its scenario's own epoch.",

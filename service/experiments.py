@@ -240,9 +240,12 @@ def experiments_report(out_dir, cfg: Config = Config(), jobs: int = 1,
             t = time.perf_counter()
             bar.set_postfix_str("training")
             models = cache / "models" / training_data.name
-            timings = train_groups(training_data, groups(), models, PERSISTENCE,
-                                   cfg.timing_samples, progress=lambda name: bar.update(1))
-            section_s = _spent(cache, "training", time.perf_counter() - t)
+            timings, retime_s = train_groups(training_data, groups(), models, PERSISTENCE,
+                                             cfg.timing_samples,
+                                             progress=lambda name: bar.update(1))
+            section_s = _spent(cache, "training", time.perf_counter() - t - retime_s)
+            if retime_s:  # trained groups timed again for other timing rows: not training
+                section_s = _spent(cache, "timing again", retime_s)
             t = time.perf_counter()
             bar.set_postfix_str("runs")
             learned = _cases_learned(cfg, models)

@@ -129,24 +129,40 @@ def test_detection_from_the_truth_at_100_percent_raises_no_alert_without_an_anom
 
 
 def test_other_timing_rows_time_the_models_again_and_fly_nothing_again(report):
-    """Run last of the tests on `report`: it rewrites it. Asked for another number of timing
-    rows, the report fits its models again in memory to time them, keeps the bundles (byte
-    for byte) and so every run flown with them, and gives no p99 under 1 000 rows."""
-    out, _ = report
+    """Asked for another number of timing rows, the report fits its models again in memory to
+    time them, keeps the bundles byte for byte, their training times and every run flown with
+    them, gives no p99 under 1 000 rows, and books the time apart from training; asked again
+    for the same rows, it times nothing again. It rewrites `report`, so it is the last test
+    of this file to use it (a copy would not do: the runs are cached by their bundles' paths,
+    and a copy's would all be flown again)."""
+    out = report[0]
     cards = {p: p.read_bytes() for p in (out / "cache" / "models").rglob("model.json")}
     runs = {p: p.stat().st_mtime_ns for p in (out / "cache" / "runs").glob("*.json")}
+    before = json.loads((out / "results.json").read_text())["run_times"]
     tiny = [("60" if a == "50" else a) for a in TINY]
     done = fdir("report", "experiments", "--out", out, *tiny, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert cards and all(p.read_bytes() == data for p, data in cards.items())
-    assert all(p.stat().st_mtime_ns == mtime for p, mtime in runs.items())
-    prediction = json.loads((out / "results.json").read_text())["run_times"]["prediction"]
+    assert {p: p.stat().st_mtime_ns for p in (out / "cache" / "runs").glob("*.json")} == runs
+    after = json.loads((out / "results.json").read_text())["run_times"]
+    prediction = after["prediction"]
     assert {t[way]["samples"] for kind in ("detectors", "isolators")
             for t in prediction[kind].values() for way in ("in_process", "served")} == {60}
+    assert after["training"] == before["training"]
+    # the models' fits again are booked apart; training keeps only the checks of its cache
+    grew_s = after["sections_s"]["training"] - before["sections_s"]["training"]
+    assert 0 <= grew_s < 0.1 * after["sections_s"]["timing again"]
     text = (out / "README.md").read_text()
-    assert "over the same 60 rows of a validation pass for every model (too few for a p99" in text
+    assert "over the same 60 rows of a validation pass (with one seed, a training pass) for " \
+        "every model (too few for a p99: it is given from 1000)" in text
     svm = next(line for line in text.splitlines() if line.startswith("| detector | svm |"))
     assert svm.split(" | ")[4] == "n/a" and svm.split(" | ")[6] == "n/a"
+    timings = {p: p.stat().st_mtime_ns for p in (out / "cache" / "models").rglob("timings.json")}
+    again = fdir("report", "experiments", "--out", out, *tiny, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert timings and all(p.stat().st_mtime_ns == m for p, m in timings.items())
+    assert json.loads((out / "results.json").read_text())["run_times"]["sections_s"][
+        "timing again"] == after["sections_s"]["timing again"]
 
 
 def test_a_bad_option_is_one_line(tmp_path):

@@ -292,15 +292,17 @@ def test_a_forest_card_written_before_bootstrap_fraction_loads_at_the_full_boots
 
 
 def test_the_signed_logarithm_exports_to_onnx_at_float32_precision():
-    """sign(x) ln(1 + |x|) through onnxruntime equals numpy's to float32 precision over 60
-    decades, tiny magnitudes included: ln(1 + x) in float32 is 0 for a regression innovation
-    of 1e-13, which the scaler after it then magnified into scores 5 apart."""
+    """sign(x) ln(1 + |x|) through onnxruntime equals numpy's to float32 precision from 1e-30
+    to float32's largest, tiny magnitudes included (ln(1 + x) in float32 is 0 for a
+    regression innovation of 1e-13, which the scaler after it then magnified into scores 5
+    apart) and large ones finite (a ln(1 + a) overflows); beyond float32's range, ln(FLT_MAX)."""
     from sklearn.pipeline import Pipeline
 
     from fdir.models.onnx_export import OnnxModel, to_onnx
     from fdir.models.signed_log import SignedLog
 
-    magnitudes = np.logspace(-30, 30, 601).astype(np.float32).astype(float)
+    magnitudes = np.append(np.logspace(-30, 38.5, 686), np.finfo(np.float32).max
+                           ).astype(np.float32).astype(float)
     X = np.column_stack([magnitudes, -magnitudes, np.zeros_like(magnitudes),
                          np.full_like(magnitudes, 1e-13)])
     model = Pipeline([("compress", SignedLog())]).fit(X)
@@ -309,6 +311,10 @@ def test_the_signed_logarithm_exports_to_onnx_at_float32_precision():
         "X": X.astype(np.float32)})[0]
     np.testing.assert_allclose(got, expected, rtol=4e-7, atol=0)
     assert (got[:, 2] == 0).all() and (np.sign(got[:, 1]) == -1).all()
+    beyond = np.array([[np.inf, -np.inf]], np.float32)
+    clipped = Pipeline([("compress", SignedLog())]).fit(beyond)
+    np.testing.assert_allclose(OnnxModel(to_onnx(clipped, 2)).session.run(
+        None, {"X": beyond})[0], [[88.72284, -88.72284]], rtol=1e-6)
 
 
 def test_an_svm_card_written_before_compress_loads_uncompressed(tables):
