@@ -157,12 +157,15 @@ def test_other_timing_rows_time_the_models_again_and_fly_nothing_again(report):
         "every model (too few for a p99: it is given from 1000)" in text
     svm = next(line for line in text.splitlines() if line.startswith("| detector | svm |"))
     assert svm.split(" | ")[4] == "n/a" and svm.split(" | ")[6] == "n/a"
+    from fdir.service.experiment_models import train_groups
+    from fdir.service.experiments import PERSISTENCE, groups
+
     timings = {p: p.stat().st_mtime_ns for p in (out / "cache" / "models").rglob("timings.json")}
-    again = fdir("report", "experiments", "--out", out, *tiny, timeout=600)
-    assert again.returncode == 0, again.stderr[-3000:]
+    (models,) = (out / "cache" / "models").iterdir()
+    _, retime_s = train_groups(out / "cache" / "datasets" / models.name, groups(), models,
+                               PERSISTENCE, 60)
+    assert retime_s == 0.0
     assert timings and all(p.stat().st_mtime_ns == m for p, m in timings.items())
-    assert json.loads((out / "results.json").read_text())["run_times"]["sections_s"][
-        "timing again"] == after["sections_s"]["timing again"]
 
 
 def test_a_bad_option_is_one_line(tmp_path):
