@@ -9,12 +9,13 @@ it needs is fitted and calibrated (train.calibrate, with the persistence rule) a
 isolator fitted once, and a bundle (models/bundle.py, what `fdir train` writes, but without
 its frozen-value check: the report measures the thesis's methods) is saved for every
 (detector, isolator) pair flown. A group whose bundles are all on disk is not trained
-again; its timings are kept beside them, and measured again (the models fitted again in
-memory, the bundles kept) when the report asks for another number of timing rows.
+again; its timings are kept beside them, and a timed group's are measured again (the models
+fitted again in memory, the bundles kept) when the report asks for another number of timing
+rows.
 
 Run times: training seconds of each detector (fit and calibration) and isolator on this
-machine, and the per-sample prediction time of each, one row at a time as the service feeds
-it: in process (the fitted scikit-learn / isotree object) and as served (the bundle read
+machine, and in a group marked `timed` (the one the report shows) the per-sample prediction
+time of each, one row at a time as the service feeds it: in process (the fitted scikit-learn / isotree object) and as served (the bundle read
 back, its models run through ONNX where it exports them).
 """
 
@@ -43,13 +44,15 @@ TIMINGS = "timings.json"
 
 @dataclass(frozen=True)
 class Group:
-    """A feature specification on a subset of the training scenarios (None: all), and the
-    (detector, isolator) pairs to save as bundles."""
+    """A feature specification on a subset of the training scenarios (None: all), the
+    (detector, isolator) pairs to save as bundles, and whether its models' prediction times
+    are measured (the report gives one group's)."""
 
     name: str
     features: tuple
     pairs: tuple
     scenarios: tuple | None = None
+    timed: bool = False
 
     def bundle(self, root: Path, detector: str, isolator: str) -> Path:
         return root / self.name / f"{detector}+{isolator}"
@@ -189,8 +192,9 @@ def train_group(group: Group, passes, root: Path, persistence: tuple, timing_row
                                "seeds": sorted({p.seed for p in training}),
                                "samples_fitted": timings["samples"]},
                      validation={}, decision={"persistence": list(persistence)})
-    timings["prediction"] = _time_predictions(group, root, fitted, detectors, isolators,
-                                              validation, timing_rows)
+    if group.timed:
+        timings["prediction"] = _time_predictions(group, root, fitted, detectors, isolators,
+                                                  validation, timing_rows)
     (root / group.name / TIMINGS).write_text(json.dumps(timings, indent=1) + "\n")
     return timings
 
@@ -225,8 +229,8 @@ def train_groups(dataset_dir, groups, root, persistence=(3, 5), timing_rows: int
     trained groups again)."""
     root = Path(root)
     trained = {g.name: _done(g, root) for g in groups}
-    timed = {name: ok and _saved_timing_rows(root / name / TIMINGS) == timing_rows
-             for name, ok in trained.items()}
+    timed = {g.name: trained[g.name] and (not g.timed or _saved_timing_rows(
+        root / g.name / TIMINGS) == timing_rows) for g in groups}
     passes, retime_s = None, 0.0
     if not all(timed.values()):
         passes, read_s = _timed(lambda: read_dataset(dataset_dir))

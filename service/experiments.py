@@ -88,7 +88,7 @@ def _scenario(name: str) -> str:
 def groups() -> list[Group]:
     """Every model group the report trains."""
     out = [Group("main", ALL_FEATURES, tuple((d, i) for d in (*LEARNED, CHI2)
-                                             for i in ISOLATORS))]
+                                             for i in ISOLATORS), timed=True)]
     out += [Group(f"features-{'-'.join(features)}", features, (BOTH,))
             for features in ABLATION.values() if features != ALL_FEATURES]
     out += [Group("generic", ALL_FEATURES, (BOTH,), ("nominal", *GENERIC)),
