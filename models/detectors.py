@@ -549,22 +549,25 @@ class ExtendedIsolationForestDetector(_Unsupervised, Detector):
 # --- the LOF feature against a threshold ---------------------------------------------------------
 
 class LOFDetector(Detector):
-    """The table's `column` (the rolling LOF feature) against `threshold`, the thesis's 2 when
-    LOF is used alone (6.1)."""
+    """The table's `column` (the rolling LOF feature; None: `lof`, against the reference,
+    where the table has it, else `lof_window`) against `threshold`, the thesis's 2 when LOF
+    is used alone (6.1)."""
 
     name = "lof"
 
-    def __init__(self, threshold: float = 2.0, column: str = "lof"):
+    def __init__(self, threshold: float = 2.0, column: str | None = None):
         self.threshold = threshold
         self.column = column
 
     def fit(self, X, y=None, feature_names=None):
         X = _matrix(X)
         self.feature_names_ = self._columns(feature_names, X.shape[1])
-        if self.column not in self.feature_names_:
-            raise ValueError(f"the LOF detector needs the feature column {self.column!r} "
+        column = self.column or ("lof" if "lof" in self.feature_names_ else "lof_window")
+        if column not in self.feature_names_:
+            wanted = repr(column) if self.column else "'lof' or 'lof_window'"
+            raise ValueError(f"the LOF detector needs the feature column {wanted} "
                              f"(features: {', '.join(self.feature_names_)})")
-        self.index_ = self.feature_names_.index(self.column)
+        self.index_ = self.feature_names_.index(column)
         self.threshold_ = float(self.threshold)
         return self
 

@@ -4,8 +4,13 @@ and order, computed in batch over dataset passes and streaming one step at a tim
 Feature groups (thesis chapter 6 and the EKF's own consistency test):
 * `lof`: the rolling LOF of the measurement vector (magnetometer, sun sensor, horizon sensor)
   against a nominal reference (thesis 6.1, models/lof.py), column `lof`; with a window also
-  `lof_window`, which is 1 (nominal) until the window holds more than k samples, so that
-  every row is finite;
+  `lof_window`, against the satellite's own last `lof_window` samples, which is 1 (nominal)
+  until the window holds more than k samples, so that every row is finite, and starts
+  afresh where a sensor's reading is lost or comes back (a reading that is back after an
+  eclipse is far from the zeros before it, which is no anomaly); with
+  `lof_reference` false only `lof_window` (raw measurements depend on the epoch, so a
+  reference learned on other epochs scores nominal samples far above 1, which the window
+  does not);
 * `regression`: the regression innovation (thesis 6.2, models/regression_innovation.py): SAVMA
   and the norm of each sensor's block of the standardised innovation (`regression_savma`,
   `regression_e_<sensor>`, `regression_e_wheels`), the latter so that an isolator can tell
@@ -56,6 +61,7 @@ class FeatureSpec:
     features: tuple = ("lof", "regression", "nis")
     lof_k: int = 20
     lof_window: int | None = None
+    lof_reference: bool = True
     lof_max_reference: int = 4000
     regression_gain: float = 0.001
     regression_window: int = 30
@@ -68,13 +74,19 @@ class FeatureSpec:
             raise ValueError(f"unknown feature group(s) {', '.join(unknown) or '(none given)'}; "
                              f"choose from {', '.join(GROUPS)}")
         object.__setattr__(self, "features", tuple(g for g in GROUPS if g in self.features))
+        if "lof" in self.features and not self.lof_reference and self.lof_window is None:
+            raise ValueError("a LOF without its reference needs a window (lof_window)")
+        if self.lof_window is not None and self.lof_window <= self.lof_k:
+            raise ValueError(f"the LOF window ({self.lof_window}) must exceed its "
+                             f"{self.lof_k} neighbours")
 
     @property
     def names(self) -> list[str]:
         """Column names of the table, in order."""
         names = []
         if "lof" in self.features:
-            names += ["lof"] + (["lof_window"] if self.lof_window is not None else [])
+            names += (["lof"] if self.lof_reference else []) + \
+                (["lof_window"] if self.lof_window is not None else [])
         if "regression" in self.features:
             names += ["regression_savma"] + [f"regression_e_{b}" for b in _REGRESSION_BLOCKS]
         if "nis" in self.features:
@@ -90,6 +102,8 @@ class FeatureSpec:
 
     def to_json(self) -> dict:
         out = asdict(self)
+        if self.lof_reference:  # left out when true, so that earlier bundles keep their version
+            del out["lof_reference"]
         out["features"] = list(self.features)
         out["names"] = self.names
         return out
@@ -107,6 +121,13 @@ class FeatureSpec:
 
 def _lof_inputs(magnetometer_T, sun_sensor, horizon_sensor) -> np.ndarray:
     return np.hstack([magnetometer_T, sun_sensor, horizon_sensor])
+
+
+def _lof_columns(scores) -> np.ndarray:
+    """The `lof` and/or `lof_window` columns (T, c) from RollingLOF.score, the window's NaN
+    before it fills given as 1 (nominal); the reference's LOF is never NaN."""
+    columns = np.column_stack(scores if isinstance(scores, tuple) else (scores,))
+    return np.where(np.isnan(columns), 1.0, columns)
 
 
 def _regression_inputs(magnetometer_T, sun_sensor, horizon_sensor, wheel_speed_rad_s,
@@ -159,7 +180,8 @@ class FittedFeatures:
             X = np.vstack([_lof_inputs(p.magnetometer_T, p.sun_sensor, p.horizon_sensor)[m]
                            for p, m in zip(passes, nominal)])
             lof = RollingLOF(k=spec.lof_k, window=spec.lof_window,
-                             max_reference=spec.lof_max_reference).fit(X)
+                             max_reference=spec.lof_max_reference,
+                             reference=spec.lof_reference).fit(X)
         if "regression" in spec.features:
             triples = []
             for p, m in zip(passes, nominal):
@@ -177,11 +199,9 @@ class FittedFeatures:
         columns = []
         if self.lof is not None:
             X = _lof_inputs(p.magnetometer_T, p.sun_sensor, p.horizon_sensor)
-            if self.spec.lof_window is None:
-                columns.append(self.lof.score(X)[:, None])
-            else:
-                reference, own = self.lof.score(X)
-                columns.append(np.column_stack([reference, np.nan_to_num(own, nan=1.0)]))
+            valid = p.sensor_valid[:, _SENSOR_INDEX]
+            restart = np.concatenate([[False], (valid[1:] != valid[:-1]).any(axis=1)])
+            columns.append(_lof_columns(self.lof.score(X, restart=restart)))
         if self.regression is not None:
             innovations, savma = self.regression.transform(*_pass_inputs(p))
             columns.append(np.column_stack([savma, _block_norms(innovations)]))
@@ -248,6 +268,7 @@ class FeatureStream:
 
     def reset(self):
         self._window.reset()
+        self._lof_valid = None
         for model in (self._features.lof, self._features.regression):
             if model is not None:
                 model.reset()
@@ -261,13 +282,14 @@ class FeatureStream:
         sun, horizon = sensors["sun_sensor"], sensors["horizon_sensor"]
         row = []
         if self._features.lof is not None:
+            valid = tuple(bool(sensors[f"{s}_valid"]) for s in _LOF_SENSORS)
+            if self._lof_valid is not None and valid != self._lof_valid:
+                self._features.lof.reset()
+            self._lof_valid = valid
             score = self._features.lof.score_one(np.array([*magnetometer, *sun, *horizon],
                                                           dtype=float))
-            if spec.lof_window is None:
-                row.append(score)
-            else:
-                reference, own = score
-                row += [reference, 1.0 if np.isnan(own) else own]
+            row += [1.0 if v != v else v  # v != v: NaN, as in _lof_columns
+                    for v in (score if isinstance(score, tuple) else (score,))]
         if self._features.regression is not None:
             row += self._regression_row(sensors, actuators)
         if "nis" in spec.features or "window" in spec.features:

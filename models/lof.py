@@ -21,16 +21,21 @@ measurement vectors depend on where the satellite is and on the season, so the r
 must cover the geometry it will meet: a reference from one stretch of orbit scores nominal
 samples of another epoch far above 2.
 
-With `window=N` the sample is also scored against the satellite's own previous N samples
-(a ring buffer with its pairwise distances, one row of which changes per sample; the
-window's k-distances and LRDs are recomputed from them at each sample), which follows the
-current neighbourhood rather than the training one; NaN until the window holds more than k
-samples.
+With `window=N` the sample is also scored against the satellite's own previous N samples,
+which follows the current neighbourhood rather than the training one; NaN until the window
+holds more than k samples. With `reference=False` against the window only (the training set
+then gives the standardisation). The window is a ring buffer with its pairwise distances and
+each sample's k nearest others, kept from step to step by a compiled kernel (a new sample
+joins the neighbour lists it is nearer than; only the lists that held the evicted sample
+are searched again), so a step costs tens of microseconds; the batch `score` runs the same
+kernel row after row and equals the stream exactly.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from fdir.simulator._jit import bind, njit
 
 _LRD_EPSILON = 1e-10
 _BLOCK_ROWS = 512  # rows of a blocked distance computation: 512 x 4000 doubles is 16 MB
@@ -72,13 +77,100 @@ def _lof(distances, indices, k_distance, lrd) -> np.ndarray:
     return lrd[indices].mean(axis=1) / lrd_query
 
 
-def _window_lof(pairwise: np.ndarray, to_query: np.ndarray, k: int) -> float:
-    """LOF of a query against a set given by its pairwise distances (+inf on the diagonal)
-    and the query's distances to it."""
-    indices = np.argpartition(pairwise, k - 1, axis=1)[:, :k]
-    k_distance, lrd = _density(np.take_along_axis(pairwise, indices, axis=1), indices)
-    nearest = np.argpartition(to_query, k - 1)[:k]
-    return float(_lof(to_query[nearest][None, :], nearest[None, :], k_distance, lrd)[0])
+@njit
+def _k_nearest(distances, k, indices_out, distances_out):
+    """The k smallest of `distances` (+inf where no point is) into the out arrays, in no
+    particular order; returns the largest of them (the k-distance)."""
+    worst, worst_at = -1.0, 0
+    for j in range(k):
+        indices_out[j] = j
+        distances_out[j] = distances[j]
+        if distances[j] > worst:
+            worst, worst_at = distances[j], j
+    for j in range(k, distances.shape[0]):
+        if distances[j] < worst:
+            indices_out[worst_at] = j
+            distances_out[worst_at] = distances[j]
+            worst, worst_at = _largest(distances_out)
+    return worst
+
+
+@njit
+def _largest(values) -> tuple:
+    worst, worst_at = -1.0, 0
+    for m in range(values.shape[0]):
+        if values[m] > worst:
+            worst, worst_at = values[m], m
+    return worst, worst_at
+
+
+@njit
+def _window_step(ring, pairwise, count, slot, z, k, ready, k_distance, neighbours,
+                 neighbour_distance):
+    """The LOF (eq 6.1-6.3) of z against the `count` samples of the ring (NaN unless
+    count > k), then z stored in ring slot `slot` with its distances in `pairwise` (+inf on
+    the diagonal and where no sample is). Returns (LOF, ready).
+
+    Each ring sample's k nearest others (`neighbours`, their distances and the k-distance)
+    are kept from step to step while `ready`: a new sample joins the lists it is nearer
+    than, and only the samples that had the evicted one among their neighbours search the
+    ring again (about k of them), rather than every sample at every step."""
+    length, d = ring.shape
+    to_ring = np.full(length, np.inf)
+    for i in range(count):
+        s = 0.0
+        for j in range(d):
+            diff = ring[i, j] - z[j]
+            s += diff * diff
+        to_ring[i] = np.sqrt(s)
+    own = np.nan
+    if count > k:
+        if not ready:
+            for i in range(count):
+                k_distance[i] = _k_nearest(pairwise[i, :count], k, neighbours[i],
+                                           neighbour_distance[i])
+            ready = True
+        nearest = np.empty(k, np.int64)
+        near = np.empty(k)
+        _k_nearest(to_ring[:count], k, nearest, near)
+        reach = 0.0
+        for m in range(k):
+            reach += max(near[m], k_distance[nearest[m]])
+        lrd_query = 1.0 / (reach / k + _LRD_EPSILON)
+        lrd_sum = 0.0
+        for m in range(k):
+            o = nearest[m]
+            reach = 0.0
+            for n in range(k):
+                reach += max(neighbour_distance[o, n], k_distance[neighbours[o, n]])
+            lrd_sum += 1.0 / (reach / k + _LRD_EPSILON)
+        own = lrd_sum / k / lrd_query
+    evicting = count == length
+    to_ring[slot] = np.inf
+    ring[slot] = z
+    pairwise[slot, :] = to_ring
+    pairwise[:, slot] = to_ring
+    if ready:
+        members = length if evicting else count + 1
+        for i in range(members):
+            if i == slot:
+                continue
+            stale = False
+            if evicting:
+                for n in range(k):
+                    if neighbours[i, n] == slot:
+                        stale = True
+            if stale:
+                k_distance[i] = _k_nearest(pairwise[i, :members], k, neighbours[i],
+                                           neighbour_distance[i])
+            elif to_ring[i] < k_distance[i]:
+                _, worst_at = _largest(neighbour_distance[i])
+                neighbours[i, worst_at] = slot
+                neighbour_distance[i, worst_at] = to_ring[i]
+                k_distance[i] = _largest(neighbour_distance[i])[0]
+        k_distance[slot] = _k_nearest(pairwise[slot, :members], k, neighbours[slot],
+                                      neighbour_distance[slot])
+    return own, ready
 
 
 def _distances(points: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -86,28 +178,60 @@ def _distances(points: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", diff, diff))
 
 
+class _Window:
+    """The last `length` standardised samples, their pairwise distances and the kernel's work
+    arrays; `push` scores a sample against them (NaN until they are more than k) and keeps it
+    in place of the oldest."""
+
+    def __init__(self, length: int, dimension: int, k: int):
+        self.k, self.length = k, length
+        self.ring = np.zeros((length, dimension))
+        self.pairwise = np.full((length, length), np.inf)
+        self.k_distance = np.empty(length)
+        self.neighbours = np.zeros((length, k), dtype=np.int64)
+        self.neighbour_distance = np.empty((length, k))
+        self.count = self.next = 0
+        self.ready = False
+        self._step = bind(_window_step, self.ring, self.pairwise, 0, 0, np.zeros(dimension), k,
+                          False, self.k_distance, self.neighbours, self.neighbour_distance)
+
+    def push(self, z: np.ndarray) -> float:
+        own, self.ready = self._step(self.ring, self.pairwise, self.count, self.next, z,
+                                     self.k, self.ready, self.k_distance, self.neighbours,
+                                     self.neighbour_distance)
+        self.next = (self.next + 1) % self.length
+        self.count = min(self.count + 1, self.length)
+        return float(own)
+
+
 class RollingLOF:
-    """LOF of each measurement vector against a nominal reference, and optionally against the
-    last `window` samples.
+    """LOF of each measurement vector against a nominal reference, against the last `window`
+    samples, or both.
 
     `k`: neighbours; `window`: length of the rolling window (None: reference only);
     `max_reference`: at most this many reference samples, evenly spaced through the
-    training set, which bounds the cost of a query."""
+    training set, which bounds the cost of a query; `reference`: score against the
+    reference (False needs a window: the training set then gives the standardisation only)."""
 
-    def __init__(self, k: int = 20, window: int | None = None, max_reference: int = 4000):
+    def __init__(self, k: int = 20, window: int | None = None, max_reference: int = 4000,
+                 reference: bool = True):
         self.k = k
         self.window = window
         self.max_reference = max_reference
+        self.reference = reference
 
     def _check(self):
         if self.k < 1:
             raise ValueError(f"k must be >= 1, got {self.k}")
         if self.window is not None and self.window <= self.k:
             raise ValueError(f"window must exceed k = {self.k}, got {self.window}")
+        if not self.reference and self.window is None:
+            raise ValueError("a LOF without its reference needs a window")
 
     def fit(self, X_nominal) -> "RollingLOF":
-        """Learn the reference: standardise with its mean and standard deviation (a constant
-        column is only centred), then every reference point's k-distance and LRD."""
+        """Learn the standardisation (the mean and standard deviation of X_nominal; a constant
+        column is only centred) and, against the reference, every reference point's
+        k-distance and LRD."""
         self._check()
         X = np.asarray(X_nominal, dtype=float)
         if X.ndim != 2 or not np.isfinite(X).all():
@@ -119,84 +243,87 @@ class RollingLOF:
         self.mean_ = X.mean(axis=0)
         std = X.std(axis=0)
         self.scale_ = np.where(std > 0.0, std, 1.0)
-        self.reference_ = (X - self.mean_) / self.scale_
-        self.k_distance_, self.lrd_ = _density(*_knn(self.reference_, self.reference_, self.k,
-                                                     exclude_self=True))
+        if self.reference:
+            self.reference_ = (X - self.mean_) / self.scale_
+            self.k_distance_, self.lrd_ = _density(*_knn(self.reference_, self.reference_,
+                                                         self.k, exclude_self=True))
         self.reset()
         return self
 
     def reset(self):
-        """Forget the rolling window (a new pass or a gap in the stream)."""
-        self._reference_sq = np.einsum("ij,ij->i", self.reference_, self.reference_)
+        """Forget the rolling window (a new pass, a gap in the stream, a sensor's reading
+        lost or back)."""
+        if self.reference:
+            self._reference_sq = np.einsum("ij,ij->i", self.reference_, self.reference_)
         if self.window is not None:
-            self._ring = np.empty((self.window, self.reference_.shape[1]))
-            self._pairwise = np.full((self.window, self.window), np.inf)  # between ring slots
-            self._count = 0
-            self._next = 0
+            self._window = _Window(self.window, len(self.mean_), self.k)
 
     def _standardise(self, X) -> np.ndarray:
         return (np.asarray(X, dtype=float) - self.mean_) / self.scale_
 
     def score_one(self, x):
-        """LOF of one measurement vector against the reference; with a window, the pair
-        (reference LOF, window LOF), after which x joins the window."""
+        """LOF of one measurement vector against the reference, against the window (NaN
+        until it holds more than k samples), or the pair (reference, window); x then joins
+        the window."""
         z = self._standardise(x)
-        nearest = np.argpartition(self._reference_sq - 2.0 * (self.reference_ @ z), self.k - 1)
-        nearest = nearest[:self.k]
-        distances = _distances(self.reference_[nearest], z)
-        reference = float(_lof(distances[None, :], nearest[None, :], self.k_distance_,
-                               self.lrd_)[0])
-        if self.window is None:
-            return reference
-        count, slot = self._count, self._next  # slot: the oldest sample's once the ring is full
-        to_ring = _distances(self._ring[:count], z)
-        own = _window_lof(self._pairwise[:count, :count], to_ring, self.k) \
-            if count > self.k else np.nan
-        row = np.full(self.window, np.inf)
-        row[:count] = to_ring
-        row[slot] = np.inf
-        self._ring[slot] = z
-        self._pairwise[slot, :] = row
-        self._pairwise[:, slot] = row
-        self._next = (slot + 1) % self.window
-        self._count = min(count + 1, self.window)
-        return reference, own
+        if self.reference:
+            nearest = np.argpartition(self._reference_sq - 2.0 * (self.reference_ @ z),
+                                      self.k - 1)[:self.k]
+            distances = _distances(self.reference_[nearest], z)
+            reference = float(_lof(distances[None, :], nearest[None, :], self.k_distance_,
+                                   self.lrd_)[0])
+            if self.window is None:
+                return reference
+            return reference, self._window.push(z)
+        return self._window.push(z)
 
-    def score(self, X):
-        """Batch over a pass: the reference LOF of every row (T,), and with a window also the
-        window LOF of every row against the `window` rows before it, (T,) each."""
+    def score(self, X, restart=None):
+        """Batch over a pass, from a fresh window: as `score_one` row after row, (T,) arrays;
+        `restart` (T,) bool: the window is forgotten before these rows, as `reset` does."""
         Z = self._standardise(X)
-        distances, indices = _knn(Z, self.reference_, self.k)
-        reference = _lof(distances, indices, self.k_distance_, self.lrd_)
-        if self.window is None:
-            return reference
-        own = np.full(len(Z), np.nan)
-        for t in range(self.k + 1, len(Z)):
-            points = Z[max(0, t - self.window):t]
-            diff = points[:, None, :] - points[None, :, :]
-            pairwise = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-            np.fill_diagonal(pairwise, np.inf)
-            own[t] = _window_lof(pairwise, _distances(points, Z[t]), self.k)
-        return reference, own
+        reference = None
+        if self.reference:
+            distances, indices = _knn(Z, self.reference_, self.k)
+            reference = _lof(distances, indices, self.k_distance_, self.lrd_)
+            if self.window is None:
+                return reference
+        restart = np.zeros(len(Z), bool) if restart is None else np.asarray(restart, bool)
+        own = np.empty(len(Z))
+        for t, z in enumerate(np.ascontiguousarray(Z)):
+            if t == 0 or restart[t]:
+                window = _Window(self.window, Z.shape[1], self.k)
+            own[t] = window.push(z)
+        return own if reference is None else (reference, own)
 
     def to_arrays(self) -> tuple[dict, dict]:
         """(JSON-able parameters, numpy arrays) of the fitted model; `from_arrays` inverts."""
         params = {"k": self.k, "window": self.window, "max_reference": self.max_reference}
-        arrays = {"mean": self.mean_, "scale": self.scale_, "reference": self.reference_,
-                  "k_distance": self.k_distance_, "lrd": self.lrd_}
+        if not self.reference:  # left out when true, so that earlier bundles keep their version
+            params["reference"] = False
+        arrays = {"mean": self.mean_, "scale": self.scale_}
+        if self.reference:
+            arrays.update(reference=self.reference_, k_distance=self.k_distance_,
+                          lrd=self.lrd_)
         return params, arrays
 
     @classmethod
     def from_arrays(cls, params: dict, arrays: dict) -> "RollingLOF":
+        """A card written before `reference` existed scored against its reference."""
         model = cls(k=int(params["k"]), window=params["window"],
-                    max_reference=int(params["max_reference"]))
+                    max_reference=int(params["max_reference"]),
+                    reference=bool(params.get("reference", True)))
         model._check()
         model.mean_, model.scale_ = np.asarray(arrays["mean"]), np.asarray(arrays["scale"])
-        model.reference_ = np.asarray(arrays["reference"])
-        model.k_distance_, model.lrd_ = np.asarray(arrays["k_distance"]), np.asarray(arrays["lrd"])
-        n, d = model.reference_.shape
-        if model.mean_.shape != (d,) or model.scale_.shape != (d,) or \
-                model.k_distance_.shape != (n,) or model.lrd_.shape != (n,) or n <= model.k:
+        d = model.mean_.shape[0] if model.mean_.ndim == 1 else -1
+        fits = model.mean_.ndim == 1 and model.scale_.shape == (d,)
+        if model.reference:
+            model.reference_ = np.asarray(arrays["reference"])
+            model.k_distance_ = np.asarray(arrays["k_distance"])
+            model.lrd_ = np.asarray(arrays["lrd"])
+            n = len(model.reference_)
+            fits = fits and model.reference_.shape == (n, d) and n > model.k and \
+                model.k_distance_.shape == (n,) and model.lrd_.shape == (n,)
+        if not fits:
             raise ValueError("LOF arrays do not fit together (reference n x d, mean and scale "
                              "d, k_distance and lrd n, n > k)")
         model.reset()

@@ -827,7 +827,8 @@ def _train(args) -> int:
                  validation_seeds=args.validation_seeds, persistence=args.persistence,
                  seeds=args.seeds, calibrated=not args.no_calibrate, quiet=args.quiet,
                  jobs=args.jobs, frozen_repeats=args.frozen_repeats,
-                 max_error_deg=args.max_error_deg)
+                 max_error_deg=args.max_error_deg, lof_window=args.lof_window,
+                 lof_reference=not args.lof_window_only)
     figures = ", ".join(f"{k} {'n/a' if v is None else f'{v:.4f}'}"
                         for k, v in card["validation"]["detector"].items() if k != "samples")
     print(f"{card['name']} {card['version']} written to {args.out} in "
@@ -1129,6 +1130,13 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--isolator", required=True, help="decision-tree, random-forest or svm")
     node.add_argument("--features", default="nis,window",
                       help="comma-separated feature groups: lof, regression, nis, window, raw (the LOF detector needs lof)")
+    node.add_argument("--lof-window", type=_POSITIVE_INT, metavar="N",
+                      help="with lof: also score each sample against the satellite's own last "
+                           "N samples (column lof_window; N above the LOF's 20 neighbours)")
+    node.add_argument("--lof-window-only", action="store_true",
+                      help="with lof and --lof-window: against that window only, not the "
+                           "nominal reference learned at training, whose raw measurements "
+                           "are of other epochs")
     node.add_argument("--validation-seeds", type=int, nargs="+",
                       help="seeds held out for validation (default: the largest)")
     node.add_argument("--seeds", type=int, nargs="+",

@@ -175,7 +175,8 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
           detector_params: dict | None = None, isolator_params: dict | None = None,
           persistence: tuple[int, int] | None = (1, 1), seeds=None,
           max_error_deg: float | None = None, calibrated: bool = True,
-          quiet: bool = False, jobs: int = 1, frozen_repeats: int | None = 3) -> dict:
+          quiet: bool = False, jobs: int = 1, frozen_repeats: int | None = 3,
+          lof_window: int | None = None, lof_reference: bool = True) -> dict:
     """Fit features, detector and isolator on a dataset (its passes of `seeds`, default all)
     and write a bundle that alarms on `persistence` = (k, n): k anomalous verdicts of the
     last n (None: the calibration chooses among PERSISTENCE_CHOICES); returns its card. With `max_error_deg`, the detector and the isolator learn from
@@ -186,13 +187,15 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
     event-wise F0.5 on the validation passes (`calibrate`). `jobs` processes read the
     passes. With `frozen_repeats` (None: off), the bundle also implicates a sensor whose
     reading repeats exactly that many times in a row (models/frozen_reading.py), a check that
-    needs no training and is not part of the validation metrics."""
+    needs no training and is not part of the validation metrics. `lof_window` and
+    `lof_reference`: the LOF feature's window and reference (models/features.py)."""
     if detector not in DETECTORS:
         raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
     if isolator not in ISOLATORS:
         raise TrainError(f"unknown isolator {isolator!r}; choose from {', '.join(ISOLATORS)}")
     try:
-        spec = FeatureSpec(features=tuple(features))
+        spec = FeatureSpec(features=tuple(features), lof_window=lof_window,
+                           lof_reference=lof_reference)
         detector_model = DETECTORS[detector](**(detector_params or {}))
         isolator_model = ISOLATORS[isolator](**(isolator_params or {}))
     except (TypeError, ValueError) as exc:

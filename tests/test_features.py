@@ -205,6 +205,32 @@ def test_lof_window_streaming_equals_batch_and_scikit_learn(passes, lof):
         assert own[t] == pytest.approx(-window.score_samples(Z[t:t + 1])[0], abs=1e-9)
     model.reset()
     assert np.isnan(model.score_one(X[0])[1])
+    # against the window alone: the same numbers, and the arrays hold no reference
+    alone = RollingLOF(k=10, window=40, reference=False).fit(measurements(passes[2]))
+    assert np.array_equal(alone.score(X), own, equal_nan=True)
+    assert np.array_equal([alone.score_one(x) for x in X], own, equal_nan=True)
+    params, arrays = alone.to_arrays()
+    assert params["reference"] is False and sorted(arrays) == ["mean", "scale"]
+    again = RollingLOF.from_arrays(json.loads(json.dumps(params)), arrays)
+    assert np.array_equal(again.score(X), own, equal_nan=True)
+    with pytest.raises(ValueError, match="needs a window"):
+        RollingLOF(k=10, reference=False).fit(measurements(passes[2]))
+
+
+def test_lof_window_kernel_equals_scikit_learn_over_a_long_stream():
+    """The neighbour lists kept from step to step (models/lof.py) give each step the LOF that
+    scikit-learn computes from scratch over the same window, also where an outlier burst
+    enters and leaves the window."""
+    rng = np.random.default_rng(11)
+    X = rng.normal(size=(1200, 9))
+    X[600:615] += 4.0
+    model = RollingLOF(k=20, window=100, reference=False).fit(rng.normal(size=(500, 9)))
+    own = model.score(X)
+    Z = (X - model.mean_) / model.scale_
+    for t in range(21, len(X), 3):
+        window = LocalOutlierFactor(n_neighbors=20, novelty=True).fit(Z[max(0, t - 100):t])
+        assert own[t] == pytest.approx(-window.score_samples(Z[t:t + 1])[0], abs=1e-9), t
+    assert own[600] > 2.0 and np.median(own[200:600]) < 1.2
 
 
 def test_lof_round_trips_through_json_and_npz(passes, lof, tmp_path):

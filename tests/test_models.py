@@ -18,6 +18,7 @@ from fdir.models.checks import check_detector, check_isolator
 from fdir.models.detectors import DETECTORS, ChiSquareDetector, canonical_json
 from fdir.models.features import FeatureSpec, FittedFeatures, targets
 from fdir.models.isolators import ISOLATORS
+from fdir.models.lof import RollingLOF
 from fdir.service.dataset import plan, run_pass
 from fdir.service.passes import read_dataset
 from fdir.service.train import split, train
@@ -110,11 +111,22 @@ def test_feature_spec_names_and_json():
     bad["names"] = bad["names"][::-1]
     with pytest.raises(ValueError, match="do not follow"):
         FeatureSpec.from_json(bad)
+    # a spec written before lof_reference existed is one against the reference, and its JSON
+    # (from which a bundle's version follows) is the same as then
+    assert "lof_reference" not in spec.to_json()
+    window_only = FeatureSpec(features=("lof", "nis"), lof_window=40, lof_reference=False)
+    assert window_only.names[0] == "lof_window" and "lof" not in window_only.names
+    assert FeatureSpec.from_json(json.loads(json.dumps(window_only.to_json()))) == window_only
+    with pytest.raises(ValueError, match="needs a window"):
+        FeatureSpec(features=("lof",), lof_reference=False)
 
 
-def test_feature_stream_equals_the_table_and_parameters_round_trip(dataset, passes, tmp_path):
+@pytest.mark.parametrize("lof_reference", [True, False], ids=["lof-both", "lof-window-only"])
+def test_feature_stream_equals_the_table_and_parameters_round_trip(dataset, passes, tmp_path,
+                                                                   lof_reference):
     spec = FeatureSpec(features=("lof", "regression", "nis", "window", "raw"), lof_k=10,
-                       lof_window=40, window_nis=5, window_bias=20)
+                       lof_window=40, lof_reference=lof_reference, window_nis=5,
+                       window_bias=20)
     training, _, _ = split(passes)
     features = FittedFeatures.fit(spec, training)
     bias = passes[1]  # a validation pass
@@ -143,6 +155,27 @@ def test_feature_stream_equals_the_table_and_parameters_round_trip(dataset, pass
     assert features.nominal_samples == sum(int((~p.anomalous).sum()) for p in training)
 
 
+def test_lof_window_starts_afresh_where_a_reading_is_lost_or_back(passes):
+    """A sun-sensor reading back after an eclipse is far from the zeros before it; the window
+    LOF forgets its window there rather than calling the return an outlier."""
+    spec = FeatureSpec(features=("lof",), lof_k=10, lof_window=40, lof_reference=False)
+    training, _, _ = split(passes)
+    features = FittedFeatures.fit(spec, training)
+    nominal = passes[5]
+    sun = nominal.sensor_valid[:, SENSORS.index("sun_sensor")]
+    changes = np.flatnonzero(sun[1:] != sun[:-1]) + 1
+    assert len(changes) >= 1  # the pass enters or leaves eclipse
+    X, _ = features.table(nominal)
+    for t in changes:
+        assert (X[t:t + 11, 0] == 1.0).all()  # not more than k samples in the window yet
+    without = RollingLOF(k=10, window=40, reference=False).fit(
+        np.vstack([np.hstack([p.magnetometer_T, p.sun_sensor, p.horizon_sensor])[~p.anomalous]
+                   for p in training]))
+    kept = without.score(np.hstack([nominal.magnetometer_T, nominal.sun_sensor,
+                                    nominal.horizon_sensor]))
+    assert max(kept[t] for t in changes) > 10.0 * np.median(X[:, 0])  # what it avoids
+
+
 def test_features_see_the_anomalies(passes, fitted):
     """Held-out passes: the magnetometer's NIS and regression innovation rise with its bias,
     the horizon sensor's with its noise (the NIS by a factor of 40 or more here, the
@@ -157,6 +190,19 @@ def test_features_see_the_anomalies(passes, fitted):
 
 
 # --- detectors and isolators ------------------------------------------------------------------
+
+def test_lof_detector_reads_the_lof_column_the_table_has():
+    X = np.array([[1.0, 3.0], [3.0, 1.0]])
+    assert DETECTORS["lof"]().fit(X, feature_names=["nis_x", "lof_window"]).predict(X).tolist() \
+        == [True, False]
+    # against the reference where the table has it
+    assert DETECTORS["lof"]().fit(X, feature_names=["lof", "lof_window"]).predict(X).tolist() \
+        == [False, True]
+    assert DETECTORS["lof"](column="lof_window").fit(
+        X, feature_names=["lof", "lof_window"]).predict(X).tolist() == [True, False]
+    with pytest.raises(ValueError, match="'lof' or 'lof_window'"):
+        DETECTORS["lof"]().fit(X, feature_names=["nis_x", "nis_y"])
+
 
 @pytest.mark.parametrize("name", sorted(DETECTORS))
 def test_detector_contract(name, tables):
@@ -428,14 +474,17 @@ def test_fdir_train_command(dataset, tmp_path):
     done = subprocess.run(
         [sys.executable, "-m", "fdir.service.cli", "train", "--dataset", str(dataset),
          "--detector", "lof", "--isolator", "random-forest", "--features", "lof,nis",
-         "--max-error-deg", "45", "--out", str(out), "--quiet"],
+         "--lof-window", "40", "--lof-window-only", "--max-error-deg", "45", "--out", str(out),
+         "--quiet"],
         capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "lof+random-forest" in done.stdout and str(out) in done.stdout
     card = json.loads((out / "model.json").read_text())
     assert card["features"]["features"] == ["lof", "nis"]
+    assert card["features"]["names"][0] == "lof_window" and "lof" not in card["features"]["names"]
     assert card["training"]["max_error_deg"] == 45.0
-    assert bundle.load(out).detector.threshold_ == 2.0
+    served = bundle.load(out)
+    assert served.detector.threshold_ == 2.0 and served.detector.index_ == 0  # lof_window
 
     def fails(*args):
         return one_line_error(fdir("train", *args, timeout=300))
@@ -447,6 +496,11 @@ def test_fdir_train_command(dataset, tmp_path):
                                                 "forest", *common)
     assert "unknown feature group" in fails("--dataset", str(dataset), "--detector", "svm",
                                             "--features", "lof,magic", *common)
+    assert "needs a window" in fails("--dataset", str(dataset), "--detector", "svm",
+                                     "--features", "lof,nis", "--lof-window-only", *common)
+    assert "must exceed its 20 neighbours" in fails("--dataset", str(dataset), "--detector",
+                                                    "svm", "--features", "lof,nis",
+                                                    "--lof-window", "20", *common)
     assert "needs the nis features" in fails("--dataset", str(dataset), "--detector",
                                              "innovation-chi2", "--features", "lof", *common)
     assert "--max-error-deg: 0 is not > 0" in fails("--dataset", str(dataset), "--detector",
