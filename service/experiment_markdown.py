@@ -6,6 +6,14 @@ from __future__ import annotations
 from .experiment_text import fmt
 
 
+def _features_text(cfg: dict) -> str:
+    lof = cfg.get("lof", {})
+    names = [f"lof (against the satellite's last {lof['lof_window']} samples, no reference)"
+             if f == "lof" and lof.get("lof_window") and not lof.get("lof_reference", True)
+             else f for f in cfg["features"]]
+    return ", ".join(names)
+
+
 def _f(value, spec=".3f"):
     return fmt(value, spec)
 
@@ -42,7 +50,16 @@ def _features(r: dict) -> list[str]:
     lines = ["## 1. Features (thesis chapter 6)", ""] + _thesis(s)
     lines += [f"Ours: the {s['orbits']:g} first orbits of the sun-reflection and panel-dipole "
               f"passes (seed {s['seed']}, no FDIR), the features fitted on the training "
-              "passes' anomaly-free steps (the report's main bundle).", ""]
+              "passes' anomaly-free steps (the report's main bundle)."
+              + (" The LOF is the window's (`lof_window`): each sample against the "
+                 "satellite's own last samples, standardised as the training passes' "
+                 "anomaly-free steps are, starting afresh where a sensor's reading is lost or "
+                 "back. The thesis's LOF against a reference of nominal samples, learned here "
+                 "on the training passes' other epochs, scored this pass's nominal samples far "
+                 "above 1 and sent the supervised detectors' false alarms up (docs/"
+                 "performance.md, bench/lof_epochs.py)."
+                 if any(p.get("lof_column") == "lof_window" for p in s["passes"].values())
+                 else ""), ""]
     for title, p in s["passes"].items():
         lines += [f"![{title}]({p['png']})", ""]
     return lines + _facts(s)
@@ -203,7 +220,7 @@ def render(results: dict) -> str:
              f"learned sections {cfg['learned_orbits']:g} orbits; training: "
              f"{len(cfg['training_scenarios'])} scenarios x {cfg['seeds']} seeds x "
              f"{cfg['train_orbits']:g} orbit, flown with the oracle "
-             f"{cfg['oracle_delay_steps']} steps late; features {', '.join(cfg['features'])}; "
+             f"{cfg['oracle_delay_steps']} steps late; features {_features_text(cfg)}; "
              f"persistence {cfg['persistence'][0]}/{cfg['persistence'][1]}). Every number "
              "below is in results.json; every sentence with a number names its source there "
              "(its section's `facts`). Estimation error: the angle between the true and the "

@@ -40,6 +40,15 @@ from .train import calibrate, split
 log = logging.getLogger(__name__)
 
 TIMINGS = "timings.json"
+# The LOF against the satellite's own last 50 samples, not against a reference of the
+# training passes' raw measurements, which are of other epochs: with that reference the
+# supervised detectors called 17-44 % of the validation seed's anomaly-free steps anomalous,
+# against 3-5 % with the window (python bench/lof_epochs.py, docs/performance.md).
+LOF_SPEC = {"lof_window": 50, "lof_reference": False}
+
+
+def feature_spec(features: tuple) -> FeatureSpec:
+    return FeatureSpec(features=tuple(features), **(LOF_SPEC if "lof" in features else {}))
 
 
 @dataclass(frozen=True)
@@ -59,8 +68,16 @@ class Group:
 
 
 def _done(group: Group, root: Path) -> bool:
-    return (root / group.name / TIMINGS).exists() and all(
-        (group.bundle(root, d, i) / bundles.CARD).exists() for d, i in group.pairs)
+    """Every bundle of the group saved, with the feature specification the report asks for
+    (one saved by a report of other features is trained again)."""
+    if not (root / group.name / TIMINGS).exists():
+        return False
+    wanted = feature_spec(group.features).to_json()
+    for d, i in group.pairs:
+        card = group.bundle(root, d, i) / bundles.CARD
+        if not card.exists() or json.loads(card.read_text()).get("features") != wanted:
+            return False
+    return True
 
 
 def _saved_timing_rows(path: Path) -> int | None:
@@ -129,7 +146,7 @@ def _fit_group(group: Group, passes, persistence: tuple):
         training, validation, _ = split(chosen)
     else:  # one seed (a tiny report): the thresholds are calibrated on the training passes
         training = validation = chosen
-    spec = FeatureSpec(features=group.features)
+    spec = feature_spec(group.features)
     fitted, features_s = _timed(lambda: _tables_once(FittedFeatures.fit(spec, training)))
     (X, names), table_s = _timed(lambda: fitted.table(training))
     y, sensors, kinds = targets(training)

@@ -285,12 +285,21 @@ def _claims(results: dict, facts: Facts, names) -> list:
     ekf = ("this simulator's EKF has the corrections the thesis's equations need (process "
            "noise in the prediction, the Joseph form with its transpose, a proper RK4), which "
            "keeps its estimate far closer than the thesis's")
-    lof_size = ("the LOF reference holds the anomaly-free steps of the training passes, "
-                "flown at other epochs: a held-out pass's nominal LOF is already above 1 "
-                "there, and the anomaly stands out less against it",
-                "the LOF reference holds the anomaly-free steps of the training passes, "
-                "flown at other epochs: part of a held-out pass's nominal readings lie "
-                "outside it")
+    windowed = any(p.get("lof_column") == "lof_window"
+                   for p in results["features"]["passes"].values())
+    if windowed:
+        lof_size = ("the LOF scores each sample against the satellite's own last samples, not "
+                    "against a reference: once an anomaly lasts, its samples are each other's "
+                    "neighbours, and a slow one such as the dipole never stands out",
+                    "the LOF scores each sample against the satellite's own last samples, not "
+                    "against a reference: a reading that jumps stands out against all of them")
+    else:
+        lof_size = ("the LOF reference holds the anomaly-free steps of the training passes, "
+                    "flown at other epochs: a held-out pass's nominal LOF is already above 1 "
+                    "there, and the anomaly stands out less against it",
+                    "the LOF reference holds the anomaly-free steps of the training passes, "
+                    "flown at other epochs: part of a held-out pass's nominal readings lie "
+                    "outside it")
     _claim(out, facts, "nominal LOF is about 1 (Figures 6.2-6.3)", 1.0,
            f"{f}/sun reflection/lof_nominal_median", "relative", 0.5, lof_size)
     _claim(out, facts, "LOF peaks at 16 during the sun reflection (Figure 6.2)", 16.0,

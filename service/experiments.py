@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from . import experiment_text
 from .dataset import build_dataset
-from .experiment_models import Group, train_groups
+from .experiment_models import LOF_SPEC, Group, train_groups
 from .experiment_plots import (plot_accuracy_sweep, plot_bars, plot_feature_pass,
                                plot_recovery)
 from .experiment_runs import key, run_cached
@@ -318,7 +318,8 @@ def _features_section(features_data: Path, models: Path, out_dir: Path, cfg: Con
     for p in read_dataset(features_data):
         title = FEATURE_TITLES[Path(p.scenario).stem]
         X, names = fitted.table(p)
-        lof, savma = X[:, names.index("lof")], X[:, names.index("regression_savma")]
+        column = "lof" if "lof" in names else "lof_window"
+        lof, savma = X[:, names.index(column)], X[:, names.index("regression_savma")]
         active = p.anomalous
         png = f"features-{Path(p.scenario).stem.replace('_', '-')}.png"
         plot_feature_pass(out_dir / png, title, p.t_s, lof, savma, active)
@@ -331,6 +332,7 @@ def _features_section(features_data: Path, models: Path, out_dir: Path, cfg: Con
 
         out["passes"][title] = {
             "png": png, "epoch": p.epoch, "anomalous_fraction": float(active.mean()),
+            "lof_column": column,
             "lof_nominal_median": level(lof, 50), "lof_nominal_p99": level(lof, 99),
             "lof_peak_anomalous": peak(lof), "savma_nominal_median": level(savma, 50),
             "savma_peak_anomalous": peak(savma)}
@@ -365,4 +367,4 @@ def config_json(cfg: Config, regenerate: str) -> dict:
     return {**asdict(cfg), "training_scenarios": list(TRAINING), "eval_seed": EVAL_SEED,
             "degrade_seed": DEGRADE_SEED, "loop_recovery": LOOP_RECOVERY,
             "oracle_delay_steps": ORACLE_DELAY_STEPS, "persistence": list(PERSISTENCE),
-            "features": list(ALL_FEATURES), "regenerate": regenerate}
+            "features": list(ALL_FEATURES), "lof": LOF_SPEC, "regenerate": regenerate}

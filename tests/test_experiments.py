@@ -3,6 +3,7 @@ checked against its numbers; and the degraded oracle in the loop."""
 
 import json
 import re
+import shutil
 import signal
 import subprocess
 import time
@@ -126,6 +127,31 @@ def test_detection_from_the_truth_at_100_percent_raises_no_alert_without_an_anom
     assert quiet, "the tiny reflection pass should hold no reflection"
     for row in quiet:
         assert row["alerts"] == 0 and row["accuracy"] == 1.0
+
+
+def test_the_report_scores_the_lof_against_a_window_and_retrains_on_other_features(report,
+                                                                                 tmp_path):
+    """The report's LOF is against the satellite's own last samples (no reference of other
+    epochs), and a group whose saved bundles have other features is trained again."""
+    from fdir.service.experiment_models import LOF_SPEC, _done
+    from fdir.service.experiments import groups
+
+    out = report[0]
+    results = json.loads((out / "results.json").read_text())
+    assert {p["lof_column"] for p in results["features"]["passes"].values()} == {"lof_window"}
+    assert f"lof (against the satellite's last {LOF_SPEC['lof_window']} samples, no " \
+        "reference)" in (out / "README.md").read_text()
+    (models,) = (out / "cache" / "models").iterdir()
+    main = next(g for g in groups() if g.name == "main")
+    card = json.loads((main.bundle(models, *main.pairs[0]) / "model.json").read_text())
+    assert card["features"]["lof_reference"] is False and "lof" not in card["features"]["names"]
+    assert _done(main, models)
+    shutil.copytree(models / "main", tmp_path / "main")
+    path = main.bundle(tmp_path, *main.pairs[-1]) / "model.json"
+    edited = json.loads(path.read_text())
+    del edited["features"]["lof_reference"]  # as a report of the reference LOF saved it
+    path.write_text(json.dumps(edited))
+    assert not _done(main, tmp_path)
 
 
 def test_other_timing_rows_time_the_models_again_and_fly_nothing_again(report):
