@@ -7,7 +7,8 @@ naming the sample (`source`). Samples are taken by session and sequence (fdir.st
 repeat of the newest sample (a lock-step satellite asking again) gets the same estimate and
 commands again; a new satellite session starts the flight software afresh (the pass began
 again); a first sample later than the pass's first (this estimator started mid-pass) starts
-the filter from TRIAD.
+the filter from TRIAD, and so does a filter whose estimate has become NaN or infinite
+(simulator/flight_software.py), with a warning and the `filter_restarts` count.
 
 The estimator is the single source of truth about exclusions: every estimate lists them with
 their leases. Exclusion commands arrive on `fdir/@v1/<sat>/command/exclude` and always get a
@@ -157,7 +158,12 @@ class EstimatorService:
             self.events["lifted_for_observability"] += 1
             log.warning("%s: %s back in, or the attitude would be unobservable", satellite,
                         sensor)
+        restarts = fsw.state.misc[3]
         fsw.step(k, sample)
+        if fsw.state.misc[3] != restarts:
+            self.events["filter_restarts"] += 1
+            log.warning("%s: the filter's estimate was lost (not finite) at step %d; it "
+                        "starts again from this sample", satellite, k)
         fsw.env.prefetch(k + board.lookahead_steps)
         if self.observer is not None:
             self.observer(satellite, k, fsw)

@@ -22,7 +22,7 @@ from .actuators import limit_dipole, limit_wheel_torque
 from .control import (momentum_dumping_dipole, orbit_rate_in_body, quaternion_feedback,
                       sun_pointing_command)
 from .ekf import predict, vector_update
-from .frames import quat_to_dcm
+from .frames import dcm_to_quat, quat_to_dcm
 from .spacecraft import HORIZON_SENSOR, MAGNETOMETER, STAR_TRACKER, SUN_SENSOR
 
 # Layout of one telemetry sample (the plant's sensor outputs), see plant.sense.
@@ -71,6 +71,7 @@ class FswParams(NamedTuple):
     max_dipole_am2: float
     wheel_inertia: float
     star_ref_eci: np.ndarray  # (2, 3)
+    initial_rate_sigma: float  # rad/s, of a filter started afresh
 
 
 class FswState(NamedTuple):
@@ -83,7 +84,7 @@ class FswState(NamedTuple):
     torque_model: np.ndarray  # (3,) N_m - N_w the model update uses
     h_prev: np.ndarray  # (3,) wheel momentum at the previous sample
     excluded: np.ndarray  # (4,) bool
-    misc: np.ndarray  # [initialised, mode, time in mode]
+    misc: np.ndarray  # [initialised, mode, time in mode, restarts of a lost filter]
 
 
 class StepOutput(NamedTuple):
@@ -99,7 +100,7 @@ def new_state(x0: np.ndarray, p0: np.ndarray) -> FswState:
     return FswState(
         x=np.array(x0, dtype=float), p=np.array(p0, dtype=float), wheel_cmd=np.zeros(3),
         dipole_cmd=np.zeros(3), torque_model=np.zeros(3), h_prev=np.zeros(3),
-        excluded=np.zeros(N_SENSORS, dtype=np.bool_), misc=np.zeros(3))
+        excluded=np.zeros(N_SENSORS, dtype=np.bool_), misc=np.zeros(4))
 
 
 def new_output() -> StepOutput:
@@ -153,6 +154,12 @@ def _estimate(s, fp, sample, ref, out):
             x, p = _update(s, out, STAR_TRACKER, x, p, sample[STAR][3 * j: 3 * j + 3],
                            mv(a_io, fp.star_ref_eci[j]), fp.sensor_sigma[STAR_TRACKER])
 
+    if not (np.isfinite(x).all() and np.isfinite(p).all()):
+        x, p = _restart(s, fp, sample, b_o, sun_o, omega_o)
+        out.innovation[:] = 0.0
+        out.innovation_cov[:] = 0.0
+        out.valid[:] = False
+        out.applied[:] = False
     mode = NADIR_MODE if ref[env.ECLIPSE] != 0.0 else SUN_MODE
     if s.misc[0] == 0.0 or mode != int(s.misc[1]):
         s.misc[2] = 0.0
@@ -166,6 +173,59 @@ def _estimate(s, fp, sample, ref, out):
     else:
         field_b = mv(quat_to_dcm(x[3:7]), b_o)
     return field_b, h_w
+
+
+@njit
+def _triad_frame(a, b):
+    t1 = a / norm(a)
+    t2 = np.cross(a, b)
+    t2 = t2 / norm(t2)
+    t3 = np.cross(t1, t2)
+    frame = np.empty((3, 3))
+    for i in range(3):
+        frame[i, 0], frame[i, 1], frame[i, 2] = t1[i], t2[i], t3[i]
+    return frame
+
+
+@njit
+def _restart(s, fp, sample, b_o, sun_o, omega_o):
+    """(x, P) of a filter started afresh, once its state has become NaN or infinite (an
+    estimate tumbling faster than its model update can follow, with sensors excluded): the
+    attitude from TRIAD (simulator/triad.py) on the two most precise valid, not excluded
+    vectors of this sample, its uncertainty 3 sigma of the second as start_mid_pass takes
+    it; with fewer than two, nadir pointing, 90 deg uncertain. At rest in the orbit frame.
+    Counted in misc[3]."""
+    s.misc[3] += 1.0
+    sigmas, vectors, references = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
+    vectors[0], vectors[1], vectors[2] = sample[MAG], sample[HOR], sample[SUN]
+    references[0], references[1], references[2] = b_o, NADIR_O, sun_o
+    n = 0
+    for j, (index, ok) in enumerate(((MAGNETOMETER, MAG_OK), (HORIZON_SENSOR, HOR_OK),
+                                     (SUN_SENSOR, SUN_OK))):
+        if sample[ok] != 0.0 and not s.excluded[index]:
+            sigmas[n] = fp.sensor_sigma[index]
+            vectors[n] = vectors[j]
+            references[n] = references[j]
+            n += 1
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    half_angle = np.pi / 4.0
+    if n >= 2:
+        order = np.argsort(sigmas[:n])
+        v1, v2 = vectors[order[0]], vectors[order[1]]
+        r1, r2 = references[order[0]], references[order[1]]
+        if norm(np.cross(v1, v2)) >= 1e-6 * norm(v1) * norm(v2) and \
+                norm(np.cross(r1, r2)) >= 1e-6 * norm(r1) * norm(r2):
+            q = dcm_to_quat(_triad_frame(v1, v2) @ _triad_frame(r1, r2).T)
+            half_angle = max(3.0 * sigmas[order[1]], np.deg2rad(1.0)) / 2.0
+    x = np.empty(7)
+    x[0:3] = mv(quat_to_dcm(q), np.array([0.0, -omega_o, 0.0]))
+    x[3:7] = q
+    p = np.zeros((7, 7))
+    for i in range(3):
+        p[i, i] = fp.initial_rate_sigma ** 2
+    for i in range(3, 7):
+        p[i, i] = half_angle ** 2
+    return x, p
 
 
 @njit
@@ -215,7 +275,7 @@ def new_ring(n: int) -> FswState:
     return FswState(x=np.zeros((n, 7)), p=np.zeros((n, 7, 7)), wheel_cmd=np.zeros((n, 3)),
                     dipole_cmd=np.zeros((n, 3)), torque_model=np.zeros((n, 3)),
                     h_prev=np.zeros((n, 3)), excluded=np.zeros((n, N_SENSORS), dtype=np.bool_),
-                    misc=np.zeros((n, 3)))
+                    misc=np.zeros((n, 4)))
 
 
 @njit

@@ -208,6 +208,7 @@ class FlightSoftware:
             max_momentum_nms=float(sc.wheel_max_momentum_nms),
             max_dipole_am2=float(sc.magnetorquer_max_dipole_am2),
             wheel_inertia=float(sc.wheel_inertia_kg_m2), star_ref_eci=STAR_REFERENCE_ECI,
+            initial_rate_sigma=float(est.initial_rate_sigma_rad_s),
         )
         self._initial_rate_sigma = float(est.initial_rate_sigma_rad_s)
         # initial estimate: off by [initial] attitude_error_deg about a random axis from the

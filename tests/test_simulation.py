@@ -66,3 +66,20 @@ def test_optional_star_tracker_sharpens_the_estimate(run_records):
                                 "run": {"orbits": 1.0}})).run()
     assert rec.valid[:, 3].all() and not nominal.valid[:, 3].any()
     assert rec.attitude_error_deg().mean() < 0.25 * nominal.attitude_error_deg().mean()
+
+
+def test_a_lost_filter_starts_again_from_triad_and_counts_it():
+    """An estimate that has become NaN (here put there by hand; in the loop, a tumble with
+    the wrong sensors excluded) is not passed on to the controller: the filter starts again
+    from TRIAD on the same sample, its innovations of that step unused."""
+    sim = Simulation(from_dict({"run": {"duration_s": 400}}))
+    before = sim.run(100)
+    assert np.isfinite(before.x).all() and sim.fsw.misc[3] == 0.0
+    sim.fsw.p[0, 0] = np.nan
+    rec = sim.run(300)
+    assert sim.fsw.misc[3] == 1.0
+    assert np.isfinite(rec.x).all() and np.isfinite(rec.wheel_cmd).all()
+    assert np.isfinite(rec.dipole_cmd).all()
+    assert not rec.valid[0].any() and rec.valid[1].any()
+    err = rec.attitude_error_deg()
+    assert err[0] < 3.0 and err[-100:].max() < 2.0, (err[0], err[-100:].max())
