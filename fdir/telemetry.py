@@ -216,7 +216,7 @@ SCHEMAS = {
         "threshold": {"type": "number", "description": "the statistic's alarm threshold"},
         "features": {"type": "object", "additionalProperties": {"type": "number"},
                      "description": "the features the detector names (a learned bundle's "
-                                    "lof, savma)"},
+                                    "lof, lof_window, savma)"},
     }),
 }
 SCHEMAS["command/exclude"] = {

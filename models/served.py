@@ -34,7 +34,7 @@ from .frozen_reading import FrozenReading
 THRESHOLD = 0.5
 NEEDS = ("sensors", "actuators", "estimate")
 DEFAULT_PERSISTENCE = (1, 1)
-NAMED_FEATURES = {"lof": "lof", "regression_savma": "savma"}
+NAMED_FEATURES = {"lof": "lof", "lof_window": "lof_window", "regression_savma": "savma"}
 """Feature columns a served bundle reports with each decision (`features`), by column."""
 
 
