@@ -76,7 +76,8 @@ class FeatureSpec:
         object.__setattr__(self, "features", tuple(g for g in GROUPS if g in self.features))
         if "lof" in self.features and not self.lof_reference and self.lof_window is None:
             raise ValueError("a LOF without its reference needs a window (lof_window)")
-        if self.lof_window is not None and self.lof_window <= self.lof_k:
+        if "lof" in self.features and self.lof_window is not None and \
+                self.lof_window <= self.lof_k:
             raise ValueError(f"the LOF window ({self.lof_window}) must exceed its "
                              f"{self.lof_k} neighbours")
 

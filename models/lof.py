@@ -28,7 +28,9 @@ then gives the standardisation). The window is a ring buffer with its pairwise d
 each sample's k nearest others, kept from step to step by a compiled kernel (a new sample
 joins the neighbour lists it is nearer than; only the lists that held the evicted sample
 are searched again), so a step costs tens of microseconds; the batch `score` runs the same
-kernel row after row and equals the stream exactly.
+kernel row after row and equals the stream exactly. It equals scikit-learn's LOF on the same
+window except where distances tie exactly at the k-th neighbour (readings on a grid), where
+which of the tied samples is kept depends on the stream's history.
 """
 
 from __future__ import annotations

@@ -193,6 +193,9 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         raise TrainError(f"unknown detector {detector!r}; choose from {', '.join(DETECTORS)}")
     if isolator not in ISOLATORS:
         raise TrainError(f"unknown isolator {isolator!r}; choose from {', '.join(ISOLATORS)}")
+    if "lof" not in features and (lof_window is not None or not lof_reference):
+        raise TrainError("--lof-window and --lof-window-only are options of the lof feature: "
+                         "add lof to --features")
     try:
         spec = FeatureSpec(features=tuple(features), lof_window=lof_window,
                            lof_reference=lof_reference)

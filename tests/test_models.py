@@ -168,6 +168,7 @@ def test_lof_window_starts_afresh_where_a_reading_is_lost_or_back(passes):
     X, _ = features.table(nominal)
     for t in changes:
         assert (X[t:t + 11, 0] == 1.0).all()  # not more than k samples in the window yet
+        assert X[t + 11, 0] != 1.0  # and then a LOF again
     without = RollingLOF(k=10, window=40, reference=False).fit(
         np.vstack([np.hstack([p.magnetometer_T, p.sun_sensor, p.horizon_sensor])[~p.anomalous]
                    for p in training]))
@@ -498,6 +499,9 @@ def test_fdir_train_command(dataset, tmp_path):
                                             "--features", "lof,magic", *common)
     assert "needs a window" in fails("--dataset", str(dataset), "--detector", "svm",
                                      "--features", "lof,nis", "--lof-window-only", *common)
+    assert "options of the lof feature" in fails("--dataset", str(dataset), "--detector", "svm",
+                                                 "--features", "nis", "--lof-window", "50",
+                                                 *common)
     assert "must exceed its 20 neighbours" in fails("--dataset", str(dataset), "--detector",
                                                     "svm", "--features", "lof,nis",
                                                     "--lof-window", "20", *common)
