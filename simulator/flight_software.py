@@ -191,9 +191,10 @@ def _triad_frame(a, b):
 def _restart(s, fp, sample, b_o, sun_o, omega_o):
     """(x, P) of a filter started afresh, once its state has become NaN or infinite (an
     estimate tumbling faster than its model update can follow, with sensors excluded): the
-    attitude from TRIAD (simulator/triad.py) on the two most precise valid, not excluded
-    vectors of this sample, its uncertainty 3 sigma of the second as start_mid_pass takes
-    it; with fewer than two, nadir pointing, 90 deg uncertain. At rest in the orbit frame.
+    attitude from TRIAD (simulator/triad.py) on the most precise pair of valid, not excluded,
+    non-parallel vectors of this sample (magnetometer, horizon and sun sensor), its
+    uncertainty 3 sigma of the pair's second as start_mid_pass takes it; without such a
+    pair, nadir pointing, 90 deg uncertain. At rest in the orbit frame.
     Counted in misc[3]."""
     s.misc[3] += 1.0
     sigmas, vectors, references = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
@@ -209,14 +210,19 @@ def _restart(s, fp, sample, b_o, sun_o, omega_o):
             n += 1
     q = np.array([0.0, 0.0, 0.0, 1.0])
     half_angle = np.pi / 4.0
-    if n >= 2:
-        order = np.argsort(sigmas[:n])
-        v1, v2 = vectors[order[0]], vectors[order[1]]
-        r1, r2 = references[order[0]], references[order[1]]
-        if norm(np.cross(v1, v2)) >= 1e-6 * norm(v1) * norm(v2) and \
-                norm(np.cross(r1, r2)) >= 1e-6 * norm(r1) * norm(r2):
-            q = dcm_to_quat(_triad_frame(v1, v2) @ _triad_frame(r1, r2).T)
-            half_angle = max(3.0 * sigmas[order[1]], np.deg2rad(1.0)) / 2.0
+    order = np.argsort(sigmas[:n])
+    found = False
+    for a in range(n):  # the most precise pair that is not parallel
+        for b in range(a + 1, n):
+            if found:
+                break
+            v1, v2 = vectors[order[a]], vectors[order[b]]
+            r1, r2 = references[order[a]], references[order[b]]
+            if norm(np.cross(v1, v2)) >= 1e-6 * norm(v1) * norm(v2) and \
+                    norm(np.cross(r1, r2)) >= 1e-6 * norm(r1) * norm(r2):
+                q = dcm_to_quat(_triad_frame(v1, v2) @ _triad_frame(r1, r2).T)
+                half_angle = max(3.0 * sigmas[order[b]], np.deg2rad(1.0)) / 2.0
+                found = True
     x = np.empty(7)
     x[0:3] = mv(quat_to_dcm(q), np.array([0.0, -omega_o, 0.0]))
     x[3:7] = q
