@@ -387,3 +387,28 @@ def test_exclusion_commands_idempotent_leased_in_message_time_and_guarded():
         feed(20)
         assert fsw.excluded() == [] and estimator.events["leases_lapsed"] == 1
         estimator.close()
+
+
+def test_the_estimator_restarts_a_lost_filter_and_says_so(caplog):
+    """A filter whose estimate has become NaN is started again on the next sample, counted
+    and logged; no NaN reaches the estimate or the commands it publishes."""
+    from fdir.service.bus import InMemoryBus
+
+    scenario = from_dict({"satellite": {"id": "sat-l"}, "run": {"duration_s": 40}})
+    records = Simulation(scenario).run(40)
+    bus = InMemoryBus()
+    estimator = EstimatorService(bus, [scenario])
+    published = []
+    bus.subscribe(telemetry.all_satellites("estimate"), lambda k, m: published.append(m))
+    bus.subscribe(telemetry.all_satellites("actuators"), lambda k, m: published.append(m))
+    for i in range(40):
+        if i == 20:
+            estimator.fsw("sat-l").state.p[0, 0] = np.nan
+        bus.publish(telemetry.key("sat-l", "sensors"),
+                    step_messages(records, i, "sat-l", scenario.epoch)["sensors"])
+    assert estimator.processed == 40 and estimator.events["filter_restarts"] == 1
+    assert "sat-l: the filter's estimate was lost (not finite) at step 20" in caplog.text
+    for message in published:
+        assert telemetry.decode("estimate" if "quaternion" in message else "actuators",
+                                telemetry.encode(message))  # encode refuses NaN
+    estimator.close()
