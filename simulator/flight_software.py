@@ -24,6 +24,7 @@ from .control import (momentum_dumping_dipole, orbit_rate_in_body, quaternion_fe
 from .ekf import predict, vector_update
 from .frames import dcm_to_quat, quat_to_dcm
 from .spacecraft import HORIZON_SENSOR, MAGNETOMETER, STAR_TRACKER, SUN_SENSOR
+from .triad import parallel, triad_matrix
 
 # Layout of one telemetry sample (the plant's sensor outputs), see plant.sense.
 MAG, MAG_OK, SUN, SUN_OK, HOR, HOR_OK, WHEEL, STAR, STAR_OK = (
@@ -176,27 +177,12 @@ def _estimate(s, fp, sample, ref, out):
 
 
 @njit
-def _triad_frame(a, b):
-    t1 = a / norm(a)
-    t2 = np.cross(a, b)
-    t2 = t2 / norm(t2)
-    t3 = np.cross(t1, t2)
-    frame = np.empty((3, 3))
-    for i in range(3):
-        frame[i, 0], frame[i, 1], frame[i, 2] = t1[i], t2[i], t3[i]
-    return frame
-
-
-@njit
-def _restart(s, fp, sample, b_o, sun_o, omega_o):
-    """(x, P) of a filter started afresh, once its state has become NaN or infinite (an
-    estimate tumbling faster than its model update can follow, with sensors excluded): the
-    attitude from TRIAD (simulator/triad.py) on the most precise pair of valid, not excluded,
-    non-parallel vectors of this sample (magnetometer, horizon and sun sensor), its
-    uncertainty 3 sigma of the pair's second as start_mid_pass takes it; without such a
-    pair, nadir pointing, 90 deg uncertain. At rest in the orbit frame.
-    Counted in misc[3]."""
-    s.misc[3] += 1.0
+def triad_start(s, fp, sample, b_o, sun_o, omega_o):
+    """(found, x, P) of a filter started on this sample: the attitude from TRIAD
+    (simulator/triad.py) on the most precise pair of valid, not excluded, non-parallel
+    vectors (magnetometer, horizon and sun sensor), uncertain by 3 sigma of the pair's second
+    (at least 1 deg); without such a pair (found False) nadir pointing, 90 deg uncertain. At
+    rest in the orbit frame. `b_o`, `sun_o`: the field and the sun in orbit axes."""
     sigmas, vectors, references = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
     vectors[0], vectors[1], vectors[2] = sample[MAG], sample[HOR], sample[SUN]
     references[0], references[1], references[2] = b_o, NADIR_O, sun_o
@@ -218,9 +204,8 @@ def _restart(s, fp, sample, b_o, sun_o, omega_o):
                 break
             v1, v2 = vectors[order[a]], vectors[order[b]]
             r1, r2 = references[order[a]], references[order[b]]
-            if norm(np.cross(v1, v2)) >= 1e-6 * norm(v1) * norm(v2) and \
-                    norm(np.cross(r1, r2)) >= 1e-6 * norm(r1) * norm(r2):
-                q = dcm_to_quat(_triad_frame(v1, v2) @ _triad_frame(r1, r2).T)
+            if not (parallel(v1, v2) or parallel(r1, r2)):
+                q = dcm_to_quat(triad_matrix(v1, v2, r1, r2))
                 half_angle = max(3.0 * sigmas[order[b]], np.deg2rad(1.0)) / 2.0
                 found = True
     x = np.empty(7)
@@ -231,6 +216,16 @@ def _restart(s, fp, sample, b_o, sun_o, omega_o):
         p[i, i] = fp.initial_rate_sigma ** 2
     for i in range(3, 7):
         p[i, i] = half_angle ** 2
+    return found, x, p
+
+
+@njit
+def _restart(s, fp, sample, b_o, sun_o, omega_o):
+    """(x, P) of a filter started afresh (`triad_start`) once its state has become NaN or
+    infinite (an estimate tumbling faster than its model update can follow, with sensors
+    excluded); counted in misc[3]."""
+    s.misc[3] += 1.0
+    _, x, p = triad_start(s, fp, sample, b_o, sun_o, omega_o)
     return x, p
 
 

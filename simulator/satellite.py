@@ -11,17 +11,16 @@ import numpy as np
 from . import anomalies
 from . import environment as env
 from ._jit import bind
-from .flight_software import (HOR, HOR_OK, MAG, MAG_OK, SAMPLE_SIZE, STAR_OK, SUN, SUN_OK,
-                              FswParams, FswState, context_buffered_step, context_step,
-                              fsw_context, fsw_replay_step, load_state, new_output, new_ring,
-                              new_state, save_state)
+from .flight_software import (HOR_OK, MAG_OK, SAMPLE_SIZE, STAR_OK, SUN_OK, FswParams,
+                              FswState, context_buffered_step, context_step, fsw_context,
+                              fsw_replay_step, load_state, new_output, new_ring, new_state,
+                              save_state, triad_start)
 from .frames import dcm_to_quat, quat_to_dcm, sensor_basis
 from .horizon_sensor import pixel_angles
 from .plant import (NOISE_WIDTH, READ_DIPOLE, READ_H, READ_Q, READ_Q_ECI, READ_SAMPLE, READ_W,
                     SensorParams, actuate, initial_state, observe, plant_context)
 from .scenario import Scenario
 from .spacecraft import SENSORS, STAR_TRACKER
-from .triad import triad
 
 STAR_REFERENCE_ECI = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
@@ -210,7 +209,6 @@ class FlightSoftware:
             wheel_inertia=float(sc.wheel_inertia_kg_m2), star_ref_eci=STAR_REFERENCE_ECI,
             initial_rate_sigma=float(est.initial_rate_sigma_rad_s),
         )
-        self._initial_rate_sigma = float(est.initial_rate_sigma_rad_s)
         # initial estimate: off by [initial] attitude_error_deg about a random axis from the
         # nadir attitude, rate assumed at rest in the orbit frame
         rng = np.random.default_rng([int(scenario.run.seed), 2**31 - 2])
@@ -218,7 +216,7 @@ class FlightSoftware:
         q_hat = np.concatenate([np.sin(angle / 2) * _random_axis(rng), [np.cos(angle / 2)]])
         omega_o = self.env.row(0)[env.OMEGA_O]
         w_hat = quat_to_dcm(q_hat) @ np.array([0.0, -omega_o, 0.0])
-        p0 = np.diag([self._initial_rate_sigma**2] * 3 + [(angle / 2) ** 2 + 1e-6] * 4)
+        p0 = np.diag([self.params.initial_rate_sigma**2] * 3 + [(angle / 2) ** 2 + 1e-6] * 4)
         self.state: FswState = new_state(np.concatenate([w_hat, q_hat]), p0)
         self.out = new_output()
         self.k = 0
@@ -260,30 +258,18 @@ class FlightSoftware:
 
     def start_mid_pass(self, k: int, sample: np.ndarray) -> bool:
         """Before a first sample that is not the pass's first (a restarted or late estimator):
-        the scenario's initial estimate is for step 0, so start from TRIAD on the two most
-        precise valid vectors of this sample instead. False if it has fewer than two."""
+        the scenario's initial estimate is for step 0, so start from TRIAD on this sample
+        instead (flight_software.triad_start, as a lost filter starts again). False, and the
+        estimate left as it is, without two usable non-parallel vectors."""
         row = self.env.row(k)
         a_io = row[env.A_IO].reshape(3, 3)
-        b_o = a_io @ row[env.B]
-        candidates = []
-        for index, (vec, ok, ref) in enumerate((
-                (sample[MAG], MAG_OK, b_o), (sample[HOR], HOR_OK, np.array([0.0, 0.0, 1.0])),
-                (sample[SUN], SUN_OK, a_io @ row[env.SUN]))):
-            if sample[ok] != 0.0:
-                candidates.append((self.params.sensor_sigma[index], vec, ref))
-        if len(candidates) < 2:
-            return False
-        (sigma1, v1, r1), (sigma2, v2, r2) = sorted(candidates, key=lambda c: c[0])[:2]
-        try:
-            a = triad(v1, v2, r1, r2)
-        except ValueError:
-            return False
-        q = dcm_to_quat(a)
-        half_angle = max(3.0 * sigma2, np.deg2rad(1.0)) / 2.0
-        self.state.x[0:3] = a @ np.array([0.0, -row[env.OMEGA_O], 0.0])
-        self.state.x[3:7] = q
-        self.state.p[...] = np.diag([self._initial_rate_sigma**2] * 3 + [half_angle**2] * 4)
-        return True
+        found, x, p = triad_start(self.state, self.params, np.asarray(sample, dtype=float),
+                                  a_io @ row[env.B], a_io @ row[env.SUN],
+                                  float(row[env.OMEGA_O]))
+        if found:
+            self.state.x[:] = x
+            self.state.p[...] = p
+        return found
 
     def any_excluded(self) -> bool:
         return self.state.excluded.tobytes() != _NONE_EXCLUDED
