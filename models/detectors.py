@@ -45,6 +45,7 @@ import numpy as np
 from fdir.telemetry import SENSORS
 
 from .baseline import InnovationChiSquare
+from .features import lof_column
 from .onnx_export import OnnxModel, to_onnx
 
 
@@ -562,7 +563,7 @@ class LOFDetector(Detector):
     def fit(self, X, y=None, feature_names=None):
         X = _matrix(X)
         self.feature_names_ = self._columns(feature_names, X.shape[1])
-        column = self.column or ("lof" if "lof" in self.feature_names_ else "lof_window")
+        column = self.column or lof_column(self.feature_names_)
         if column not in self.feature_names_:
             wanted = repr(column) if self.column else "'lof' or 'lof_window'"
             raise ValueError(f"the LOF detector needs the feature column {wanted} "

@@ -124,6 +124,12 @@ def _lof_inputs(magnetometer_T, sun_sensor, horizon_sensor) -> np.ndarray:
     return np.hstack([magnetometer_T, sun_sensor, horizon_sensor])
 
 
+def lof_column(names) -> str:
+    """The LOF column a table of these column names carries: `lof` (against the reference)
+    where it has one, else `lof_window`."""
+    return "lof" if "lof" in names else "lof_window"
+
+
 def _lof_columns(scores) -> np.ndarray:
     """The `lof` and/or `lof_window` columns (T, c) from RollingLOF.score, the window's NaN
     before it fills given as 1 (nominal); the reference's LOF is never NaN."""

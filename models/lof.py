@@ -35,6 +35,8 @@ which of the tied samples is kept depends on the stream's history.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from fdir.simulator._jit import bind, njit
@@ -180,6 +182,14 @@ def _distances(points: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", diff, diff))
 
 
+@functools.cache
+def _bound_step():
+    """`_window_step` compiled once for its argument types, which are the same for every
+    window (binding it took about 0.2 ms, at every reset)."""
+    return bind(_window_step, np.zeros((2, 1)), np.zeros((2, 2)), 0, 0, np.zeros(1), 1, False,
+                np.zeros(2), np.zeros((2, 1), dtype=np.int64), np.zeros((2, 1)))
+
+
 class _Window:
     """The last `length` standardised samples, their pairwise distances and the kernel's work
     arrays; `push` scores a sample against them (NaN until they are more than k) and keeps it
@@ -194,11 +204,9 @@ class _Window:
         self.neighbour_distance = np.empty((length, k))
         self.count = self.next = 0
         self.ready = False
-        self._step = bind(_window_step, self.ring, self.pairwise, 0, 0, np.zeros(dimension), k,
-                          False, self.k_distance, self.neighbours, self.neighbour_distance)
 
     def push(self, z: np.ndarray) -> float:
-        own, self.ready = self._step(self.ring, self.pairwise, self.count, self.next, z,
+        own, self.ready = _bound_step()(self.ring, self.pairwise, self.count, self.next, z,
                                      self.k, self.ready, self.k_distance, self.neighbours,
                                      self.neighbour_distance)
         self.next = (self.next + 1) % self.length
@@ -249,14 +257,17 @@ class RollingLOF:
             self.reference_ = (X - self.mean_) / self.scale_
             self.k_distance_, self.lrd_ = _density(*_knn(self.reference_, self.reference_,
                                                          self.k, exclude_self=True))
-        self.reset()
+        self._prepare()
         return self
+
+    def _prepare(self):
+        if self.reference:
+            self._reference_sq = np.einsum("ij,ij->i", self.reference_, self.reference_)
+        self.reset()
 
     def reset(self):
         """Forget the rolling window (a new pass, a gap in the stream, a sensor's reading
         lost or back)."""
-        if self.reference:
-            self._reference_sq = np.einsum("ij,ij->i", self.reference_, self.reference_)
         if self.window is not None:
             self._window = _Window(self.window, len(self.mean_), self.k)
 
@@ -328,5 +339,5 @@ class RollingLOF:
         if not fits:
             raise ValueError("LOF arrays do not fit together (reference n x d, mean and scale "
                              "d, k_distance and lrd n, n > k)")
-        model.reset()
+        model._prepare()
         return model

@@ -3,7 +3,7 @@ thesis quotes, figures, tables of numbers and facts (service/experiment_text.py)
 
 from __future__ import annotations
 
-from .experiment_text import fmt
+from .experiment_text import fmt, lof_windowed
 
 
 def _features_text(cfg: dict) -> str:
@@ -58,8 +58,7 @@ def _features(r: dict) -> list[str]:
                  "on the training passes' other epochs, scored this pass's nominal samples far "
                  "above 1 and sent the supervised detectors' false alarms up (docs/"
                  "performance.md, bench/lof_epochs.py)."
-                 if any(p.get("lof_column") == "lof_window" for p in s["passes"].values())
-                 else ""), ""]
+                 if lof_windowed(r) else ""), ""]
     for title, p in s["passes"].items():
         lines += [f"![{title}]({p['png']})", ""]
     return lines + _facts(s)

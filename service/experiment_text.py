@@ -279,15 +279,19 @@ def difference(thesis, ours, rule: str):
             "ratio": ours / thesis if thesis else None}
 
 
+def lof_windowed(results: dict) -> bool:
+    """Whether the report's LOF is against the satellite's own window (`lof_window`)."""
+    return any(p.get("lof_column") == "lof_window"
+               for p in results["features"]["passes"].values())
+
+
 def _claims(results: dict, facts: Facts, names) -> list:
     out = []
     f, r, d = "/features/passes", "/recovery", "/detection/rows"
     ekf = ("this simulator's EKF has the corrections the thesis's equations need (process "
            "noise in the prediction, the Joseph form with its transpose, a proper RK4), which "
            "keeps its estimate far closer than the thesis's")
-    windowed = any(p.get("lof_column") == "lof_window"
-                   for p in results["features"]["passes"].values())
-    if windowed:
+    if lof_windowed(results):
         lof_size = ("the LOF scores each sample against the satellite's own last samples, not "
                     "against a reference: once an anomaly lasts, its samples are each other's "
                     "neighbours, and a slow one such as the dipole never stands out",

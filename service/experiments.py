@@ -310,6 +310,7 @@ def _features_section(features_data: Path, models: Path, out_dir: Path, cfg: Con
     import numpy as np
 
     from fdir.models import bundle as bundles
+    from fdir.models.features import lof_column
 
     from .passes import read_dataset
 
@@ -318,7 +319,7 @@ def _features_section(features_data: Path, models: Path, out_dir: Path, cfg: Con
     for p in read_dataset(features_data):
         title = FEATURE_TITLES[Path(p.scenario).stem]
         X, names = fitted.table(p)
-        column = "lof" if "lof" in names else "lof_window"
+        column = lof_column(names)
         lof, savma = X[:, names.index(column)], X[:, names.index("regression_savma")]
         active = p.anomalous
         png = f"features-{Path(p.scenario).stem.replace('_', '-')}.png"
