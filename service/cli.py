@@ -1110,10 +1110,10 @@ def build_parser() -> argparse.ArgumentParser:
     experiments.add_argument("--learned-orbits", type=_POSITIVE_FLOAT, default=5.0,
                              help="length of the passes with a learned model or the "
                                   "degraded oracle in the loop in orbits (> 0)")
-    experiments.add_argument("--seeds", type=_POSITIVE_INT, default=2,
+    experiments.add_argument("--seeds", type=_POSITIVE_INT, default=3,
                              help="seeds of each training scenario (the largest "
                                   "validates; with 1 the training passes calibrate too)")
-    experiments.add_argument("--train-orbits", type=_POSITIVE_FLOAT, default=1.0,
+    experiments.add_argument("--train-orbits", type=_POSITIVE_FLOAT, default=2.0,
                              help="length of each training pass in orbits (> 0)")
     experiments.add_argument("--timing-samples", type=_POSITIVE_INT, default=1000,
                              help="rows each model's per-sample prediction time is measured "

@@ -75,8 +75,8 @@ PERSISTENCE = (3, 5)
 class Config:
     orbits: float = 30.0
     learned_orbits: float = 5.0
-    seeds: int = 2
-    train_orbits: float = 1.0
+    seeds: int = 3
+    train_orbits: float = 2.0
     features_orbits: float = 2.0
     timing_samples: int = 1000
 
