@@ -6,6 +6,7 @@ opens the files as they are. Any MCAP file reads the same whatever its chunks' c
 from __future__ import annotations
 
 import logging
+import os
 import struct
 import threading
 from datetime import datetime
@@ -18,7 +19,8 @@ from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Schema
-from mcap.stream_reader import StreamReader, get_chunk_data_stream
+from mcap.stream_reader import get_chunk_data_stream
+from mcap.writer import MCAP0_MAGIC as MAGIC
 
 from fdir import telemetry
 
@@ -304,41 +306,81 @@ def _in_log_time_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_PARSED = {Opcode.CHUNK: Chunk, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
+           Opcode.MESSAGE: Message, Opcode.FOOTER: None}
+"""The records the file-order reader parses; every other record (message and chunk indexes,
+statistics, attachments, metadata) is skipped over unread."""
+
+
+class _Truncated(EOFError):
+    """The file ends inside a record, or without a footer."""
+
+
+def _record(stream, size: int) -> tuple[int, bytes | None]:
+    """The next record's opcode and, for a record in _PARSED, its body; others are seeked
+    past (a pass's message indexes are two integers a message, which the mcap library's
+    StreamReader parses one at a time: half its reading time)."""
+    head = stream.read(_RECORD_HEAD.size)
+    if len(head) < _RECORD_HEAD.size:
+        raise _Truncated("no footer: the file ends between records")
+    opcode, length = _RECORD_HEAD.unpack(head)
+    if opcode not in _PARSED:
+        if stream.seek(length, 1) > size:
+            raise _Truncated(f"the file ends inside a record (opcode {opcode:#x})")
+        return opcode, None
+    body = stream.read(length)
+    if len(body) < length:
+        raise _Truncated(f"the file ends inside a record (opcode {opcode:#x})")
+    return opcode, body
 
 
 def _in_file_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
-    """read_messages in the file's order: the records read front to back, each chunk's
-    message records cut out with struct rather than one record object each (the mcap
-    library's way, about half the time a dataset pass takes to read)."""
+    """read_messages in the file's order: the records read front to back, the indexes
+    skipped, each chunk's message records cut out with struct rather than one record object
+    each (the mcap library's way, about half the time a dataset pass takes to read)."""
     schemas, channels = {}, {}
-
-    def take(record):
+    size = os.fstat(stream.fileno()).st_size
+    if stream.read(len(MAGIC)) != MAGIC:
+        raise McapError("not an MCAP file: no MCAP magic at its start")
+    while True:
+        opcode, body = _record(stream, size)
+        if opcode == Opcode.FOOTER:
+            if stream.read(len(MAGIC)) != MAGIC:
+                raise _Truncated("no MCAP magic after the footer")
+            return
+        if body is None:
+            continue
+        record = _PARSED[opcode].read(ReadDataStream(BytesIO(body)), *(
+            (len(body),) if opcode == Opcode.MESSAGE else ()))
         if isinstance(record, Schema):
             schemas[record.id] = record.name
         elif isinstance(record, Channel):
             channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-
-    for record in StreamReader(stream, emit_chunks=True).records:
-        if isinstance(record, Chunk):
-            data_stream, end = get_chunk_data_stream(record)
-            data = data_stream.read(end)
-            offset = 0
-            while offset < end:
-                opcode, length = _RECORD_HEAD.unpack_from(data, offset)
-                body = offset + _RECORD_HEAD.size
-                offset = body + length
-                if opcode == Opcode.MESSAGE:
-                    channel, _, log_time, _ = _MESSAGE_HEAD.unpack_from(data, body)
-                    topic, schema = channels[channel]
-                    yield topic, schema, data[body + _MESSAGE_HEAD.size:offset], log_time
-                elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
-                    record_stream = ReadDataStream(BytesIO(data[body:offset]))
-                    take((Schema if opcode == Opcode.SCHEMA else Channel).read(record_stream))
         elif isinstance(record, Message):
             topic, schema = channels[record.channel_id]
             yield topic, schema, record.data, record.log_time
         else:
-            take(record)
+            yield from _chunk_messages(record, schemas, channels)
+
+
+def _chunk_messages(chunk: Chunk, schemas: dict, channels: dict):
+    data_stream, end = get_chunk_data_stream(chunk)
+    data = data_stream.read(end)
+    offset = 0
+    while offset < end:
+        opcode, length = _RECORD_HEAD.unpack_from(data, offset)
+        body = offset + _RECORD_HEAD.size
+        offset = body + length
+        if opcode == Opcode.MESSAGE:
+            channel, _, log_time, _ = _MESSAGE_HEAD.unpack_from(data, body)
+            topic, schema = channels[channel]
+            yield topic, schema, data[body + _MESSAGE_HEAD.size:offset], log_time
+        elif opcode == Opcode.SCHEMA:
+            record = Schema.read(ReadDataStream(BytesIO(data[body:offset])))
+            schemas[record.id] = record.name
+        elif opcode == Opcode.CHANNEL:
+            record = Channel.read(ReadDataStream(BytesIO(data[body:offset])))
+            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
 
 
 def scan(path: str | Path) -> dict[str, int]:

@@ -16,8 +16,10 @@ and covariance, where a batch run writes zeros.
 
 from __future__ import annotations
 
+import gc
 import json
 import multiprocessing
+from contextlib import contextmanager
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -115,64 +117,118 @@ def _load_index(dataset_dir: Path) -> dict:
     return index
 
 
-def _step_key(kind: str, message: dict) -> tuple[str, int]:
+def _step_keys(kind: str, messages: list) -> list[tuple[str, int]]:
     if kind in ("sensors", "truth"):
-        return message["session"], message["sequence"]
-    return message["source"]["session"], message["source"]["sequence"]
+        return [(m["session"], m["sequence"]) for m in messages]
+    return [(m["source"]["session"], m["source"]["sequence"]) for m in messages]
+
+
+def _payloads(path: Path) -> tuple[dict[str, list[bytes]], str | None]:
+    """The payloads of each kind read_pass joins, in the file's order, and the satellite."""
+    payloads: dict[str, list[bytes]] = {kind: [] for kind in JOINED}
+    kinds: dict[str, str | None] = {}  # topic -> kind, parsed once a topic
+    satellite = None
+    # rows are keyed by sample, so the file's order will do; a pass cut short is refused
+    # (not partial), not trained on in part: its whole chunks are whole steps
+    for topic, _, payload, _ in read_messages(path, log_time_order=False, partial=False):
+        if topic not in kinds:
+            parsed = parse_key(topic)
+            kinds[topic] = parsed[1] if parsed and parsed[1] in payloads else None
+            if kinds[topic] is not None:
+                satellite = satellite or parsed[0]
+        if kinds[topic] is not None:
+            payloads[kinds[topic]].append(payload)
+    return payloads, satellite
+
+
+JOINED = ("sensors", "actuators", "estimate", "truth")
+
+
+def _joined(path: Path, payloads: dict[str, list[bytes]]) -> tuple[list, dict[str, list]]:
+    """The sensor samples' keys in sequence order and each kind's messages in that order."""
+    messages, keys = {}, {}
+    for kind, raw in payloads.items():
+        # one JSON array a kind: a call a message costs more than the parse of these
+        messages[kind] = orjson.loads(b"[" + b",".join(raw) + b"]")
+        keys[kind] = _step_keys(kind, messages[kind])
+    steps = sorted(dict.fromkeys(keys["sensors"]), key=lambda key: key[1])
+    if not steps:
+        raise PassError(f"{path}: no sensors messages")
+    out = {}
+    for kind in JOINED:
+        if keys[kind] == steps:  # a pass as the dataset writer writes it: one message a step
+            out[kind] = messages[kind]
+            continue
+        by_key = dict(zip(keys[kind], messages[kind]))  # the last of a repeated key
+        missing = [k for k in steps if k not in by_key]
+        if missing:
+            raise PassError(f"{path}: {len(missing)} of {len(steps)} steps have no {kind} "
+                            f"message (first: sequence {missing[0][1]})")
+        out[kind] = [by_key[k] for k in steps]
+    return steps, out
+
+
+def _innovations(estimates: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals (T, 4, 3), covariances (T, 4, 3, 3) and flags (T, 3, 4): innovation
+    valid, applied, excluded; NaN and False for a sensor the message leaves out."""
+    n = len(estimates)
+    residual = np.full((n, N_SENSORS, 3), np.nan)
+    covariance = np.full((n, N_SENSORS, 3, 3), np.nan)
+    flags = np.zeros((n, 3, N_SENSORS), dtype=bool)
+    for j, name in enumerate(SENSORS):
+        entries = [m["innovations"].get(name) for m in estimates]
+        rows = [i for i, e in enumerate(entries) if e is not None]
+        if rows:
+            present = [entries[i] for i in rows]
+            residual[rows, j] = [e["residual"] for e in present]
+            covariance[rows, j] = [e["covariance"] for e in present]
+            flags[rows, 0, j] = [e["valid"] for e in present]
+            flags[rows, 1, j] = [e["applied"] for e in present]
+        flags[:, 2, j] = [name in m["excluded"] for m in estimates]
+    return residual, covariance, flags
 
 
 def read_pass(path: str | Path, entry: dict | None = None) -> Pass:
     """One pass file; `entry` is its index.json entry (scenario, seed, epoch, anomalies)."""
     path = Path(path)
-    entry = entry or {}
-    by_kind: dict[str, dict] = {"sensors": {}, "actuators": {}, "estimate": {}, "truth": {}}
-    satellite = None
+    with _collection_paused():
+        return _read_pass(path, entry or {})
+
+
+@contextmanager
+def _collection_paused():
+    """The cyclic garbage collector off while a pass is parsed: the parse makes hundreds of
+    thousands of containers, none of them in a cycle, and the collections they set off are
+    half the time of the parse."""
+    enabled = gc.isenabled()
+    gc.disable()
     try:
-        # rows are keyed by sample, so the file's order will do; a pass cut short is
-        # refused (not partial), not trained on in part: its whole chunks are whole steps
-        for topic, _, payload, _ in read_messages(path, log_time_order=False, partial=False):
-            parsed = parse_key(topic)
-            if parsed is None or parsed[1] not in by_kind:
-                continue
-            satellite = satellite or parsed[0]
-            message = orjson.loads(payload)
-            by_kind[parsed[1]][_step_key(parsed[1], message)] = message
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _read_pass(path: Path, entry: dict) -> Pass:
+    try:
+        payloads, satellite = _payloads(path)
+        steps, joined = _joined(path, payloads)
     except (OSError, ValueError, McapError) as exc:
+        if isinstance(exc, PassError):
+            raise
         raise PassError(f"{path}: cannot read the MCAP file ({exc})") from None
-    steps = sorted(by_kind["sensors"], key=lambda key: key[1])
-    if not steps:
-        raise PassError(f"{path}: no sensors messages")
-    for kind, messages in by_kind.items():
-        missing = [k for k in steps if k not in messages]
-        if missing:
-            raise PassError(f"{path}: {len(missing)} of {len(steps)} steps have no {kind} "
-                            f"message (first: sequence {missing[0][1]})")
-    sensors = [by_kind["sensors"][k] for k in steps]
-    actuators = [by_kind["actuators"][k] for k in steps]
-    estimates = [by_kind["estimate"][k] for k in steps]
-    truths = [by_kind["truth"][k] for k in steps]
+    sensors, actuators = joined["sensors"], joined["actuators"]
+    estimates, truths = joined["estimate"], joined["truth"]
     n = len(steps)
 
+    valid = np.array([(m["magnetometer_valid"], m["horizon_sensor_valid"],
+                       m["sun_sensor_valid"], len(m["star_tracker"]) == 2) for m in sensors],
+                     dtype=bool).reshape(n, N_SENSORS)
     star = np.zeros((n, 2, 3))
-    valid = np.zeros((n, N_SENSORS), dtype=bool)
-    for i, m in enumerate(sensors):
-        valid[i] = (m["magnetometer_valid"], m["horizon_sensor_valid"], m["sun_sensor_valid"],
-                    len(m["star_tracker"]) == 2)
-        if valid[i, 3]:
-            star[i] = m["star_tracker"]
-
-    residual = np.full((n, N_SENSORS, 3), np.nan)
-    covariance = np.full((n, N_SENSORS, 3, 3), np.nan)
-    flags = np.zeros((n, 3, N_SENSORS), dtype=bool)  # innovation valid, applied, excluded
-    for i, m in enumerate(estimates):
-        for j, name in enumerate(SENSORS):
-            entry_j = m["innovations"].get(name)
-            if entry_j is not None:
-                residual[i, j] = entry_j["residual"]
-                covariance[i, j] = entry_j["covariance"]
-                flags[i, 0, j] = entry_j["valid"]
-                flags[i, 1, j] = entry_j["applied"]
-            flags[i, 2, j] = name in m["excluded"]
+    tracked = np.flatnonzero(valid[:, 3])
+    if tracked.size:
+        star[tracked] = [sensors[i]["star_tracker"] for i in tracked]
+    residual, covariance, flags = _innovations(estimates)
 
     labels = [(a["kind"], tuple(a["affects"])) for a in entry.get("anomalies", [])]
     for m in truths:
