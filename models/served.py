@@ -186,15 +186,21 @@ def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray,
     isolator_implicated = np.zeros((len(X), len(SENSORS)), dtype=bool)
     if len(rows):
         isolator_scores[rows], isolator_implicated[rows] = bundle.isolator.assess(X[rows])
-    names = np.array(SENSORS)
     if frozen is None:
         frozen = np.zeros((len(X), len(SENSORS)), dtype=bool)
+    # a row of flags as the sensors' names, looked up by the row's bits: a numpy index a
+    # row would cost more than the rest of the step
+    named = [[s for j, s in enumerate(SENSORS) if code >> j & 1]
+             for code in range(1 << len(SENSORS))]
+    bits = 1 << np.arange(len(SENSORS))
+    tested_codes, frozen_codes = (np.asarray(a, bool) @ bits for a in (tested, frozen))
+    isolated_codes = isolator_implicated @ bits
     decisions = []
-    for i in range(len(X)):
-        tested_i, frozen_i = names[tested[i]].tolist(), names[frozen[i]].tolist()
+    for i, (tested_i, frozen_i) in enumerate(zip(tested_codes.tolist(), frozen_codes.tolist())):
+        tested_i, frozen_i = named[tested_i], named[frozen_i]
         if on[i]:
             decisions.append(decision(tested_i, (*implicated_by_detector[i], *frozen_i),
-                                      isolator_scores[i], names[isolator_implicated[i]].tolist()))
+                                      isolator_scores[i], named[int(isolated_codes[i])]))
         elif frozen_i:
             decisions.append(decision(tested_i, frozen_i, isolator_scores[i]))
         else:

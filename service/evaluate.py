@@ -130,11 +130,21 @@ def _progress(progress, i: int):
         progress(_PROGRESS_STEPS)
 
 
-def _alert(out: Outputs, i: int, machine: AlertMachine, decision) -> None:
+_NO_SENSOR = (False,) * len(SENSORS)
+
+
+def _alert(machine: AlertMachine, decision) -> tuple[bool, tuple, tuple]:
+    """The machine after one step's decision: (an alert open, the sensors with an open alert,
+    the sensors the decision implicates), as Outputs' rows."""
     machine.step(decision)
-    out.alarms[i] = bool(machine.open)
-    out.implicated[i] = [s in machine.open for s in SENSORS]
-    out.isolated[i] = [s in (decision.implicated or (decision.isolated,)) for s in SENSORS]
+    named = decision.implicated or (decision.isolated,)
+    return (bool(machine.open),
+            tuple(s in machine.open for s in SENSORS) if machine.open else _NO_SENSOR,
+            tuple(s in named for s in SENSORS) if named != (None,) else _NO_SENSOR)
+
+
+def _put(out: Outputs, i: int, row: tuple[bool, tuple, tuple]) -> None:
+    out.alarms[i], out.implicated[i], out.isolated[i] = row
 
 
 def _stream(detector, p: Pass, messages, progress, verdict) -> Outputs:
@@ -149,7 +159,7 @@ def _stream(detector, p: Pass, messages, progress, verdict) -> Outputs:
         started = clock()
         decision = detector.update({"sensors": sensors, "actuators": actuators,
                                     "estimate": estimate} if joined else estimate)
-        _alert(out, i, machine, decision)
+        _put(out, i, _alert(machine, decision))
         out.elapsed_s += clock() - started
         out.score[i], out.verdicts[i] = verdict(decision)
         _progress(progress, i)
@@ -175,8 +185,8 @@ def table_bundle(loaded: bundles.Bundle, p: Pass) -> Outputs:
                                                            frozen_table(loaded.card, p))
     machine = AlertMachine(f"{loaded.name}@{loaded.version}", lambda sensor: sensor,
                            AlertPolicy())
-    for i, decision in enumerate(decisions):
-        _alert(out, i, machine, decision)
+    alarms, implicated, isolated = zip(*[_alert(machine, d) for d in decisions])
+    out.alarms[:], out.implicated[:], out.isolated[:] = alarms, implicated, isolated
     out.elapsed_s = time.perf_counter() - started
     return out
 

@@ -15,7 +15,7 @@ from sklearn.neighbors import LocalOutlierFactor
 
 from fdir.models.baseline import InnovationChiSquare
 from fdir.models.lof import RollingLOF
-from fdir.models.nis import SensorNIS
+from fdir.models.nis import SensorNIS, nis_rows
 from fdir.models.regression_innovation import RegressionInnovation, control_torque_nm
 from fdir.service.dataset import PassPlan, run_pass
 from fdir.service.mcap_io import McapRecorder, read_messages
@@ -330,7 +330,8 @@ def test_nis_streaming_from_messages_equals_batch_from_the_reader(dataset, passe
     stream_nis = np.array([s[0] for s in streamed])
     assert np.array_equal(np.isnan(stream_nis), np.isnan(nis))
     assert np.array_equal(np.isnan(nis), ~reflection.innovation_valid)
-    assert np.abs(np.nan_to_num(stream_nis) - np.nan_to_num(nis)).max() < 1e-9
+    # the table's NIS is the stream's to the bit: training and serving see the same values
+    assert np.array_equal(stream_nis, nis, equal_nan=True)
     assert np.array_equal(np.array([s[1] for s in streamed]), applied)
     # the closed form against a linear solve, where there is a reading
     t, j = np.nonzero(reflection.innovation_valid)
@@ -341,6 +342,18 @@ def test_nis_streaming_from_messages_equals_batch_from_the_reader(dataset, passe
     decision = InnovationChiSquare().update(estimates[int(reflection.sequence[2000])])
     for sensor, value in decision.statistic.items():
         assert value == nis[2000, SENSORS.index(sensor)]
+
+
+def test_nis_rows_is_the_scalar_form_to_the_bit_where_s_is_not_positive_definite():
+    rng = np.random.default_rng(3)
+    residual, covariance = rng.normal(size=(500, 3)), rng.normal(size=(500, 3, 3))
+    covariance[0], covariance[1], covariance[2] = 0.0, np.nan, -np.eye(3)
+    scalar = [InnovationChiSquare.nis(e.tolist(), S.tolist())
+              for e, S in zip(residual, covariance)]
+    rows = nis_rows(residual, covariance)
+    assert np.array_equal(rows, scalar, equal_nan=True)
+    assert rows[0] == rows[2] == np.inf and np.isnan(rows[1])
+    assert np.isinf(rows).sum() > 100  # random matrices: many not positive definite
 
 
 # --- windowed innovation tests ----------------------------------------------------------------
