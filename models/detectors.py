@@ -387,9 +387,19 @@ class RandomForestDetector(RandomForestEstimator, _ProbabilityDetector):
 
 
 class SVMDetector(SVMEstimator, _SklearnDetector):
-    """Score: the SVM's decision function; anomalous above 0."""
+    """Score: the SVM's decision function; anomalous above 0. Trained on up to 12 000 rows
+    (the isolator's SVM on 3 000): on the report's training set (8 scenarios, seeds 1-2 of 2
+    orbits trained, seed 3 validated), 3 000 rows, one in 60, gave a validation event-wise
+    F0.5 of 0.63 once calibrated and 12 000 rows 0.85, at about three times the prediction
+    cost (1 677 support vectors against 516)."""
 
     supervised = True
+
+    def __init__(self, C: float = 10.0, kernel: str = "rbf", gamma: str | float = "scale",
+                 class_weight: str | None = "balanced", max_samples: int | None = 12000,
+                 compress: str | None = "signed-log"):
+        super().__init__(C=C, kernel=kernel, gamma=gamma, class_weight=class_weight,
+                         max_samples=max_samples, compress=compress)
 
     def _fit_rows(self, X, y):
         y = _supervised_rows(X, y)
