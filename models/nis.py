@@ -62,10 +62,11 @@ def nis_rows(residual: np.ndarray, covariance: np.ndarray) -> np.ndarray:
     same operations in the same order, so each row's value is the scalar form's to the bit."""
     (a, b, c), (d, e, f), (g, h, i) = np.moveaxis(covariance, (-2, -1), (0, 1))
     x, y, z = np.moveaxis(residual, -1, 0)
-    co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * co_a + b * co_b + c * co_c
-    u = co_a * x + (c * h - b * i) * y + (b * f - c * e) * z
-    v = co_b * x + (a * i - c * g) * y + (c * d - a * f) * z
-    w = co_c * x + (b * g - a * h) * y + (a * e - b * d) * z
+    # the scalar form overflows to inf and NaN quietly, as Python floats do
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
+        det = a * co_a + b * co_b + c * co_c
+        u = co_a * x + (c * h - b * i) * y + (b * f - c * e) * z
+        v = co_b * x + (a * i - c * g) * y + (c * d - a * f) * z
+        w = co_c * x + (b * g - a * h) * y + (a * e - b * d) * z
         return np.where(det <= 0.0, np.inf, (x * u + y * v + z * w) / det)

@@ -190,7 +190,7 @@ def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray,
         frozen = np.zeros((len(X), len(SENSORS)), dtype=bool)
     # a row of flags as the sensors' names, looked up by the row's bits: a numpy index a
     # row would cost more than the rest of the step
-    named = [[s for j, s in enumerate(SENSORS) if code >> j & 1]
+    named = [tuple(s for j, s in enumerate(SENSORS) if code >> j & 1)
              for code in range(1 << len(SENSORS))]
     bits = 1 << np.arange(len(SENSORS))
     tested_codes, frozen_codes = (np.asarray(a, bool) @ bits for a in (tested, frozen))

@@ -185,8 +185,9 @@ def table_bundle(loaded: bundles.Bundle, p: Pass) -> Outputs:
                                                            frozen_table(loaded.card, p))
     machine = AlertMachine(f"{loaded.name}@{loaded.version}", lambda sensor: sensor,
                            AlertPolicy())
-    alarms, implicated, isolated = zip(*[_alert(machine, d) for d in decisions])
-    out.alarms[:], out.implicated[:], out.isolated[:] = alarms, implicated, isolated
+    rows = [_alert(machine, d) for d in decisions]
+    if rows:
+        out.alarms[:], out.implicated[:], out.isolated[:] = zip(*rows)
     out.elapsed_s = time.perf_counter() - started
     return out
 

@@ -18,9 +18,9 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Message, Schema
-from mcap.stream_reader import get_chunk_data_stream
-from mcap.writer import MCAP0_MAGIC as MAGIC
+from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+from mcap.records import Channel, Chunk, Footer, Header, Message, Schema
+from mcap.stream_reader import get_chunk_data_stream, read_magic
 
 from fdir import telemetry
 
@@ -306,32 +306,53 @@ def _in_log_time_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_PARSED = {Opcode.CHUNK: Chunk, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
-           Opcode.MESSAGE: Message, Opcode.FOOTER: None}
+_PARSED = {Opcode.HEADER: Header, Opcode.CHUNK: Chunk, Opcode.SCHEMA: Schema,
+           Opcode.CHANNEL: Channel, Opcode.MESSAGE: Message, Opcode.FOOTER: Footer}
 """The records the file-order reader parses; every other record (message and chunk indexes,
 statistics, attachments, metadata) is skipped over unread."""
+RECORD_LIMIT = 4 << 30
+"""The longest record read (the mcap library's StreamReader's own limit): a corrupt length
+is refused, not allocated."""
+_SKIP_PIECE = 1 << 20
 
 
-class _Truncated(EOFError):
-    """The file ends inside a record, or without a footer."""
-
-
-def _record(stream, size: int) -> tuple[int, bytes | None]:
+def _record(stream, remaining: Callable[[], int | None]) -> tuple[int, bytes | None]:
     """The next record's opcode and, for a record in _PARSED, its body; others are seeked
     past (a pass's message indexes are two integers a message, which the mcap library's
-    StreamReader parses one at a time: half its reading time)."""
+    StreamReader parses one at a time: half its reading time), or read past in pieces where
+    the stream cannot seek (a pipe). `remaining()`: the bytes left in the file, None when
+    not known."""
     head = stream.read(_RECORD_HEAD.size)
     if len(head) < _RECORD_HEAD.size:
-        raise _Truncated("no footer: the file ends between records")
+        raise EndOfFile("no footer: the file ends between records")
     opcode, length = _RECORD_HEAD.unpack(head)
-    if opcode not in _PARSED:
-        if stream.seek(length, 1) > size:
-            raise _Truncated(f"the file ends inside a record (opcode {opcode:#x})")
+    if length > RECORD_LIMIT:
+        raise RecordLengthLimitExceeded(opcode, length, RECORD_LIMIT)
+    left = remaining()
+    if left is not None and length > left:
+        raise EndOfFile(f"the file ends inside a record (opcode {opcode:#x}, {length} bytes, "
+                        f"{left} left)")
+    if opcode in _PARSED:
+        body = stream.read(length)
+        if len(body) < length:
+            raise EndOfFile(f"the file ends inside a record (opcode {opcode:#x})")
+        return opcode, body
+    if left is not None:
+        stream.seek(length, 1)
         return opcode, None
-    body = stream.read(length)
-    if len(body) < length:
-        raise _Truncated(f"the file ends inside a record (opcode {opcode:#x})")
-    return opcode, body
+    while length:
+        piece = stream.read(min(length, _SKIP_PIECE))
+        if not piece:
+            raise EndOfFile(f"the file ends inside a record (opcode {opcode:#x})")
+        length -= len(piece)
+    return opcode, None
+
+
+def _remaining(stream) -> Callable[[], int | None]:
+    if not stream.seekable():
+        return lambda: None
+    size = os.fstat(stream.fileno()).st_size
+    return lambda: size - stream.tell()
 
 
 def _in_file_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
@@ -339,19 +360,17 @@ def _in_file_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
     skipped, each chunk's message records cut out with struct rather than one record object
     each (the mcap library's way, about half the time a dataset pass takes to read)."""
     schemas, channels = {}, {}
-    size = os.fstat(stream.fileno()).st_size
-    if stream.read(len(MAGIC)) != MAGIC:
-        raise McapError("not an MCAP file: no MCAP magic at its start")
+    remaining = _remaining(stream)
+    read_magic(ReadDataStream(stream))
     while True:
-        opcode, body = _record(stream, size)
-        if opcode == Opcode.FOOTER:
-            if stream.read(len(MAGIC)) != MAGIC:
-                raise _Truncated("no MCAP magic after the footer")
-            return
+        opcode, body = _record(stream, remaining)
         if body is None:
             continue
         record = _PARSED[opcode].read(ReadDataStream(BytesIO(body)), *(
             (len(body),) if opcode == Opcode.MESSAGE else ()))
+        if opcode == Opcode.FOOTER:
+            read_magic(ReadDataStream(stream))
+            return
         if isinstance(record, Schema):
             schemas[record.id] = record.name
         elif isinstance(record, Channel):
@@ -359,7 +378,7 @@ def _in_file_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
         elif isinstance(record, Message):
             topic, schema = channels[record.channel_id]
             yield topic, schema, record.data, record.log_time
-        else:
+        elif isinstance(record, Chunk):
             yield from _chunk_messages(record, schemas, channels)
 
 

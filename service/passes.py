@@ -19,8 +19,9 @@ from __future__ import annotations
 import gc
 import json
 import multiprocessing
-from contextlib import contextmanager
+import threading
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -117,6 +118,10 @@ def _load_index(dataset_dir: Path) -> dict:
     return index
 
 
+JOINED = ("sensors", "actuators", "estimate", "truth")
+"""The kinds of message read_pass joins into a step."""
+
+
 def _step_keys(kind: str, messages: list) -> list[tuple[str, int]]:
     if kind in ("sensors", "truth"):
         return [(m["session"], m["sequence"]) for m in messages]
@@ -141,15 +146,11 @@ def _payloads(path: Path) -> tuple[dict[str, list[bytes]], str | None]:
     return payloads, satellite
 
 
-JOINED = ("sensors", "actuators", "estimate", "truth")
-
-
 def _joined(path: Path, payloads: dict[str, list[bytes]]) -> tuple[list, dict[str, list]]:
     """The sensor samples' keys in sequence order and each kind's messages in that order."""
     messages, keys = {}, {}
     for kind, raw in payloads.items():
-        # one JSON array a kind: a call a message costs more than the parse of these
-        messages[kind] = orjson.loads(b"[" + b",".join(raw) + b"]")
+        messages[kind] = [orjson.loads(payload) for payload in raw]
         keys[kind] = _step_keys(kind, messages[kind])
     steps = sorted(dict.fromkeys(keys["sensors"]), key=lambda key: key[1])
     if not steps:
@@ -195,18 +196,31 @@ def read_pass(path: str | Path, entry: dict | None = None) -> Pass:
         return _read_pass(path, entry or {})
 
 
+_pause_lock = threading.Lock()
+_pauses = 0
+_restore = False
+
+
 @contextmanager
 def _collection_paused():
     """The cyclic garbage collector off while a pass is parsed: the parse makes hundreds of
     thousands of containers, none of them in a cycle, and the collections they set off are
-    half the time of the parse."""
-    enabled = gc.isenabled()
-    gc.disable()
+    half the time of the parse. The collector is the process's: the first pause to start
+    turns it off, the last to end turns it back on if it was on (the lock keeps threads
+    reading at once from leaving it off)."""
+    global _pauses, _restore
+    with _pause_lock:
+        if _pauses == 0:
+            _restore = gc.isenabled()
+            gc.disable()
+        _pauses += 1
     try:
         yield
     finally:
-        if enabled:
-            gc.enable()
+        with _pause_lock:
+            _pauses -= 1
+            if _pauses == 0 and _restore:
+                gc.enable()
 
 
 def _read_pass(path: Path, entry: dict) -> Pass:
@@ -217,6 +231,14 @@ def _read_pass(path: Path, entry: dict) -> Pass:
         if isinstance(exc, PassError):
             raise
         raise PassError(f"{path}: cannot read the MCAP file ({exc})") from None
+    try:
+        return _arrays(path, entry, satellite, steps, joined)
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise PassError(f"{path}: a message is not as fdir writes it "
+                        f"({type(exc).__name__}: {exc})") from None
+
+
+def _arrays(path: Path, entry: dict, satellite, steps, joined) -> Pass:
     sensors, actuators = joined["sensors"], joined["actuators"]
     estimates, truths = joined["estimate"], joined["truth"]
     n = len(steps)

@@ -7,8 +7,10 @@ uncompressed ones, still read, replay and diagnose offline the same."""
 import dataclasses
 import functools
 import json
+import os
 import subprocess
 import sys
+import threading
 from datetime import timedelta
 from pathlib import Path
 
@@ -264,3 +266,21 @@ def test_reading_in_file_order_gives_what_the_mcap_library_reads(run, tmp_path, 
         assert "not a readable MCAP file" in str(exc)
     else:
         assert 0 < len(partial) < len(expected) and partial == expected[:len(partial)]
+
+
+def test_a_file_read_through_a_pipe_gives_what_the_file_gives(run, tmp_path):
+    """The file-order reader seeks past the records it does not need where it can; through a
+    pipe, which cannot seek, it reads past them, and gives the same messages."""
+    scenario, records = run
+    path = tmp_path / "pass.mcap"
+    write_run(path, records, scenario.satellite_id, scenario.epoch, 7)
+    expected = list(read_messages(path, log_time_order=False))
+    fifo = tmp_path / "pass.fifo"
+    os.mkfifo(fifo)
+    feeder = threading.Thread(target=lambda: fifo.write_bytes(path.read_bytes()))
+    feeder.start()
+    try:
+        assert list(read_messages(fifo, log_time_order=False)) == expected
+    finally:
+        feeder.join(timeout=10)
+    assert len(expected) == 4 * len(records)

@@ -2,6 +2,7 @@
 dataset pass reader, on a small dataset simulated here: streaming equals batch, exports round
 trip exactly, LOF equals scikit-learn's, and the reader's rows match the recorded messages."""
 
+import gc
 import io
 import json
 import subprocess
@@ -143,20 +144,45 @@ def test_read_dataset_of_fdir_dataset_filters_by_scenario_and_seed(tmp_path):
     assert [p.file for p in by_path] == ["pass-0000.mcap"]
 
 
-def test_reader_refuses_a_pass_missing_a_message_and_a_directory_without_index(dataset,
-                                                                              tmp_path):
-    source = dataset / "pass-0002.mcap"
-    broken = tmp_path / "broken.mcap"
-    with McapRecorder(broken) as recorder:
+def _rewritten(source: Path, out: Path, change) -> Path:
+    """`source` copied to `out` with `change(kind, message)` applied to every message: the
+    message to write, or None to leave it out."""
+    with McapRecorder(out) as recorder:
         for topic, _, payload, log_ns in read_messages(source):
             kind = parse_key(topic)[1]
-            if kind == "estimate" and orjson.loads(payload)["source"]["sequence"] == 100:
-                continue
-            recorder.write(topic, kind, payload, log_ns)
+            message = change(kind, orjson.loads(payload))
+            if message is not None:
+                recorder.write(topic, kind, orjson.dumps(message), log_ns)
+    return out
+
+
+def test_reader_refuses_a_pass_missing_a_message_and_a_directory_without_index(dataset,
+                                                                              tmp_path):
+    broken = _rewritten(dataset / "pass-0002.mcap", tmp_path / "broken.mcap", lambda kind, m: (
+        None if kind == "estimate" and m["source"]["sequence"] == 100 else m))
     with pytest.raises(PassError, match="1 of 3403 steps have no estimate message .*sequence 100"):
         read_pass(broken)
     with pytest.raises(PassError, match="no index.json"):
         read_dataset(tmp_path)
+
+
+def test_reader_refuses_a_message_not_as_fdir_writes_it_and_leaves_the_collector_as_it_was(
+        dataset, tmp_path):
+    source = dataset / "pass-0002.mcap"
+    odd = _rewritten(source, tmp_path / "odd.mcap", lambda kind, m: (
+        {**m, "wheel_torque_nm": None} if kind == "actuators" and m["source"]["sequence"] == 7
+        else m))
+    # read_pass pauses the garbage collector while it parses, and must not leave it off
+    for enabled in (True, False):
+        (gc.enable if enabled else gc.disable)()
+        try:
+            with pytest.raises(PassError, match="a message is not as fdir writes it"):
+                read_pass(odd)
+            assert gc.isenabled() is enabled
+            assert len(read_pass(source)) == 3403
+            assert gc.isenabled() is enabled
+        finally:
+            gc.enable()
 
 
 # --- rolling LOF ---------------------------------------------------------------------------
