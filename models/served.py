@@ -196,11 +196,12 @@ def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray,
     tested_codes, frozen_codes = (np.asarray(a, bool) @ bits for a in (tested, frozen))
     isolated_codes = isolator_implicated @ bits
     decisions = []
-    for i, (tested_i, frozen_i) in enumerate(zip(tested_codes.tolist(), frozen_codes.tolist())):
+    for i, (tested_i, frozen_i, isolated_i) in enumerate(zip(
+            tested_codes.tolist(), frozen_codes.tolist(), isolated_codes.tolist())):
         tested_i, frozen_i = named[tested_i], named[frozen_i]
         if on[i]:
             decisions.append(decision(tested_i, (*implicated_by_detector[i], *frozen_i),
-                                      isolator_scores[i], named[int(isolated_codes[i])]))
+                                      isolator_scores[i], named[isolated_i]))
         elif frozen_i:
             decisions.append(decision(tested_i, frozen_i, isolator_scores[i]))
         else:

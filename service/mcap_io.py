@@ -371,10 +371,8 @@ def _in_file_order(stream) -> Iterator[tuple[str, str, bytes, int]]:
         if opcode == Opcode.FOOTER:
             read_magic(ReadDataStream(stream))
             return
-        if isinstance(record, Schema):
-            schemas[record.id] = record.name
-        elif isinstance(record, Channel):
-            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+        if isinstance(record, (Schema, Channel)):
+            _register(record, schemas, channels)
         elif isinstance(record, Message):
             topic, schema = channels[record.channel_id]
             yield topic, schema, record.data, record.log_time
@@ -394,12 +392,17 @@ def _chunk_messages(chunk: Chunk, schemas: dict, channels: dict):
             channel, _, log_time, _ = _MESSAGE_HEAD.unpack_from(data, body)
             topic, schema = channels[channel]
             yield topic, schema, data[body + _MESSAGE_HEAD.size:offset], log_time
-        elif opcode == Opcode.SCHEMA:
-            record = Schema.read(ReadDataStream(BytesIO(data[body:offset])))
-            schemas[record.id] = record.name
-        elif opcode == Opcode.CHANNEL:
-            record = Channel.read(ReadDataStream(BytesIO(data[body:offset])))
-            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            _register(_PARSED[opcode].read(ReadDataStream(BytesIO(data[body:offset]))),
+                      schemas, channels)
+
+
+def _register(record, schemas: dict, channels: dict):
+    """A schema's name, or a channel's topic and schema name, for the messages after it."""
+    if isinstance(record, Schema):
+        schemas[record.id] = record.name
+    else:
+        channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
 
 
 def scan(path: str | Path) -> dict[str, int]:
