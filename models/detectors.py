@@ -268,6 +268,29 @@ def _spaced(n: int, limit: int | None) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, limit).round().astype(int))
 
 
+ONSET_ROWS = 10
+"""Rows of every anomaly's start a subsampled fit keeps (`subsample`)."""
+
+
+def subsample(anomalous, limit: int | None) -> np.ndarray:
+    """The rows a model fitted on at most about `limit` rows learns from: `limit` evenly spaced
+    ones and the first ONSET_ROWS of every run of anomalous rows. In the loop a model decides
+    at an anomaly's start, before the estimator stops trusting the sensor; the training
+    passes are flown with the oracle a few steps late, so they hold only those few steps of
+    each start, and evenly spaced rows (one in 15 to 60 for the SVMs on the report's
+    training set) all but drop them: the SVM isolator then implicated the sun sensor on 5 %
+    of a held-out reflection pass's first 5 steps of each event, 100 % with them kept."""
+    anomalous = np.asarray(anomalous, bool).reshape(-1)
+    keep = _spaced(len(anomalous), limit)
+    if len(keep) == len(anomalous):
+        return keep
+    starts = np.flatnonzero(anomalous & ~np.r_[False, anomalous[:-1]])
+    onset = np.zeros(len(anomalous), bool)
+    for start in starts:
+        onset[start:start + ONSET_ROWS] = True
+    return np.union1d(keep, np.flatnonzero(onset & anomalous))
+
+
 PROBABILITY_DECIMALS = 6
 """Probabilities are given to 1e-6, which float64 scikit-learn and float32 ONNX agree on, so
 that a tie (exactly 1/2, frequent in small leaves with balanced class weights) decides alike."""
@@ -403,13 +426,19 @@ class SVMDetector(SVMEstimator, _SklearnDetector):
 
     def _fit_rows(self, X, y):
         y = _supervised_rows(X, y)
-        keep = _spaced(len(X), self.max_samples)
-        if len(np.unique(y[keep])) != 2:  # a short anomaly between the spaced rows
-            keep = np.union1d(keep, np.flatnonzero(y == 1)[:: max(1, len(keep) // 10)])
+        keep = subsample(y == 1, self.max_samples)
         return X[keep], y[keep]
 
     def _set_threshold(self, X_fit, y_fit):
         self.threshold_ = 0.0
+
+    def far_score(self) -> float:
+        """The score of a sample beyond every support vector's reach: there each RBF kernel
+        term exp(-gamma |x - x_i|^2) is 0 and the decision function is its intercept
+        (thesis eq 8.10). Readings unlike anything trained on, such as a sun sensor blinded
+        by a reflection while the estimate has already been pulled away, score this, so a
+        threshold at or above it cannot alarm on them (`service/train.py` `calibrate`)."""
+        return float(self.estimator_[-1].intercept_[0])
 
     def _sklearn_scores(self, X):
         return self.estimator_.decision_function(X)

@@ -22,7 +22,7 @@ import numpy as np
 from fdir.telemetry import SENSORS
 
 from .detectors import (DecisionTreeEstimator, Model, RandomForestEstimator, SVMEstimator,
-                        PROBABILITY_DECIMALS, _matrix, _spaced)
+                        PROBABILITY_DECIMALS, _matrix, subsample)
 from .onnx_export import OnnxModel, to_onnx
 
 
@@ -96,8 +96,8 @@ class _Isolator(Model):
             raise ValueError(f"need sensors ({len(X)}, {len(SENSORS)}) and kinds ({len(X)},), "
                              f"got {sensors.shape} and {kinds.shape}")
         self.feature_names_ = self._columns(feature_names, X.shape[1])
-        keep = _spaced(len(X), self.max_samples)
-        # every class the data has stays in the subsample: a short anomaly between the rows
+        keep = subsample(sensors.any(axis=1), self.max_samples)
+        # every class the data has stays in the subsample: a kind whose rows were left out
         for labels in [*sensors.T, kinds]:
             for value in np.unique(labels):
                 if not (labels[keep] == value).any():

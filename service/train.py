@@ -88,7 +88,10 @@ def calibrate(features: FittedFeatures, detector, passes, persistences) -> dict 
     """Choose a stateless detector's threshold, and its persistence rule among
     `persistences` ((k, n) pairs, `persistent`), on `passes`, the validation passes: among
     the fitted threshold and the high quantiles of the detector's scores on their anomaly-free
-    steps (those above the fitted one), the pair with the best event-wise F0.5 (ESA-ADB
+    steps (those above the fitted one, and below the detector's `far_score` where it has one:
+    the SVM's nominal outliers and its blinded sensors alike score its intercept, and a
+    threshold above it, the best on one validation seed, found none of a held-out
+    reflection pass's events in the loop), the pair with the best event-wise F0.5 (ESA-ADB
     corrected, models/scoring.py; false alarm runs cost precision, and the time alarmed
     outside events costs it again); on a tie the one with the shortest median detection
     delay, then the earlier rule, then the lowest threshold. Returns what was done (with the
@@ -106,9 +109,10 @@ def calibrate(features: FittedFeatures, detector, passes, persistences) -> dict 
         return total, float(np.median(delays)) if delays else math.inf
 
     fitted = float(detector.threshold_)
+    ceiling = detector.far_score() if hasattr(detector, "far_score") else math.inf
     nominal = np.concatenate([score[~p.anomalous] for score, p in scores])
     thresholds = [fitted] + sorted(q for q in set(np.quantile(nominal, CALIBRATION_QUANTILES)
-                                                  .tolist()) if q > fitted) \
+                                                  .tolist()) if fitted < q < ceiling) \
         if nominal.size else [fitted]
     results = [(persistence, t, *tried(t, persistence))
                for persistence in persistences for t in thresholds]
@@ -117,11 +121,13 @@ def calibrate(features: FittedFeatures, detector, passes, persistences) -> dict 
     persistence, detector.threshold_, counts, delay_s = results[best]
     first = results[:len(thresholds)]  # the first rule's, at the fitted threshold first
     return {"rule": "of the fitted threshold and the validation passes' anomaly-free score "
-                    f"quantiles {list(CALIBRATION_QUANTILES)} above it, and of the persistence "
+                    f"quantiles {list(CALIBRATION_QUANTILES)} above it (and below the score far "
+                    "from the training data, where the detector has one), and of the persistence "
                     f"rules {[list(r) for r in persistences]}, the best event-wise F0.5 there, "
                     "then the shortest median detection delay, the earlier rule and the lowest "
                     "threshold",
             "threshold_fitted": fitted, "threshold": float(detector.threshold_),
+            "threshold_ceiling": None if math.isinf(ceiling) else ceiling,
             "persistence": list(persistence),
             "f05": {"fitted": f05[0], "calibrated": f05[best]},
             "delay_median_s": {"fitted": None if math.isinf(first[0][3]) else first[0][3],

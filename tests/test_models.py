@@ -626,3 +626,68 @@ def test_calibration_chooses_the_threshold_of_the_best_validation_f05(dataset, p
     assert (tight["version"] != loose["version"]) == (chosen != 0.5)
     assert persistent(np.array([1, 0, 1, 1, 0, 0, 1], bool), 2, 3).tolist() == \
         [False, False, True, True, True, False, False]
+
+
+def test_a_subsampled_fit_keeps_the_start_of_every_anomaly():
+    """The SVMs fit on evenly spaced rows; every anomaly's first ONSET_ROWS rows are kept
+    beside them, the rows the loop decides on before the estimator stops trusting a sensor."""
+    from fdir.models.detectors import ONSET_ROWS, subsample
+
+    anomalous = np.zeros(10_000, bool)
+    starts = [17, 433, 434 + ONSET_ROWS + 3, 5001, 9995]
+    for start in starts:
+        anomalous[start:start + 2 * ONSET_ROWS] = True
+    keep = subsample(anomalous, 100)
+    onsets = np.flatnonzero(anomalous & ~np.r_[False, anomalous[:-1]])
+    for start in onsets:
+        first = np.arange(start, min(start + ONSET_ROWS, len(anomalous)))
+        assert np.isin(first[anomalous[first]], keep).all()
+        # and no row past the onset that is not also an evenly spaced one
+        later = np.arange(start + ONSET_ROWS, start + 2 * ONSET_ROWS)
+        assert set(later[np.isin(later, keep)]) <= set(np.linspace(0, 9999, 100).round())
+    assert len(keep) <= 100 + len(onsets) * ONSET_ROWS and (np.diff(keep) > 0).all()
+    assert subsample(anomalous, None).tolist() == list(range(10_000))
+    assert subsample(anomalous, 20_000).tolist() == list(range(10_000))
+
+
+def test_the_svm_scores_its_far_score_beyond_the_training_data(tables):
+    from fdir.models.detectors import SVMDetector
+
+    X = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
+    y = np.r_[tables["nominal"][0], tables["anomalous"][0]]
+    svm = SVMDetector(max_samples=2000).fit(X, y, feature_names=tables["names"])
+    far = np.full((3, X.shape[1]), 1e12) * np.array([[1], [-1], [1]])
+    far[2, ::2] = -1e12
+    assert svm.score(far) == pytest.approx([svm.far_score()] * 3, abs=1e-12)
+    assert svm.score(X[:50]) != pytest.approx([svm.far_score()] * 50, abs=1e-3)
+
+
+def test_calibration_keeps_the_threshold_below_the_far_score(passes):
+    """A threshold at or above the score of readings unlike any trained on can never alarm
+    on them: the calibration leaves out the quantiles from the detector's far_score up."""
+    from fdir.service.train import calibrate
+
+    training, validation, _ = split(passes)
+    features = FittedFeatures.fit(FeatureSpec(features=("nis",)), training)
+    columns = [i for i, n in enumerate(features.names) if n.startswith("nis_")]
+
+    class NisSum:
+        """The summed NIS columns against a threshold (the calibration's input only)."""
+
+        def __init__(self, far=None):
+            self.threshold_ = 0.0
+            if far is not None:
+                self.far_score = lambda: far
+
+        def score(self, X):
+            return np.asarray(X)[:, columns].sum(axis=1)
+
+    free = NisSum()
+    unbounded = calibrate(features, free, validation, ((1, 1),))
+    assert unbounded["threshold_ceiling"] is None and free.threshold_ > 0
+    ceiling = free.threshold_
+    bounded = NisSum(far=ceiling)
+    result = calibrate(features, bounded, validation, ((1, 1),))
+    assert result["threshold_ceiling"] == ceiling
+    assert 0 <= bounded.threshold_ < ceiling
+    assert result["f05"]["calibrated"] <= unbounded["f05"]["calibrated"]
