@@ -129,7 +129,7 @@ class ServedBundle:
         return decision(tested, (*verdict.implicated, *frozen), scores, implicated)
 
 
-def decision(tested, detector_implicated, isolator_scores=None, isolator_implicated=()) \
+def decision(tested, detector_implicated=(), isolator_scores=None, isolator_implicated=()) \
         -> Decision:
     """One step's Decision: without isolator scores the bundle does not alarm (every tested
     sensor's statistic 0); with them, each tested sensor's statistic is the isolator's
@@ -195,15 +195,18 @@ def table_decisions(bundle: Bundle, X: np.ndarray, tested: np.ndarray,
     bits = 1 << np.arange(len(SENSORS))
     tested_codes, frozen_codes = (np.asarray(a, bool) @ bits for a in (tested, frozen))
     isolated_codes = isolator_implicated @ bits
+    # a step that does not alarm decides nothing but which sensors it tested: those steps
+    # share one Decision per set of tested sensors (none of its readers changes it)
+    quiet = [decision(tested_i) for tested_i in named]
     decisions = []
     for i, (tested_i, frozen_i, isolated_i) in enumerate(zip(
             tested_codes.tolist(), frozen_codes.tolist(), isolated_codes.tolist())):
-        tested_i, frozen_i = named[tested_i], named[frozen_i]
         if on[i]:
-            decisions.append(decision(tested_i, (*implicated_by_detector[i], *frozen_i),
+            decisions.append(decision(named[tested_i],
+                                      (*implicated_by_detector[i], *named[frozen_i]),
                                       isolator_scores[i], named[isolated_i]))
         elif frozen_i:
-            decisions.append(decision(tested_i, frozen_i, isolator_scores[i]))
+            decisions.append(decision(named[tested_i], named[frozen_i], isolator_scores[i]))
         else:
-            decisions.append(decision(tested_i, implicated_by_detector[i]))
+            decisions.append(quiet[tested_i])
     return decisions, (scores, anomalous)

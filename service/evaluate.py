@@ -185,9 +185,11 @@ def table_bundle(loaded: bundles.Bundle, p: Pass) -> Outputs:
                                                            frozen_table(loaded.card, p))
     machine = AlertMachine(f"{loaded.name}@{loaded.version}", lambda sensor: sensor,
                            AlertPolicy())
-    rows = [_alert(machine, d) for d in decisions]
-    if rows:
-        out.alarms[:], out.implicated[:], out.isolated[:] = zip(*rows)
+    for i, d in enumerate(decisions):
+        # with no alert open, a decision that implicates nothing changes nothing: the
+        # step's outputs stay as Outputs starts them (no alarm, no sensor)
+        if machine.open or d.implicated or d.isolated is not None:
+            _put(out, i, _alert(machine, d))
     out.elapsed_s = time.perf_counter() - started
     return out
 
