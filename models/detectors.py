@@ -36,6 +36,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -522,6 +523,7 @@ class ExtendedIsolationForestDetector(_Unsupervised, Detector):
     standardised outlier score, the same s(x, n) as the isolation forest's."""
 
     name = "extended-isolation-forest"
+    PARALLEL_ROWS = 4096
 
     def __init__(self, ntrees: int = 100, ndim: int = 2, sample_size: int = 256,
                  threshold: float | None = 0.5, nominal_quantile: float = 0.99,
@@ -552,7 +554,17 @@ class ExtendedIsolationForestDetector(_Unsupervised, Detector):
         return self
 
     def score(self, X):
-        return np.asarray(self.model_.predict(_matrix(X), output="score"), float)
+        """isotree's standardised depth score (Hariri et al. 2021) of every row; a table of
+        PARALLEL_ROWS rows or more is scored on every core (each row's score is the same on
+        any number of threads), a row or a few on one, beside the other processes."""
+        X = _matrix(X)
+        if len(X) < self.PARALLEL_ROWS:
+            return np.asarray(self.model_.predict(X, output="score"), float)
+        self.model_.nthreads = os.cpu_count() or 1
+        try:
+            return np.asarray(self.model_.predict(X, output="score"), float)
+        finally:
+            self.model_.nthreads = 1
 
     def _serialized(self) -> bytes:
         with tempfile.TemporaryDirectory() as tmp:

@@ -691,3 +691,17 @@ def test_calibration_keeps_the_threshold_below_the_far_score(passes):
     assert result["threshold_ceiling"] == ceiling
     assert 0 <= bounded.threshold_ < ceiling
     assert result["f05"]["calibrated"] <= unbounded["f05"]["calibrated"]
+
+
+def test_the_extended_forest_scores_a_table_on_every_core_as_on_one(tables):
+    from fdir.models.detectors import ExtendedIsolationForestDetector
+
+    forest = ExtendedIsolationForestDetector(ntrees=20).fit(tables["X_nominal"],
+                                                            feature_names=tables["names"])
+    X = np.vstack([tables["X_nominal"], tables["X_anomalous"]])
+    X = np.vstack([X] * (forest.PARALLEL_ROWS // len(X) + 1))
+    assert len(X) >= forest.PARALLEL_ROWS
+    step = forest.PARALLEL_ROWS - 1
+    one_thread = np.concatenate([forest.score(X[i:i + step]) for i in range(0, len(X), step)])
+    assert np.array_equal(forest.score(X), one_thread)
+    assert forest.model_.nthreads == 1
