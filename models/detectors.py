@@ -411,11 +411,12 @@ class RandomForestDetector(RandomForestEstimator, _ProbabilityDetector):
 
 
 class SVMDetector(SVMEstimator, _SklearnDetector):
-    """Score: the SVM's decision function; anomalous above 0. Trained on up to 12 000 rows
-    (the isolator's SVM on 3 000): on the report's training set (8 scenarios, seeds 1-2 of 2
-    orbits trained, seed 3 validated), 3 000 rows, one in 60, gave a validation event-wise
-    F0.5 of 0.63 once calibrated and 12 000 rows 0.85, at about three times the prediction
-    cost (1 677 support vectors against 516)."""
+    """Score: the SVM's decision function; anomalous above 0. Trained on up to 12 000 evenly
+    spaced rows (the isolator's SVM on 3 000) and every anomaly's first rows (`subsample`):
+    on the report's training set (8 scenarios, seeds 1-2 of 2 orbits trained, seed 3
+    validated), 3 000 spaced rows, one in 60, gave a validation event-wise F0.5 of 0.63 once
+    calibrated and 12 000 rows 0.85, at about three times the prediction cost (1 677 support
+    vectors against 516). Its calibrated threshold stays below `far_score`."""
 
     supervised = True
 
