@@ -36,6 +36,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -280,8 +281,12 @@ def subsample(anomalous, limit: int | None) -> np.ndarray:
     passes are flown with the oracle a few steps late, so they hold only those few steps of
     each start, and evenly spaced rows (one in 15 to 60 for the SVMs on the report's
     training set) all but drop them: the SVM isolator then implicated the sun sensor on 5 %
-    of a held-out reflection pass's first 5 steps of each event, 100 % with them kept."""
-    anomalous = np.asarray(anomalous, bool).reshape(-1)
+    of a held-out reflection pass's first 5 steps of each event, 100 % with them kept.
+    The rows are a table of passes laid end to end: a pass that starts anomalous right after
+    one that ended anomalous continues its run and keeps no start of its own."""
+    anomalous = np.asarray(anomalous, bool)
+    if anomalous.ndim != 1:
+        raise ValueError(f"one flag a row, got an array of shape {anomalous.shape}")
     keep = _spaced(len(anomalous), limit)
     if len(keep) == len(anomalous):
         return keep
@@ -368,9 +373,9 @@ class RandomForestEstimator:
 
 
 class SVMEstimator:
-    """A support vector machine on standardised features (thesis 8.1.5), trained on at most
-    `max_samples` rows evenly spaced through the data, since fitting a kernel SVM costs the
-    square of the rows."""
+    """A support vector machine on standardised features (thesis 8.1.5), trained on
+    `max_samples` rows evenly spaced through the data and every anomaly's first ONSET_ROWS
+    rows (`subsample`), since fitting a kernel SVM costs the square of the rows."""
 
     name = "svm"
     legacy_params = {"compress": None}
@@ -439,7 +444,13 @@ class SVMDetector(SVMEstimator, _SklearnDetector):
         term exp(-gamma |x - x_i|^2) is 0 and the decision function is its intercept
         (thesis eq 8.10). Readings unlike anything trained on, such as a sun sensor blinded
         by a reflection while the estimate has already been pulled away, score this, so a
-        threshold at or above it cannot alarm on them (`service/train.py` `calibrate`)."""
+        threshold at or above it cannot alarm on them (`service/train.py` `calibrate`).
+        Infinite for another kernel, whose decision function does not level off; only the
+        fitted SVM (in process) has it, not one loaded from a bundle."""
+        if self.kernel != "rbf":
+            return math.inf
+        if getattr(self, "estimator_", None) is None:
+            raise ValueError("far_score needs the SVM as fitted, not one loaded from a bundle")
         return float(self.estimator_[-1].intercept_[0])
 
     def _sklearn_scores(self, X):

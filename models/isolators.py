@@ -96,8 +96,9 @@ class _Isolator(Model):
             raise ValueError(f"need sensors ({len(X)}, {len(SENSORS)}) and kinds ({len(X)},), "
                              f"got {sensors.shape} and {kinds.shape}")
         self.feature_names_ = self._columns(feature_names, X.shape[1])
-        keep = subsample(sensors.any(axis=1), self.max_samples)
-        # every class the data has stays in the subsample: a kind whose rows were left out
+        keep = subsample(sensors.any(axis=1) | (kinds != "none"), self.max_samples)
+        # every class the data has stays in the subsample: a sensor's or a kind's whose rows
+        # the spacing left out
         for labels in [*sensors.T, kinds]:
             for value in np.unique(labels):
                 if not (labels[keep] == value).any():

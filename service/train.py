@@ -77,6 +77,8 @@ def sample_metrics(truth: np.ndarray, predicted: np.ndarray) -> dict:
 
 
 CALIBRATION_QUANTILES = (0.9, 0.95, 0.99, 0.995, 0.999, 0.9995, 0.9999)
+CEILING_MARGIN = 1e-6
+"""How far below a detector's far score (relative, at least absolute) a threshold stays."""
 PERSISTENCE_CHOICES = ((1, 1), (2, 3), (3, 5))
 """The persistence rules `fdir train --persistence auto` chooses from, quickest first."""
 DEFAULT_PERSISTENCE = (3, 5)
@@ -88,10 +90,12 @@ def calibrate(features: FittedFeatures, detector, passes, persistences) -> dict 
     """Choose a stateless detector's threshold, and its persistence rule among
     `persistences` ((k, n) pairs, `persistent`), on `passes`, the validation passes: among
     the fitted threshold and the high quantiles of the detector's scores on their anomaly-free
-    steps (those above the fitted one, and below the detector's `far_score` where it has one:
-    the SVM's nominal outliers and its blinded sensors alike score its intercept, and a
-    threshold above it, the best on one validation seed, found none of a held-out
-    reflection pass's events in the loop), the pair with the best event-wise F0.5 (ESA-ADB
+    steps (those above the fitted one), all below the detector's `far_score` where it has one
+    (a fitted threshold above it lowered to just below it: the SVM's nominal outliers and its
+    blinded sensors alike score its intercept, and a threshold above it, the best on one
+    validation seed, found none of a held-out reflection pass's events in the loop; the
+    first candidate's figures are reported as the fitted ones), the pair with the best
+    event-wise F0.5 (ESA-ADB
     corrected, models/scoring.py; false alarm runs cost precision, and the time alarmed
     outside events costs it again); on a tie the one with the shortest median detection
     delay, then the earlier rule, then the lowest threshold. Returns what was done (with the
@@ -110,19 +114,25 @@ def calibrate(features: FittedFeatures, detector, passes, persistences) -> dict 
 
     fitted = float(detector.threshold_)
     ceiling = detector.far_score() if hasattr(detector, "far_score") else math.inf
+    # below the ceiling by more than the served model's float32 rounding of it
+    below = ceiling - CEILING_MARGIN * max(1.0, abs(ceiling)) if math.isfinite(ceiling) \
+        else math.inf
+    lowest = min(fitted, below)  # a fitted threshold above the far score is lowered to it
     nominal = np.concatenate([score[~p.anomalous] for score, p in scores])
-    thresholds = [fitted] + sorted(q for q in set(np.quantile(nominal, CALIBRATION_QUANTILES)
-                                                  .tolist()) if fitted < q < ceiling) \
-        if nominal.size else [fitted]
+    thresholds = [lowest] + sorted(q for q in set(np.quantile(nominal, CALIBRATION_QUANTILES)
+                                                  .tolist()) if lowest < q < below) \
+        if nominal.size else [lowest]
     results = [(persistence, t, *tried(t, persistence))
                for persistence in persistences for t in thresholds]
     f05 = [event_scores(c)["f05"] or 0.0 for _, _, c, _ in results]
     best = min(range(len(results)), key=lambda i: (-f05[i], results[i][3], i))
     persistence, detector.threshold_, counts, delay_s = results[best]
     first = results[:len(thresholds)]  # the first rule's, at the fitted threshold first
-    return {"rule": "of the fitted threshold and the validation passes' anomaly-free score "
-                    f"quantiles {list(CALIBRATION_QUANTILES)} above it (and below the score far "
-                    "from the training data, where the detector has one), and of the persistence "
+    return {"rule": "of the fitted threshold (lowered to just below the score far from the "
+                    "training data, where the detector has one and the threshold is above it) "
+                    "and the validation passes' anomaly-free score "
+                    f"quantiles {list(CALIBRATION_QUANTILES)} between it and that score, and of "
+                    "the persistence "
                     f"rules {[list(r) for r in persistences]}, the best event-wise F0.5 there, "
                     "then the shortest median detection delay, the earlier rule and the lowest "
                     "threshold",

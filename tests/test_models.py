@@ -634,7 +634,7 @@ def test_a_subsampled_fit_keeps_the_start_of_every_anomaly():
     from fdir.models.detectors import ONSET_ROWS, subsample
 
     anomalous = np.zeros(10_000, bool)
-    starts = [17, 433, 434 + ONSET_ROWS + 3, 5001, 9995]
+    starts = [0, 433, 433 + 2 * ONSET_ROWS + 4, 5001, 9995]  # two runs 4 rows apart
     for start in starts:
         anomalous[start:start + 2 * ONSET_ROWS] = True
     keep = subsample(anomalous, 100)
@@ -646,8 +646,11 @@ def test_a_subsampled_fit_keeps_the_start_of_every_anomaly():
         later = np.arange(start + ONSET_ROWS, start + 2 * ONSET_ROWS)
         assert set(later[np.isin(later, keep)]) <= set(np.linspace(0, 9999, 100).round())
     assert len(keep) <= 100 + len(onsets) * ONSET_ROWS and (np.diff(keep) > 0).all()
+    assert len(onsets) == len(starts)
     assert subsample(anomalous, None).tolist() == list(range(10_000))
     assert subsample(anomalous, 20_000).tolist() == list(range(10_000))
+    with pytest.raises(ValueError, match="one flag a row"):
+        subsample(anomalous.reshape(100, 100), 10)
 
 
 def test_the_svm_scores_its_far_score_beyond_the_training_data(tables):
@@ -660,6 +663,12 @@ def test_the_svm_scores_its_far_score_beyond_the_training_data(tables):
     far[2, ::2] = -1e12
     assert svm.score(far) == pytest.approx([svm.far_score()] * 3, abs=1e-12)
     assert svm.score(X[:50]) != pytest.approx([svm.far_score()] * 50, abs=1e-3)
+    linear = SVMDetector(kernel="linear", max_samples=300).fit(X, y, feature_names=tables["names"])
+    assert linear.far_score() == np.inf  # a linear score does not level off
+    saved, _ = svm.export()
+    loaded = SVMDetector.load(saved, {"detector.onnx": svm.to_onnx()})
+    with pytest.raises(ValueError, match="as fitted"):
+        loaded.far_score()
 
 
 def test_calibration_keeps_the_threshold_below_the_far_score(passes):
@@ -690,7 +699,11 @@ def test_calibration_keeps_the_threshold_below_the_far_score(passes):
     result = calibrate(features, bounded, validation, ((1, 1),))
     assert result["threshold_ceiling"] == ceiling
     assert 0 <= bounded.threshold_ < ceiling
-    assert result["f05"]["calibrated"] <= unbounded["f05"]["calibrated"]
+    # a far score below the fitted threshold lowers it to just below the far score
+    below_fitted = NisSum(far=-2.0)
+    result = calibrate(features, below_fitted, validation, ((1, 1),))
+    assert result["threshold_fitted"] == 0.0
+    assert -2.0 - 1e-5 < below_fitted.threshold_ < -2.0 == result["threshold_ceiling"]
 
 
 def test_the_extended_forest_scores_a_table_on_every_core_as_on_one(tables):
