@@ -49,6 +49,7 @@ from fdir.telemetry import SENSORS
 from .baseline import InnovationChiSquare
 from .features import lof_column
 from .onnx_export import OnnxModel, to_onnx
+from .scoring import runs
 
 
 @dataclass(frozen=True)
@@ -290,11 +291,9 @@ def subsample(anomalous, limit: int | None) -> np.ndarray:
     keep = _spaced(len(anomalous), limit)
     if len(keep) == len(anomalous):
         return keep
-    starts = np.flatnonzero(anomalous & ~np.r_[False, anomalous[:-1]])
-    onset = np.zeros(len(anomalous), bool)
-    for start in starts:
-        onset[start:start + ONSET_ROWS] = True
-    return np.union1d(keep, np.flatnonzero(onset & anomalous))
+    onsets = [np.arange(start, min(start + ONSET_ROWS, end)) for start, end in
+              zip(*runs(anomalous))]
+    return np.union1d(keep, np.concatenate([keep[:0], *onsets]))
 
 
 PROBABILITY_DECIMALS = 6
