@@ -181,14 +181,17 @@ def _simulate(args) -> int:
     from fdir.simulator.records import Records
 
     Records.check_fits(math.ceil(duration / scenario.run.step_s))  # before the kernels load
-    # a Simulation binds the live kernels as it is made; a batch run also needs the block
-    kernels = (*_plant_kernels(), *_flight_kernels()) + ((closed_loop_block,) if args.fdir is None
-                                                         else ())
+    # a batch run needs only the block; the loop with FDIR, the live kernels
+    kernels = ((closed_loop_block,) if args.fdir is None
+               else (*_plant_kernels(), *_flight_kernels()))
     with _compiling(_log(args), *kernels) as compiled:
         sim = Simulation(scenario, duration_s=duration)
         if args.fdir is None:
             # one throwaway step, so that the timed run does not include compilation
             Simulation(scenario, duration_s=scenario.run.step_s).run(1)
+        else:
+            sim.plant.load_kernels()
+            sim.flight.load_kernels()
     desc = "simulate" if args.fdir is None else f"simulate, FDIR {args.fdir}/{recovery}"
     writer = None
     if args.out and args.fdir is None:

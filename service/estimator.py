@@ -51,7 +51,7 @@ class _Onboard:
         self.lookahead_steps = lookahead_steps
         self.recovery = recovery
         self.buffer_steps = buffer_steps
-        self.fsw = FlightSoftware(scenario, environment, recovery, buffer_steps)
+        self.fsw = FlightSoftware(scenario, environment, recovery, buffer_steps).load_kernels()
         self.guard = StreamGuard()
         self.leases: dict[str, tuple[float, str]] = {}  # sensor -> (POSIX s, ISO text)
         self.now: float | None = None
@@ -60,7 +60,8 @@ class _Onboard:
         self.last: tuple[dict, dict] | None = None
 
     def restart(self):
-        self.fsw = FlightSoftware(self.scenario, self.fsw.env, self.recovery, self.buffer_steps)
+        self.fsw = FlightSoftware(self.scenario, self.fsw.env, self.recovery,
+                                  self.buffer_steps).load_kernels()
         self.leases.clear()
         self.last = None
 

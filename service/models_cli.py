@@ -15,8 +15,6 @@ import urllib.error
 import urllib.parse
 import urllib.request
 
-from fdir.models.vetting import RegistryError
-
 TOKEN_ENV = "FDIR_API_TOKEN"  # the API's (fdir.api.auth), not imported: no FastAPI needed here
 DEFAULT_DB = "alerts.db"
 
@@ -130,13 +128,22 @@ def _local(args):
         return registry.history(args.reference[0], args.alias)
 
 
+def _refused(reason: str, message: str) -> Exception:
+    """A RegistryError, imported only when one is raised: importing the models' vetting loads
+    scikit-learn and onnx, half a second of the start-up of every fdir command (this module
+    adds its parser to all of them)."""
+    from fdir.models.vetting import RegistryError
+
+    return RegistryError(reason, message)
+
+
 def _token(args) -> str:
     token = os.environ.get(TOKEN_ENV)
     if token is None and args.token_file:
         with open(args.token_file) as f:
             token = f.read()
     if not (token or "").strip():
-        raise RegistryError("no_token", f"changing the registry through --api needs the API "
+        raise _refused("no_token", f"changing the registry through --api needs the API "
                             f"token: set {TOKEN_ENV} or give --token-file (by default the API "
                             f"writes it to <db>.token)")
     return token.strip()
@@ -170,11 +177,11 @@ def _call(args, method: str, path: str, body: bytes | None = None,
         if isinstance(detail, list):  # FastAPI's 422: one entry a parameter
             detail = "; ".join(f"{'.'.join(map(str, d.get('loc', [])))}: {d.get('msg')}"
                                for d in detail)
-        raise RegistryError(problem.get("reason") or f"http_{exc.code}",
+        raise _refused(problem.get("reason") or f"http_{exc.code}",
                             f"{args.api} answered {exc.code}: {detail}") from None
     except (urllib.error.URLError, OSError) as exc:
         why = getattr(exc, "reason", exc)
-        raise RegistryError("unreachable", f"cannot reach the API at {args.api} ({why}); is "
+        raise _refused("unreachable", f"cannot reach the API at {args.api} ({why}); is "
                             f"`fdir api` running there?") from None
 
 
@@ -182,7 +189,7 @@ def _remote(args):
     from .bundle_archive import pack
 
     if args.db or args.create_db:
-        raise RegistryError("bad_usage", "--db and --create-db are for a registry folder; "
+        raise _refused("bad_usage", "--db and --create-db are for a registry folder; "
                             "with --api the API's own store is used")
     quoted = urllib.parse.quote(args.reference[0], safe="") if "reference" in args else None
     if args.action == "list":

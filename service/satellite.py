@@ -236,7 +236,7 @@ class SatelliteService:
             self._alive[name] = set()
             self._handles.append(bus.watch_alive(telemetry.process_liveliness_key(name),
                                                  self._watcher(name)))
-        self.flights = [Flight(self, Plant(s, duration_s)) for s in scenarios]
+        self.flights = [Flight(self, Plant(s, duration_s).load_kernels()) for s in scenarios]
         bus.prepare([key for f in self.flights for key in (f._sensors_key, f._truth_key)])
         self._handles += [bus.declare_alive(telemetry.liveliness_key(f.satellite, "satellite"))
                           for f in self.flights]

@@ -62,7 +62,9 @@ def quaternion_feedback(q_hat, w_hat, h_w, q_c, w_ref_b, inertia, natural_freq, 
 @njit
 def orbit_rate_in_body(q_hat, omega_o):
     """Inertial rate of the orbit frame in body axes, A(q) [0, -w_o, 0] (eq 4.9)."""
-    return mv(quat_to_dcm(q_hat), np.array([0.0, -omega_o, 0.0]))
+    orbit_rate = np.zeros(3)  # filled: an array literal is built through a list every call
+    orbit_rate[1] = -omega_o
+    return mv(quat_to_dcm(q_hat), orbit_rate)
 
 
 @njit

@@ -78,14 +78,18 @@ def wheel_imbalance_torque(wheel_speed, angle0, duration_s, static_kg_m, dynamic
         else:
             mean_sin = (np.cos(theta0) - np.cos(theta0 + turn)) / turn
             mean_cos = (np.sin(theta0 + turn) - np.sin(theta0)) / turn
-        u = [0.0, 0.0, 0.0]
-        u[(i + 1) % 3] = mean_sin
-        u[(i + 2) % 3] = mean_cos
+        # scalars, not a list, which the compiled code would allocate 30 times a step
+        if i == 0:
+            u0, u1, u2 = 0.0, mean_sin, mean_cos
+        elif i == 1:
+            u0, u1, u2 = mean_cos, 0.0, mean_sin
+        else:
+            u0, u1, u2 = mean_sin, mean_cos, 0.0
         w2 = w * w
         fs = static_kg_m * w2
         fd = dynamic_kg_m2 * w2
         r = position[i]
-        tx += fs * (r[1] * u[2] - r[2] * u[1]) + fd * u[0]
-        ty += fs * (r[2] * u[0] - r[0] * u[2]) + fd * u[1]
-        tz += fs * (r[0] * u[1] - r[1] * u[0]) + fd * u[2]
+        tx += fs * (r[1] * u2 - r[2] * u1) + fd * u0
+        ty += fs * (r[2] * u0 - r[0] * u2) + fd * u1
+        tz += fs * (r[0] * u1 - r[1] * u0) + fd * u2
     return tx, ty, tz

@@ -25,25 +25,57 @@ STATE_SIZE = 13
 
 
 @njit
+def _rotated(a00, a01, a02, a10, a11, a12, a20, a21, a22, v):
+    """A v for A given by its elements, summed in linalg.mv's order (the same bits) without
+    the array mv returns: the derivative runs 40 times a step."""
+    x = 0.0
+    x += a00 * v[0]
+    x += a01 * v[1]
+    x += a02 * v[2]
+    y = 0.0
+    y += a10 * v[0]
+    y += a11 * v[1]
+    y += a12 * v[2]
+    z = 0.0
+    z += a20 * v[0]
+    z += a21 * v[1]
+    z += a22 * v[2]
+    return x, y, z
+
+
+@njit
 def body_derivative(y, out, wheel_torque, const_torque_b, nadir_eci, radius_m, v_rel_eci,
                     density, b_eci, dipole_b, p):
     """Writes d/dt of y = [q (4), w (3), h_w (3)] into `out`."""
-    q = y[0:4]
+    q0, q1, q2, q3 = y[0], y[1], y[2], y[3]
     w0, w1, w2 = y[4], y[5], y[6]
-    a = quat_to_dcm(q)
-    b = mv(a, b_eci)
+    # frames.quat_to_dcm's elements, as scalars
+    a00 = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
+    a01 = 2.0 * (q0 * q1 + q2 * q3)
+    a02 = 2.0 * (q0 * q2 - q1 * q3)
+    a10 = 2.0 * (q0 * q1 - q2 * q3)
+    a11 = -q0 * q0 + q1 * q1 - q2 * q2 + q3 * q3
+    a12 = 2.0 * (q1 * q2 + q0 * q3)
+    a20 = 2.0 * (q0 * q2 + q1 * q3)
+    a21 = 2.0 * (q1 * q2 - q0 * q3)
+    a22 = -q0 * q0 - q1 * q1 + q2 * q2 + q3 * q3
+    b = _rotated(a00, a01, a02, a10, a11, a12, a20, a21, a22, b_eci)
     t0 = const_torque_b[0] - wheel_torque[0] + dipole_b[1] * b[2] - dipole_b[2] * b[1]
     t1 = const_torque_b[1] - wheel_torque[1] + dipole_b[2] * b[0] - dipole_b[0] * b[2]
     t2 = const_torque_b[2] - wheel_torque[2] + dipole_b[0] * b[1] - dipole_b[1] * b[0]
     if p.gravity_gradient_scale != 0.0:
-        g0, g1, g2 = gravity_gradient_torque(mv(a, nadir_eci), radius_m, p.inertia)
+        g0, g1, g2 = gravity_gradient_torque(
+            _rotated(a00, a01, a02, a10, a11, a12, a20, a21, a22, nadir_eci), radius_m,
+            p.inertia)
         s = p.gravity_gradient_scale
         t0 += s * g0
         t1 += s * g1
         t2 += s * g2
     if p.aero_scale != 0.0:
-        a0, a1, a2 = aero_torque(mv(a, v_rel_eci), density, p.face_area_m2, p.face_normal,
-                                 p.face_centre_m, p.sigma_n, p.sigma_t, p.exit_speed_ratio)
+        a0, a1, a2 = aero_torque(_rotated(a00, a01, a02, a10, a11, a12, a20, a21, a22,
+                                          v_rel_eci),
+                                 density, p.face_area_m2, p.face_normal, p.face_centre_m,
+                                 p.sigma_n, p.sigma_t, p.exit_speed_ratio)
         s = p.aero_scale
         t0 += s * a0
         t1 += s * a1
@@ -60,7 +92,6 @@ def body_derivative(y, out, wheel_torque, const_torque_b, nadir_eci, radius_m, v
     out[4] = ji[0, 0] * r0 + ji[0, 1] * r1 + ji[0, 2] * r2
     out[5] = ji[1, 0] * r0 + ji[1, 1] * r1 + ji[1, 2] * r2
     out[6] = ji[2, 0] * r0 + ji[2, 1] * r1 + ji[2, 2] * r2
-    q0, q1, q2, q3 = y[0], y[1], y[2], y[3]
     out[0] = 0.5 * (w2 * q1 - w1 * q2 + w0 * q3)
     out[1] = 0.5 * (-w2 * q0 + w0 * q2 + w1 * q3)
     out[2] = 0.5 * (w1 * q0 - w0 * q1 + w2 * q3)

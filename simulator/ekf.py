@@ -29,11 +29,20 @@ from .linalg import inv3, mm, mmt, mv
 from .frames import omega_matrix, quat_normalize, quat_to_dcm, rotate_jacobian, xi_matrix
 
 STATE_SIZE = 7
+# constants of the compiled code (an array literal is built anew on every call)
+_Y_AXIS = np.array([0.0, 1.0, 0.0])
+_Z_AXIS = np.array([0.0, 0.0, 1.0])
 
 
 @njit
 def _skew(v):
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    """[v x]; filled in place: a nested np.array literal is a list built and converted, several
+    times dearer in the compiled code."""
+    m = np.empty((3, 3))
+    m[0, 0], m[0, 1], m[0, 2] = 0.0, -v[2], v[1]
+    m[1, 0], m[1, 1], m[1, 2] = v[2], 0.0, -v[0]
+    m[2, 0], m[2, 1], m[2, 2] = -v[1], v[0], 0.0
+    return m
 
 
 @njit
@@ -81,13 +90,13 @@ def jacobian(x, h_w, omega_o, inertia, inertia_inv):
     f = np.zeros((7, 7))
     f[0:3, 0:3] = mm(inertia_inv, _skew(mv(inertia, w) + h_w) - mm(_skew(w), inertia))
     z_b = a[:, 2]
-    dz_dq = rotate_jacobian(q, np.array([0.0, 0.0, 1.0]))
+    dz_dq = rotate_jacobian(q, _Z_AXIS)
     dngg_dz = 3.0 * omega_o * omega_o * (mm(_skew(z_b), inertia) - _skew(mv(inertia, z_b)))
     f[0:3, 3:7] = mm(mm(inertia_inv, dngg_dz), dz_dq)
     xi = xi_matrix(q)
     f[3:7, 0:3] = 0.5 * xi
     w_orbit = w + omega_o * a[:, 1]
-    dwo_dq = omega_o * rotate_jacobian(q, np.array([0.0, 1.0, 0.0]))
+    dwo_dq = omega_o * rotate_jacobian(q, _Y_AXIS)
     f[3:7, 3:7] = 0.5 * omega_matrix(w_orbit) + 0.5 * mm(xi, dwo_dq)
     return f
 

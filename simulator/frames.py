@@ -48,7 +48,9 @@ def quat_mul(p, q):
 
 @njit
 def quat_conj(q):
-    return np.array([-q[0], -q[1], -q[2], q[3]])
+    out = np.empty(4)  # filled: an array literal is built through a list on every call
+    out[0], out[1], out[2], out[3] = -q[0], -q[1], -q[2], q[3]
+    return out
 
 
 @njit
@@ -62,7 +64,8 @@ def quat_normalize(q):
 def dcm_to_quat(a):
     """Quaternion of a passive attitude matrix (Shepperd's method, Markley & Crassidis 2.9.4)."""
     trace = a[0, 0] + a[1, 1] + a[2, 2]
-    diag = np.array([a[0, 0], a[1, 1], a[2, 2], trace])
+    diag = np.empty(4)
+    diag[0], diag[1], diag[2], diag[3] = a[0, 0], a[1, 1], a[2, 2], trace
     i = int(np.argmax(diag))
     q = np.empty(4)
     if i == 3:
@@ -132,7 +135,7 @@ def rotate_jacobian(q, v):
     A(q) v = (q4^2 - e.e) v + 2 e (e.v) - 2 q4 (e x v), e = q[0:3]."""
     e0, e1, e2, q4 = q[0], q[1], q[2], q[3]
     ev = e0 * v[0] + e1 * v[1] + e2 * v[2]
-    e = np.array([e0, e1, e2])
+    e = (e0, e1, e2)  # a tuple: an array literal would be built as a list on every call
     jac = np.empty((3, 4))
     for i in range(3):
         for j in range(3):

@@ -74,10 +74,16 @@ def fit_nadir(points_b, use, basis, min_points):
         n += 1
     if n < max(min_points, 3):
         return np.zeros(3), False
-    normal = np.array([[sxx, sxy, sx], [sxy, syy, sy], [sx, sy, float(n)]])
+    # filled, not array literals, which the compiled code builds through lists
+    normal = np.empty((3, 3))
+    normal[0, 0], normal[0, 1], normal[0, 2] = sxx, sxy, sx
+    normal[1, 0], normal[1, 1], normal[1, 2] = sxy, syy, sy
+    normal[2, 0], normal[2, 1], normal[2, 2] = sx, sy, float(n)
     if abs(det3(normal)) < 1e-18:
         return np.zeros(3), False
-    a, b, c = mv(inv3(normal), np.array([sxz, syz, sz]))
+    rhs = np.empty(3)
+    rhs[0], rhs[1], rhs[2] = sxz, syz, sz
+    a, b, c = mv(inv3(normal), rhs)
     xc, yc = 0.5 * a, 0.5 * b
     radius2 = c + xc * xc + yc * yc
     if radius2 <= 0.0:

@@ -6,6 +6,8 @@ of them over Zenoh, a step at a time, through the same compiled kernels.
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 
 from . import anomalies
@@ -133,14 +135,30 @@ class Plant:
         self.state = initial_state(dcm_to_quat(row[env.A_IO].reshape(3, 3)), w_true,
                                    np.asarray(ini.wheel_momentum_nms, float))
         self.k = 0
-        self._context = plant_context(self.sensor_params, self.anomaly_params, self.plant_params,
-                                      self.frozen, self.max_dipole, self.step_s, self.substeps)
         self.noise = NoiseStream(self.seed)
         self._row = row  # the environment row of the step sensed last
         self._pending_dipole = np.zeros(3)  # and the panel dipole its advance adds
-        self._observe = bind(observe, self._context, self.state, row, self.noise.row(0), 0)
-        self._actuate = bind(actuate, self._context, self.state, np.zeros(3), np.zeros(3), row,
-                             0, self._pending_dipole)
+
+    # The live kernels are loaded on first use, not when the plant is made: a batch run
+    # (simulation.closed_loop_block) never calls them, and loading them took 0.6 s of its start.
+    @cached_property
+    def _context(self):
+        return plant_context(self.sensor_params, self.anomaly_params, self.plant_params,
+                             self.frozen, self.max_dipole, self.step_s, self.substeps)
+
+    def load_kernels(self) -> Plant:
+        """Load the live kernels now (a live plant's first step is then not late by them)."""
+        self._observe, self._actuate
+        return self
+
+    @cached_property
+    def _observe(self):
+        return bind(observe, self._context, self.state, self._row, self.noise.row(0), 0)
+
+    @cached_property
+    def _actuate(self):
+        return bind(actuate, self._context, self.state, np.zeros(3), np.zeros(3), self._row, 0,
+                    self._pending_dipole)
 
     def sense(self):
         """Step k's sample and truth: (sample, active anomaly slots, truth dict)."""
@@ -232,16 +250,39 @@ class FlightSoftware:
         self._steps = np.zeros(n, dtype=np.int64)  # its step
         self._buffered = 0
         self._next_slot = 0
-        self._context = fsw_context(self.state, self.params, self.out, self._ring,
-                                    self._samples, self._applied)
-        row = self.env.row(0)
-        zero = np.zeros(SAMPLE_SIZE)
-        self._step = bind(context_step, self._context, zero, row)
-        self._buffered_step = bind(context_buffered_step, self._context, zero, row, 0)
-        self._replay = bind(fsw_replay_step, self.state, self.params, zero, row, self.out,
-                            np.zeros(3), np.zeros(3))
-        self._save = bind(save_state, self.state, self._ring, 0)
-        self._load = bind(load_state, self._ring, 0, self.state)
+
+    # loaded on first use, as the plant's: a batch run never calls them (0.3 s of its start)
+    @cached_property
+    def _context(self):
+        return fsw_context(self.state, self.params, self.out, self._ring, self._samples,
+                           self._applied)
+
+    def load_kernels(self) -> FlightSoftware:
+        """Load the live kernels now (the estimator's first step is then not late by them)."""
+        self._step, self._buffered_step, self._replay, self._save, self._load
+        return self
+
+    @cached_property
+    def _step(self):
+        return bind(context_step, self._context, np.zeros(SAMPLE_SIZE), self.env.row(0))
+
+    @cached_property
+    def _buffered_step(self):
+        return bind(context_buffered_step, self._context, np.zeros(SAMPLE_SIZE),
+                    self.env.row(0), 0)
+
+    @cached_property
+    def _replay(self):
+        return bind(fsw_replay_step, self.state, self.params, np.zeros(SAMPLE_SIZE),
+                    self.env.row(0), self.out, np.zeros(3), np.zeros(3))
+
+    @cached_property
+    def _save(self):
+        return bind(save_state, self.state, self._ring, 0)
+
+    @cached_property
+    def _load(self):
+        return bind(load_state, self._ring, 0, self.state)
 
     def step(self, k: int, sample: np.ndarray):
         """Run the flight software on step k's sample; commands are in self.state after."""
