@@ -169,24 +169,43 @@ def _joined(path: Path, payloads: dict[str, list[bytes]]) -> tuple[list, dict[st
     return steps, out
 
 
+_NO_INNOVATION = [float("nan")] * 12
+INNOVATION_FLOATS = N_SENSORS * 12
+"""Per estimate message: each sensor's residual (3) and covariance (9), in SENSORS order."""
+
+
 def _innovations(estimates: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residuals (T, 4, 3), covariances (T, 4, 3, 3) and flags (T, 3, 4): innovation
-    valid, applied, excluded; NaN and False for a sensor the message leaves out."""
+    valid, applied, excluded; NaN and False for a sensor the message leaves out. The floats
+    go into one flat list, converted once: numpy converting nested lists a sensor at a time
+    was most of the reading's array work (13.4 against 6.2 us a step)."""
     n = len(estimates)
-    residual = np.full((n, N_SENSORS, 3), np.nan)
-    covariance = np.full((n, N_SENSORS, 3, 3), np.nan)
+    flat: list = []
+    extend = flat.extend
     flags = np.zeros((n, 3, N_SENSORS), dtype=bool)
-    for j, name in enumerate(SENSORS):
-        entries = [m["innovations"].get(name) for m in estimates]
-        rows = [i for i, e in enumerate(entries) if e is not None]
-        if rows:
-            present = [entries[i] for i in rows]
-            residual[rows, j] = [e["residual"] for e in present]
-            covariance[rows, j] = [e["covariance"] for e in present]
-            flags[rows, 0, j] = [e["valid"] for e in present]
-            flags[rows, 1, j] = [e["applied"] for e in present]
-        flags[:, 2, j] = [name in m["excluded"] for m in estimates]
-    return residual, covariance, flags
+    for i, m in enumerate(estimates):
+        innovations = m["innovations"]
+        for j, name in enumerate(SENSORS):
+            e = innovations.get(name)
+            if e is None:
+                extend(_NO_INNOVATION)
+                continue
+            extend(e["residual"])
+            c = e["covariance"]
+            extend(c[0])
+            extend(c[1])
+            extend(c[2])
+            flags[i, 0, j] = e["valid"]
+            flags[i, 1, j] = e["applied"]
+        if len(flat) != (i + 1) * INNOVATION_FLOATS:
+            raise ValueError(f"an estimate's innovations hold {len(flat) - i * INNOVATION_FLOATS}"
+                             f" numbers, not {INNOVATION_FLOATS} (a residual of 3 and a "
+                             f"covariance of 3 x 3 a sensor)")
+        for name in m["excluded"]:
+            flags[i, 2, SENSORS.index(name)] = True
+    values = np.array(flat, dtype=float).reshape(n, N_SENSORS, 12)
+    return (np.ascontiguousarray(values[:, :, :3]),
+            np.ascontiguousarray(values[:, :, 3:]).reshape(n, N_SENSORS, 3, 3), flags)
 
 
 def read_pass(path: str | Path, entry: dict | None = None) -> Pass:
