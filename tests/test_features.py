@@ -185,6 +185,17 @@ def test_reader_refuses_a_message_not_as_fdir_writes_it_and_leaves_the_collector
             gc.enable()
 
 
+def test_reader_refuses_an_innovation_of_the_wrong_size(dataset, tmp_path):
+    def longer_residual(kind, m):
+        if kind == "estimate" and m["source"]["sequence"] == 9:
+            m["innovations"]["horizon_sensor"]["residual"].append(0.0)
+        return m
+
+    odd = _rewritten(dataset / "pass-0002.mcap", tmp_path / "odd.mcap", longer_residual)
+    with pytest.raises(PassError, match="innovations hold 49 numbers, not 48"):
+        read_pass(odd)
+
+
 # --- rolling LOF ---------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
