@@ -11,7 +11,12 @@ when each exclusion's lease lapses (message time). For each sensor, on each esti
 
 An exclusion the estimator would refuse because it would leave fewer than two valid reference
 vectors (its guard, flight software) is not asked for while that holds: the estimate says
-which sensors have readings. The estimator decides; this only spares it the asking.
+which sensors have readings, and the exclusions asked for on the same estimate count as made.
+Where the alerts want more sensors out than can go, the first wanted goes: `wanted` comes in
+the alerts' order, an isolator's most probable sensor first (a sun sensor blinded by a
+reflection pulls the estimate, and the horizon sensor then fails its test too; excluded in
+SENSORS order, the horizon sensor went and the sun sensor, refused, stayed in the filter).
+The estimator decides; this only spares it the asking.
 
 A command stays pending until an estimate shows its effect. Unanswered (`no_reply`), the same
 command (same id, so the estimator applies it once) is sent again on the next estimate until
@@ -73,7 +78,10 @@ class Exclusions:
         leases = estimate["leases"]
         now = None  # message time, parsed once, when needed
         commands = []
-        for sensor in SENSORS:
+        # out, asked out and not refused, or asked out on this estimate
+        leaving = set(excluded) | {sensor for sensor, p in self.pending.items()
+                                   if p.command["action"] == "exclude" and p.status != "refused"}
+        for sensor in (*wanted, *(s for s in SENSORS if s not in wanted)):
             want, have = sensor in wanted, sensor in excluded
             if want and have:
                 now = now or posix(estimate["time"])
@@ -102,9 +110,11 @@ class Exclusions:
                         continue
                 elif now - pending.sent_at < self.retry_after_s:
                     continue
-            if want and not have and not self._observable_without(estimate, sensor):
+            if want and not have and not self._observable_without(estimate, leaving | {sensor}):
                 self.pending.pop(sensor, None)
                 continue
+            if action == "exclude":
+                leaving.add(sensor)
             now = now or posix(estimate["time"])
             alert = wanted.get(sensor)
             command = {
@@ -119,10 +129,10 @@ class Exclusions:
         return commands
 
     @staticmethod
-    def _observable_without(estimate: dict, sensor: str) -> bool:
-        innovations, excluded = estimate["innovations"], estimate["excluded"]
-        vectors = sum(2 if s == "star_tracker" else 1 for s, entry in innovations.items()
-                      if entry["valid"] and s != sensor and s not in excluded)
+    def _observable_without(estimate: dict, out: set) -> bool:
+        """Whether the valid readings of the sensors not in `out` still fix the attitude."""
+        vectors = sum(2 if s == "star_tracker" else 1 for s, entry in
+                      estimate["innovations"].items() if entry["valid"] and s not in out)
         return vectors >= VECTORS_NEEDED
 
     def on_reply(self, command: dict, reply: dict | None):

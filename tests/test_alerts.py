@@ -178,6 +178,29 @@ def test_reconciler_sends_what_differs_retries_renews_and_restores_only_what_is_
     assert (out["action"], out["sensor"]) == ("exclude", "magnetometer")
 
 
+def test_where_not_every_wanted_sensor_can_go_the_first_wanted_goes():
+    ids = iter(range(1000))
+    x = Exclusions("sat", "diag", lambda: f"c{next(ids)}", lease_s=60, retry_after_s=5)
+    # a reflection: the isolator ranks the sun sensor first and implicates the horizon
+    # sensor too; with the magnetometer and those two, only one can go
+    want = {"sun_sensor": _Alert(), "horizon_sensor": _Alert()}
+    [out] = x.reconcile(_estimate(0), want, "v")
+    assert (out["action"], out["sensor"]) == ("exclude", "sun_sensor")
+    # while that command is unanswered, the horizon sensor still cannot go
+    assert x.reconcile(_estimate(0.5), want, "v") == []
+    x.on_reply(out, {"status": "ack"})
+    assert x.reconcile(_estimate(1, ["sun_sensor"], {"sun_sensor": "2026-06-21T00:01:00Z"}),
+                       want, "v") == []
+    # ranked the other way, the other goes
+    y = Exclusions("sat", "diag", lambda: f"d{next(ids)}", lease_s=60, retry_after_s=5)
+    [other] = y.reconcile(_estimate(0), dict(reversed(want.items())), "v")
+    assert other["sensor"] == "horizon_sensor"
+    # refused, it no longer holds the other back
+    y.on_reply(other, {"status": "refused"})
+    [sun] = y.reconcile(_estimate(1), {"sun_sensor": _Alert()}, "v")
+    assert sun["sensor"] == "sun_sensor"
+
+
 def test_a_store_that_must_exist_refuses_a_missing_file_and_creates_nothing(tmp_path):
     path = tmp_path / "typo.db"
     with pytest.raises(StoreMissing) as refused:
