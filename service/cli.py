@@ -612,6 +612,10 @@ def _record(args) -> int:
             recorder.close()
     finally:
         session.close()
+    if recorder.count == 0:
+        _log(args).warning("nothing arrived in %s: is a process publishing fdir telemetry %s?",
+                           args.out, f"behind --connect {' '.join(args.connect)}"
+                           if args.connect else "on this host (or give --connect ENDPOINT)")
     print(f"{recorder.count} messages in {args.out}")
     return stop.code()
 
@@ -729,6 +733,16 @@ def _output_file(text: str) -> str:
     if Path(text).is_dir():
         raise argparse.ArgumentTypeError(f"cannot write {text}: it is a directory; give a file "
                                          f"name")
+    return text
+
+
+def _new_recording(text: str) -> str:
+    """An argparse type: a recording that does not exist yet. A recording cannot be made
+    again; replacing one with what a mistyped endpoint receives (nothing) would lose it."""
+    _output_file(text)
+    if Path(text).exists():
+        raise argparse.ArgumentTypeError(f"{text} exists: fdir record does not replace a "
+                                         f"recording; give another --out or remove it first")
     return text
 
 
@@ -1045,7 +1059,8 @@ def build_parser() -> argparse.ArgumentParser:
     node.set_defaults(handler=_api)
 
     node = command("record", "record every fdir/@v1/** message to MCAP")
-    node.add_argument("--out", required=True, type=_output_file, help="MCAP file to write")
+    node.add_argument("--out", required=True, type=_new_recording,
+                      help="MCAP file to write (refused if it exists)")
     node.add_argument("--duration-s", type=_POSITIVE_FLOAT,
                       help="stop after this long (default: at SIGINT or SIGTERM)")
     _zenoh_arguments(node)

@@ -320,14 +320,22 @@ def score(passes, outputs, periods_s: dict) -> dict:
     return summary
 
 
-def _seen_in_training(card: dict, passes) -> tuple[list[str], list[str]]:
+def _seen_in_training(card: dict, passes) -> tuple[list[str], list[str], list[str]]:
     """The passes the bundle was trained on (same scenario, seed and epoch: one simulation),
-    and the others that share an epoch with a training pass (the geometry it learned)."""
-    trained = card.get("training", {}).get("training", {}).get("passes", [])
-    same = {(Path(d["scenario"]).stem, d["seed"], d["epoch"]) for d in trained}
-    epochs = {d["epoch"] for d in trained}
-    seen = [p.file for p in passes if (Path(p.scenario).stem, p.seed, p.epoch) in same]
-    return seen, [p.file for p in passes if p.epoch in epochs and p.file not in seen]
+    the others that share an epoch with a training pass (the geometry it learned), and those
+    its threshold and persistence were calibrated on (`fdir train`'s validation passes)."""
+    def simulations(part: str) -> set:
+        listed = card.get("training", {}).get(part, {}).get("passes", [])
+        return {(Path(d["scenario"]).stem, d["seed"], d["epoch"]) for d in listed}
+
+    def key(p):
+        return Path(p.scenario).stem, p.seed, p.epoch
+
+    trained, validated = simulations("training"), simulations("validation")
+    epochs = {epoch for _, _, epoch in trained}
+    seen = [p.file for p in passes if key(p) in trained]
+    return (seen, [p.file for p in passes if p.epoch in epochs and p.file not in seen],
+            [p.file for p in passes if key(p) in validated])
 
 
 def _timed(block: dict, samples: int, elapsed_s: float) -> dict:
@@ -454,7 +462,12 @@ def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
                             + (f" with seeds {sorted(seeds)}" if seeds else ""))
     clean = [p for p in passes if not p.anomalous.any()]
     periods = orbit_periods_s(clean, orbit_period_s)
-    seen, sharing = _seen_in_training(loaded.card, passes)
+    seen, sharing, validated = _seen_in_training(loaded.card, passes)
+    if validated:
+        log.warning("evaluate: %d of %d passes are the bundle's validation passes, which its "
+                    "threshold was calibrated on (%s); choose held-out seeds with --seeds",
+                    len(validated), len(passes),
+                    ", ".join(validated[:3]) + (" ..." if len(validated) > 3 else ""))
     if seen:
         log.warning("evaluate: %d of %d passes were in the bundle's training data (%s); "
                     "choose held-out seeds with --seeds", len(seen), len(passes),
@@ -489,7 +502,8 @@ def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
                     "passes": len(passes), "seeds": sorted({p.seed for p in passes}),
                     "scenarios": sorted({Path(p.scenario).stem for p in passes}),
                     "passes_seen_in_training": seen,
-                    "passes_sharing_a_training_epoch": sharing},
+                    "passes_sharing_a_training_epoch": sharing,
+                    "passes_used_for_validation": validated},
         **_timed(score(passes, outputs, periods), samples, elapsed_s),
     }
     f05 = summary["event"]["f05"]

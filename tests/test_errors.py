@@ -190,6 +190,13 @@ def test_an_output_file_that_is_a_directory_is_refused_before_the_run(tmp_path, 
     assert list(tmp_path.parent.glob(f"{tmp_path.name}.part")) == []
 
 
+def test_record_refuses_to_replace_a_recording(tmp_path):
+    kept = tmp_path / "pass.mcap"
+    kept.write_bytes(b"a recording")
+    one_line_error(fdir("record", "--out", kept), "pass.mcap exists", "does not replace")
+    assert kept.read_bytes() == b"a recording"
+
+
 def test_a_plot_file_matplotlib_cannot_write_is_refused_before_the_run(tmp_path):
     one_line_error(fdir("simulate", "--duration-s", "5", "--plot", tmp_path / "x.txt"),
                    "--plot", "x.txt", ".png")
@@ -353,6 +360,7 @@ def test_a_service_stops_cleanly_on_a_signal(tmp_path, command, signum, code):
         # finished: the summary and footer written, the file ends with MCAP's magic
         assert (tmp_path / "pass.mcap").read_bytes().endswith(b"\x89MCAP0\r\n")
         assert scan(tmp_path / "pass.mcap") == {}
+        assert any("nothing arrived" in line for line in run.lines)
 
 
 @pytest.mark.parametrize("signum,code", SIGNALS)

@@ -290,8 +290,13 @@ def test_evaluate_a_chi_square_bundle_equals_the_baseline_block(dataset, passes,
         assert 0 <= block["isolation"]["true_positives"] <= block["event"]["true_positives"]
     json.dumps(summary, allow_nan=False)  # no NaN anywhere
     # evaluated on its own training passes, the bundle says so
-    seen = evaluate(out, dataset, seeds=[1], quiet=True)["dataset"]["passes_seen_in_training"]
-    assert sorted(seen) == sorted(p.file for p in passes if p.seed == 1)
+    listed = evaluate(out, dataset, seeds=[1, 2], quiet=True)["dataset"]
+    assert sorted(listed["passes_seen_in_training"]) == sorted(p.file for p in passes
+                                                               if p.seed == 1)
+    # and on the passes its threshold was calibrated on
+    validation = json.loads((out / "model.json").read_text())["training"]["split"]
+    assert validation["validation_seeds"] == [2]
+    assert sorted(listed["passes_used_for_validation"]) == sorted(p.file for p in held_out)
 
 
 def test_fdir_evaluate_command(dataset, tree_bundle, tmp_path):
