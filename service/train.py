@@ -12,6 +12,7 @@ by pass (a stateful detector starts afresh with each).
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import math
 import time
@@ -186,6 +187,15 @@ def validate(features: FittedFeatures, detector, isolator, passes) -> dict:
     }
 
 
+def _described(out_dir: Path) -> str:
+    """The bundle a folder holds, as its card names it."""
+    try:
+        card = json.loads((out_dir / bundle.CARD).read_text())
+        return f"{card['name']} {card['version']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "its card unreadable"
+
+
 def train(dataset_dir, detector: str, isolator: str, out_dir,
           features=("lof", "regression", "nis"), validation_seeds=None,
           detector_params: dict | None = None, isolator_params: dict | None = None,
@@ -233,6 +243,8 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         raise TrainError("the innovation-chi2 detector needs the nis features: add nis to "
                          "--features")
     bundle.check_destination(out_dir)  # refused before the minutes of training, not after
+    if (Path(out_dir) / bundle.CARD).exists():
+        log.warning("replacing the bundle in %s (%s)", out_dir, _described(Path(out_dir)))
     dataset_dir = Path(dataset_dir)
     timings, started = {}, {}
     # no bar where stderr is not a terminal, and none left behind: an error stays one line

@@ -299,6 +299,18 @@ def test_evaluate_a_chi_square_bundle_equals_the_baseline_block(dataset, passes,
     assert sorted(listed["passes_used_for_validation"]) == sorted(p.file for p in held_out)
 
 
+def test_training_over_a_bundle_says_which_it_replaces(dataset, tmp_path, caplog):
+    out = tmp_path / "chi2"
+    train(dataset, "innovation-chi2", "decision-tree", out, features=["nis"], quiet=True)
+    first = json.loads((out / "model.json").read_text())["version"]
+    assert not any("replacing" in r.getMessage() for r in caplog.records)
+    train(dataset, "innovation-chi2", "decision-tree", out, features=["nis"], quiet=True,
+          frozen_repeats=None)
+    [said] = [r.getMessage() for r in caplog.records if "replacing" in r.getMessage()]
+    assert said == f"replacing the bundle in {out} (innovation-chi2+decision-tree {first})"
+    assert json.loads((out / "model.json").read_text())["version"] != first
+
+
 def test_fdir_evaluate_command(dataset, tree_bundle, tmp_path):
     summary_path = tmp_path / "summary.json"
     done = subprocess.run(
