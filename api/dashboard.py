@@ -78,6 +78,9 @@ class Fleet(BaseModel):
     checked_at_unix_s: float
     model_version: str | None
     satellites: list[SatelliteState] = Field(description="Worst state first")
+    history_only: list[str] = Field(
+        description="Satellites with alerts in the store that are neither live, reported by "
+                    "a diagnosis nor with an alert open: their history is under /alerts")
 
 
 def state_of(open_alerts: list[dict], age_s: float | None, gap_s: float = GAP_S) -> str:
@@ -137,8 +140,10 @@ def fleet(store: AlertStore, feed: LiveFeed | None, gap_s: float = GAP_S) -> Fle
                                    acked=a["acked"]) for a in alerts]))
     rows.sort(key=lambda r: (-r.rank, -max((SEVERITIES.index(a.severity)
                                             for a in r.open_alerts), default=-1), r.satellite))
+    shown = {r.satellite for r in rows}
     return Fleet(live=feed is not None, checked_at_unix_s=now, model_version=model_version,
-                 satellites=rows)
+                 satellites=rows,
+                 history_only=[sat for sat in store.satellites() if sat not in shown])
 
 
 def _event(kind: str, data, number: int) -> str:

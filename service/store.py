@@ -319,6 +319,17 @@ class AlertStore:
                 args + [limit, offset]).fetchall()
         return [_alert(r) for r in rows], total
 
+    def satellites(self) -> list[str]:
+        """Every satellite with an alert in the store, sorted: one index probe a satellite
+        (alerts_by_time leads with it), not a scan of the alerts."""
+        with self._lock:
+            rows = self._db.execute(
+                "WITH RECURSIVE s(satellite) AS (SELECT MIN(satellite) FROM alerts UNION ALL"
+                " SELECT (SELECT MIN(satellite) FROM alerts WHERE satellite > s.satellite)"
+                " FROM s WHERE s.satellite IS NOT NULL)"
+                " SELECT satellite FROM s WHERE satellite IS NOT NULL").fetchall()
+        return [r["satellite"] for r in rows]
+
     def open_alerts(self) -> list[dict]:
         """Every alert still open (what a restarted diagnosis takes over)."""
         return self.alerts(status="open", limit=1_000_000)[0]

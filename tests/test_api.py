@@ -111,6 +111,28 @@ def snapshot(status="ok", problems=(), age_s=0.5, alive=True) -> dict:
             "counters": {"samples": 10}}
 
 
+def test_the_fleet_names_the_satellites_known_only_from_their_alert_history(db):
+    with serving(create_app(db, token=TOKEN)) as base:
+        before = httpx.get(f"{base}/fleet").json()
+    # the filled store's two satellites have alerts open
+    assert [s["satellite"] for s in before["satellites"]] == ["sat-1", "sat-2"]
+    assert before["history_only"] == []
+    store = AlertStore(db)
+    # a pass diagnosed and over: its alerts closed, no diagnosis reporting, nothing live
+    for satellite in ("sat-b", "sat-a", "sat-c"):
+        store.record_event(event(f"{satellite}-1", satellite=satellite, t_s=10.0))
+        store.record_event(event(f"{satellite}-1", kind="closed", satellite=satellite,
+                                 t_s=50.0))
+    store.record_event(event("sat-c-2", satellite="sat-c", severity="CRITICAL", t_s=60.0))
+    assert store.satellites() == ["sat-1", "sat-2", "sat-a", "sat-b", "sat-c"]
+    store.close()
+    with serving(create_app(db, token=TOKEN)) as base:
+        fleet = httpx.get(f"{base}/fleet").json()
+    # sat-c has an alert open: it is in the fleet; sat-a and sat-b in the history only
+    assert sorted(s["satellite"] for s in fleet["satellites"]) == ["sat-1", "sat-2", "sat-c"]
+    assert fleet["history_only"] == ["sat-a", "sat-b"]
+
+
 def test_acknowledging_needs_the_bearer_token_and_refuses_form_posts(db):
     with serving(create_app(db, token=TOKEN)) as base:
         ack = f"{base}/alerts/sat-1-1/ack"

@@ -245,6 +245,28 @@ def registered(store: AlertStore) -> None:
                    " ?, ?)", (at, at))
 
 
+def test_a_store_of_past_passes_shows_its_satellites_history_not_an_empty_store(tmp_path,
+                                                                             browser):
+    db = tmp_path / "alerts.db"
+    store = AlertStore(db)
+    # a demo kept with --workdir: its one alert closed, its diagnosis gone, nothing live
+    store.record_event(event("refl-1", satellite="cubesat-refl", t_s=60.0))
+    store.record_event(event("refl-1", kind="closed", satellite="cubesat-refl", t_s=120.0))
+    store.close()
+    with serving(create_app(db, token=TOKEN)) as base:
+        watched = Watched(browser, base)
+        page = watched.page
+        try:
+            page.goto(f"{base}/")
+            page.wait_for_selector("#fleet-table .empty-row >> text=alert history of 1")
+            assert "(cubesat-refl)" in page.inner_text("#fleet-table .empty-row")
+            page.click('button[data-view="satellite"]')
+            page.wait_for_selector('#timeline tr[data-alert-id="refl-1"]')
+        finally:
+            watched.close()
+    assert watched.errors == []
+
+
 def test_the_page_loads_its_views_with_no_console_error_nor_external_request(
         tmp_path, browser):
     db = tmp_path / "alerts.db"

@@ -201,8 +201,12 @@ function renderFleet() {
       el("td", { text: sat.mode || "–" }),
       el("td", { class: "mono", text: sat.model_version || fleet.model_version || "–" }));
   });
+  const past = fleet.history_only.length;
+  const none = "No satellite live, reported by a diagnosis or with an alert open"
+    + (past ? `; the store holds the alert history of ${past} (${fleet.history_only.slice(0, 3).join(", ")}`
+      + `${past > 3 ? ", …" : ""}): choose one under Satellite.` : ".");
   body.replaceChildren(...(rows.length ? rows : [el("tr", { class: "empty-row" },
-    el("td", { colspan: 7, text: "No satellite yet: nothing in the store, nothing live." }))]));
+    el("td", { colspan: 7, text: none }))]));
   renderKpis();
 }
 
@@ -250,6 +254,7 @@ function renderOpen() {
 function satellites() {
   const names = new Set(Object.keys(S.points));
   for (const sat of (S.fleet ? S.fleet.satellites : [])) names.add(sat.satellite);
+  for (const sat of (S.fleet ? S.fleet.history_only : [])) names.add(sat);
   return [...names].sort();
 }
 
