@@ -11,7 +11,7 @@ import logging
 from prometheus_client import CollectorRegistry, Counter
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
-from fdir.service.store import REPLY_STATUSES, AlertStore
+from fdir.service.store import NOT_SENT, REPLY_STATUSES, AlertStore
 from fdir.telemetry import SEVERITIES
 
 ALERT_STATUSES = ("open", "closed")
@@ -59,9 +59,10 @@ class StoreCollector:
             alerts.add_metric([severity, status], n)
 
         commands = GaugeMetricFamily("fdir_commands", "Commands in the store by the status of"
-                                     f" their last reply ({PENDING}: none yet)",
+                                     f" their last reply ({PENDING}: none yet; {NOT_SENT}:"
+                                     " decided on replayed telemetry, never sent)",
                                      labels=["reply_status"])
-        by_status = {s: 0 for s in (*REPLY_STATUSES, PENDING)}
+        by_status = {s: 0 for s in (*REPLY_STATUSES, NOT_SENT, PENDING)}
         for status, n in command_counts.items():
             by_status[status or PENDING] = n
         for status, n in by_status.items():

@@ -308,7 +308,7 @@ class DiagnoseService:
         can apply them, and one asked again and again would only add commands)."""
         for command in commands:
             if self.store is not None:
-                self.store.record_command(command)
+                self.store.record_command(command, sent=False)
             with self.lock:
                 self.replies["not_sent"] += 1
                 self.sent.append((command, "not_sent"))

@@ -33,8 +33,10 @@ from .store_backends import (BadStoreUrl, StoreMissing, StoreUnavailable, is_url
                              migrate, open_backend)
 
 REPLY_STATUSES = ("ack", "refused", "no_reply")
+NOT_SENT = "not_sent"
+"""The reply status of a command decided on replayed telemetry: stored, never sent."""
 
-__all__ = ["AlertStore", "BadStoreUrl", "REPLY_STATUSES", "SCHEMA_VERSION", "StoreMissing",
+__all__ = ["AlertStore", "BadStoreUrl", "NOT_SENT", "REPLY_STATUSES", "SCHEMA_VERSION", "StoreMissing",
            "StoreUnavailable", "is_url", "local_name", "utc_now"]
 
 log = logging.getLogger("fdir.store")
@@ -149,16 +151,18 @@ class AlertStore:
             for sql in TALLIES_REBUILT:
                 db.execute(sql)
 
-    def record_command(self, command: dict):
-        """A command as sent; sending it again (same id) changes nothing here."""
+    def record_command(self, command: dict, sent: bool = True):
+        """A command as sent (or, `sent` false, decided and never sent: its reply status is
+        NOT_SENT); sending it again (same id) changes nothing here."""
         with self._write():
             self._db.execute(
                 "INSERT INTO commands (id, alert_id, satellite, sensor, action, issued_at,"
-                " expires_at, source_sequence, payload) VALUES (?,?,?,?,?,?,?,?,?)"
-                " ON CONFLICT (id) DO NOTHING",
+                " expires_at, source_sequence, payload, reply_status)"
+                " VALUES (?,?,?,?,?,?,?,?,?,?) ON CONFLICT (id) DO NOTHING",
                 (command["command_id"], command["alert_id"], command["satellite"],
                  command["sensor"], command["action"], command["issued_at"],
-                 command["expires_at"], command["source"]["sequence"], json.dumps(command)))
+                 command["expires_at"], command["source"]["sequence"], json.dumps(command),
+                 None if sent else NOT_SENT))
 
     def record_reply(self, command_id: str, status: str, reason: str, latency_ms: float | None):
         """The outcome of one attempt: ack, refused, or no_reply (nothing came back)."""

@@ -25,7 +25,7 @@ import httpx
 import pytest
 import uvicorn
 from prometheus_client.parser import text_string_to_metric_families
-from store_helpers import event, fill
+from store_helpers import command, event, fill
 from zenoh_helpers import until
 
 from fdir.api.app import create_app
@@ -433,6 +433,8 @@ def _metrics(base: str) -> dict:
 
 def test_metrics_match_the_store_and_count_requests(db, tmp_path):
     store = AlertStore(db, create=False)
+    # decided on a replayed pass: stored, never sent
+    store.record_command(command("c5", "sat-2-2"), sent=False)
     empty = tmp_path / "empty.db"
     AlertStore(empty).close()
     with serving(create_app(db, token=TOKEN)) as base, \
@@ -448,7 +450,8 @@ def test_metrics_match_the_store_and_count_requests(db, tmp_path):
                 assert m[key] == counts.get((severity, status), 0)
         assert sum(v for (name, _), v in m.items() if name == "fdir_alerts") == 4
         commands = {s or "pending": n for s, n in store.command_counts().items()}
-        for status in ("ack", "refused", "no_reply", "pending"):
+        assert commands["not_sent"] == 1 and commands["pending"] == 1
+        for status in ("ack", "refused", "no_reply", "pending", "not_sent"):
             assert m[("fdir_commands", (("reply_status", status),))] == commands.get(status, 0)
         counters = store.counters()
         assert m[("fdir_samples_total", ())] == counters["samples"]

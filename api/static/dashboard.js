@@ -320,7 +320,7 @@ function commandCell(alertId) {
   if (!detail.commands.length) return el("td", { class: "muted", text: "none" });
   return el("td", {}, detail.commands.slice(-3).map((c) => el("div", { class: "mono", title: c.reply_reason || "" },
     `${c.action} ${c.sensor} → `,
-    el("strong", { text: c.reply_status || "pending" }),
+    el("strong", { text: c.reply_status === "not_sent" ? "not sent (replayed)" : c.reply_status || "pending" }),
     c.latency_ms !== null && c.latency_ms !== undefined ? ` · ${c.latency_ms.toFixed(1)} ms` : "")),
   detail.commands.length > 3 ? el("div", { class: "muted", text: `+${detail.commands.length - 3} earlier` }) : null);
 }
