@@ -208,6 +208,9 @@ def _read_files(path: Path, card: dict) -> dict:
 def load(path) -> Bundle:
     """Read and check a bundle folder; raises BundleError on any mismatch."""
     path = Path(path)
+    if not path.is_dir():
+        raise BundleError(f"{path}: no such folder" if not path.exists() else
+                          f"{path}: not a folder; a bundle is the folder `fdir train` writes")
     try:
         card = json.loads((path / CARD).read_text())
     except FileNotFoundError:

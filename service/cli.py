@@ -787,7 +787,14 @@ def _shard(text: str):
 
 
 def _speed(text: str):
-    return "max" if text == "max" else _POSITIVE_FLOAT(text)
+    """An argparse type: `max` or a real-time factor > 0."""
+    if text == "max":
+        return text
+    try:
+        return _POSITIVE_FLOAT(text)
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"{exc}; give a real-time factor > 0 (1: real time) "
+                                         f"or max") from None
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -913,7 +920,7 @@ def build_parser() -> argparse.ArgumentParser:
                           f"the truth labels, in-process only; default: no diagnosis")
     sim.add_argument("--recovery", choices=("ignore", "reset", "combination"),
                      help="the estimator's recovery with --fdir (thesis chapter 7; default "
-                          "ignore)")
+                          "ignore, as fdir estimator's; fdir demo flies reset)")
     sim.add_argument("--quiet", action="store_true", help="no progress bars")
     sim.set_defaults(handler=_simulate)
 

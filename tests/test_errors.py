@@ -96,6 +96,11 @@ def test_a_run_whose_records_would_not_fit_in_memory_is_refused_before_it_starts
                    "shorter run")
 
 
+def test_a_speed_that_is_not_a_number_names_max(tmp_path):
+    one_line_error(fdir("replay", tmp_path / "x.mcap", "--speed", "fast"), "--speed",
+                   "'fast' is not a float", "or max")
+
+
 def test_a_negative_seed_is_refused(tmp_path):
     one_line_error(fdir("simulate", "--seed", "-1"), "--seed", "not >= 0")
     path = tmp_path / "seed.toml"

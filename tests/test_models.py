@@ -433,6 +433,8 @@ def test_a_changed_bundle_is_refused(fitted, tables, tmp_path):
     assert bundle.load(path).version == card["version"]
     with pytest.raises(bundle.BundleError, match="no model card"):
         bundle.load(tmp_path)
+    with pytest.raises(bundle.BundleError, match="nope: no such folder"):
+        bundle.load(tmp_path / "nope")
 
 
 # --- training -------------------------------------------------------------------------------------
