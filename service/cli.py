@@ -422,6 +422,8 @@ def _diagnose(args) -> int:
                                      f"{registry.root}; promote one: fdir models promote "
                                      f"{args.serve_model}@N --reason TEXT")
                 options["detector_factory"] = ServedBundle.factory(target[1], target[0])
+                _log(args).info("serving %s, the production alias of %s in %s", target[0],
+                                args.serve_model, registry.root, extra={"served": target[0]})
             session = zenoh_io.session_from_args(args)
             cleanup.callback(session.close)
             bus = zenoh_io.ZenohBus(session)

@@ -147,9 +147,14 @@ class ModelWatcher:
         self.swaps.append(report)
         self._on_record({"role": self.role, "outcome": "swapped", **report})
         self.served, self._refused = label, None
-        log.warning("%s swapped: %s -> %s in %.1f ms (features carried for %d satellite(s), "
-                    "started afresh for %d)", self.role, report["from"], report["to"],
-                    report["swap_ms"], len(report["carried"]), len(report["rebuilt"]))
+        if report["from"] is None:  # the first served, not a change of model
+            log.info("%s serving %s (loaded in %.1f ms)", self.role, report["to"],
+                     report["swap_ms"])
+        else:
+            log.warning("%s swapped: %s -> %s in %.1f ms (features carried for %d "
+                        "satellite(s), started afresh for %d)", self.role, report["from"],
+                        report["to"], report["swap_ms"], len(report["carried"]),
+                        len(report["rebuilt"]))
         return report
 
     def _run(self):

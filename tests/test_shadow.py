@@ -402,8 +402,9 @@ def test_fdir_diagnose_serve_model_runs_the_shadow_and_stores_what_it_saw(
             stdout=out, stderr=subprocess.STDOUT)
     try:
         wait_alive(bus, telemetry.process_liveliness_key("diagnose", "*"), 60)
-        until(lambda: "shadow swapped: None -> diag@2" in log.read_text(), 30,
+        until(lambda: "shadow serving diag@2" in log.read_text(), 30,
               "the shadow lane to start")
+        assert "serving diag@1, the production alias of diag" in log.read_text()
         steps = 0
         for (topic, message), sample in zip(recorded, production):
             bus.publish(topic, message)
