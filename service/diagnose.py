@@ -61,6 +61,7 @@ from collections import Counter, OrderedDict
 from fdir import telemetry
 
 from .command_sender import CommandSender
+from .exclusions import is_renewal
 from .health import RateLog, TelemetryWatch, counts
 from .logs import Throttle
 from .pipeline import DiagnosisPipeline
@@ -355,8 +356,9 @@ class DiagnoseService:
         if self.store is not None:
             self.store.record_reply(command["command_id"], status, reason, latency)
         if status == "ack":
-            log.info("command %s %s %s: ack (%s)", command["action"], command["satellite"],
-                     command["sensor"], reason)
+            log.log(logging.DEBUG if is_renewal(command) else logging.INFO,
+                    "command %s %s %s: ack (%s)", command["action"], command["satellite"],
+                    command["sensor"], reason)
             return
         with self.lock:
             held = self._unanswered((command["action"], command["satellite"], command["sensor"],

@@ -34,7 +34,7 @@ from fdir.simulator.environment import BLOCK_STEPS
 from fdir.simulator.satellite import FlightSoftware
 from fdir.streams import DUPLICATE, StreamGuard
 
-from .exclusions import posix
+from .exclusions import is_renewal, posix
 from .health import RateLog, counts
 from .messages import actuators_message, estimate_message, sample_array
 
@@ -202,8 +202,10 @@ class EstimatorService:
             self.replies[cid] = reply
             while len(self.replies) > REPLIES_KEPT:
                 self.replies.popitem(last=False)
-        log.info("command %s %s %s: %s (%s)", command["action"], command["satellite"],
-                 command["sensor"], reply["status"], reply["reason"])
+        routine = reply["status"] == "ack" and is_renewal(command)
+        log.log(logging.DEBUG if routine else logging.INFO, "command %s %s %s: %s (%s)",
+                command["action"], command["satellite"], command["sensor"], reply["status"],
+                reply["reason"])
         return reply
 
     def _answer(self, key: str, command: dict) -> dict:

@@ -38,6 +38,14 @@ from fdir.telemetry import SENSORS
 VECTORS_NEEDED = 2
 
 
+RENEWAL = "lease renewal"
+"""How a renewal's reason begins: routine while a fault lasts, so logged at debug level."""
+
+
+def is_renewal(command: dict) -> bool:
+    return str(command.get("reason", "")).startswith(RENEWAL)
+
+
 def posix(text: str) -> float:
     return datetime.fromisoformat(text).timestamp()
 
@@ -88,7 +96,7 @@ class Exclusions:
                 if sensor in leases and posix(leases[sensor]) - now > self.renew_before_s:
                     self.pending.pop(sensor, None)
                     continue
-                action, why = "exclude", f"lease renewal: alert {wanted[sensor].alert_id} open"
+                action, why = "exclude", f"{RENEWAL}: alert {wanted[sensor].alert_id} open"
             elif want:
                 action, why = "exclude", wanted[sensor].reason
             elif have:
