@@ -669,7 +669,10 @@ def _demo(args) -> int:
     # start: they then load the kernels from the cache rather than each compile them at once,
     # with the message in their log only
     with _compiling(_log(args), *_plant_kernels(), *_flight_kernels(), closed_loop_block):
-        Simulation(scenario, duration_s=scenario.run.step_s).run(1)
+        sim = Simulation(scenario, duration_s=scenario.run.step_s)
+        sim.plant.load_kernels()
+        sim.flight.load_kernels()
+        sim.run(1)
     run_demo(args.scenario, orbits=args.orbits, speed=args.speed, recovery=args.recovery,
              serve=args.serve, record=args.record,
              summary_json=args.summary_json, workdir=args.workdir, api_port=args.port,
@@ -1096,7 +1099,7 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--serve", action="store_true",
                       help="print the live dashboard's URL before the run starts, and keep "
                            "the API up afterwards, until SIGINT or SIGTERM")
-    node.add_argument("--record", type=_output_file,
+    node.add_argument("--record", type=_new_recording,
                       help="also record every message to this MCAP file")
     node.add_argument("--summary-json", type=_output_file,
                       help="write the run's figures to this file")

@@ -464,9 +464,10 @@ def evaluate(model_dir, dataset_dir, seeds=None, baseline: bool = False,
     periods = orbit_periods_s(clean, orbit_period_s)
     seen, sharing, validated = _seen_in_training(loaded.card, passes)
     if validated:
+        calibrated = bool(loaded.card.get("training", {}).get("calibration"))
         log.warning("evaluate: %d of %d passes are the bundle's validation passes, which its "
-                    "threshold was calibrated on (%s); choose held-out seeds with --seeds",
-                    len(validated), len(passes),
+                    "%s (%s); choose held-out seeds with --seeds", len(validated), len(passes),
+                    "threshold was calibrated on" if calibrated else "validation metrics are of",
                     ", ".join(validated[:3]) + (" ..." if len(validated) > 3 else ""))
     if seen:
         log.warning("evaluate: %d of %d passes were in the bundle's training data (%s); "

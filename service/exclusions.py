@@ -13,9 +13,11 @@ An exclusion the estimator would refuse because it would leave fewer than two va
 vectors (its guard, flight software) is not asked for while that holds: the estimate says
 which sensors have readings, and the exclusions asked for on the same estimate count as made.
 Where the alerts want more sensors out than can go, the first wanted goes: `wanted` comes in
-the alerts' order, an isolator's most probable sensor first (a sun sensor blinded by a
-reflection pulls the estimate, and the horizon sensor then fails its test too; excluded in
-SENSORS order, the horizon sensor went and the sun sensor, refused, stayed in the filter).
+the order the alerts opened, and of those opened on one sample the isolator's most probable
+sensor first (a sun sensor blinded by a reflection pulls the estimate, and the horizon sensor
+then fails its test too; excluded in SENSORS order, the horizon sensor went and the sun
+sensor, refused, stayed in the filter). A wanted sensor whose exclusion waits for its answer,
+or for its retry after a refusal, keeps its place.
 The estimator decides; this only spares it the asking.
 
 A command stays pending until an estimate shows its effect. Unanswered (`no_reply`), the same
@@ -86,9 +88,9 @@ class Exclusions:
         leases = estimate["leases"]
         now = None  # message time, parsed once, when needed
         commands = []
-        # out, asked out and not refused, or asked out on this estimate
+        # out, or wanted out and asked for (on an earlier estimate, or on this one)
         leaving = set(excluded) | {sensor for sensor, p in self.pending.items()
-                                   if p.command["action"] == "exclude" and p.status != "refused"}
+                                   if sensor in wanted and p.command["action"] == "exclude"}
         for sensor in (*wanted, *(s for s in SENSORS if s not in wanted)):
             want, have = sensor in wanted, sensor in excluded
             if want and have:

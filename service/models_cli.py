@@ -144,8 +144,8 @@ def _token(args) -> str:
             token = f.read()
     if not (token or "").strip():
         raise _refused("no_token", f"changing the registry through --api needs the API "
-                            f"token: set {TOKEN_ENV} or give --token-file (by default the API "
-                            f"writes it to <db>.token)")
+                       f"token: set {TOKEN_ENV} or give --token-file (by default the API "
+                       f"writes it to <db>.token)")
     return token.strip()
 
 
@@ -178,11 +178,11 @@ def _call(args, method: str, path: str, body: bytes | None = None,
             detail = "; ".join(f"{'.'.join(map(str, d.get('loc', [])))}: {d.get('msg')}"
                                for d in detail)
         raise _refused(problem.get("reason") or f"http_{exc.code}",
-                            f"{args.api} answered {exc.code}: {detail}") from None
+                       f"{args.api} answered {exc.code}: {detail}") from None
     except (urllib.error.URLError, OSError) as exc:
         why = getattr(exc, "reason", exc)
         raise _refused("unreachable", f"cannot reach the API at {args.api} ({why}); is "
-                            f"`fdir api` running there?") from None
+                       f"`fdir api` running there?") from None
 
 
 def _remote(args):
@@ -190,7 +190,7 @@ def _remote(args):
 
     if args.db or args.create_db:
         raise _refused("bad_usage", "--db and --create-db are for a registry folder; "
-                            "with --api the API's own store is used")
+                       "with --api the API's own store is used")
     quoted = urllib.parse.quote(args.reference[0], safe="") if "reference" in args else None
     if args.action == "list":
         return _call(args, "GET", "/models")["items"]

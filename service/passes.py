@@ -169,16 +169,14 @@ def _joined(path: Path, payloads: dict[str, list[bytes]]) -> tuple[list, dict[st
     return steps, out
 
 
-_NO_INNOVATION = [float("nan")] * 12
-INNOVATION_FLOATS = N_SENSORS * 12
-"""Per estimate message: each sensor's residual (3) and covariance (9), in SENSORS order."""
+_NO_INNOVATION = [float("nan")] * 12  # a sensor's residual (3) and covariance (9), unknown
 
 
 def _innovations(estimates: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residuals (T, 4, 3), covariances (T, 4, 3, 3) and flags (T, 3, 4): innovation
     valid, applied, excluded; NaN and False for a sensor the message leaves out. The floats
     go into one flat list, converted once: numpy converting nested lists a sensor at a time
-    was most of the reading's array work (13.4 against 6.2 us a step)."""
+    was most of the reading's array work (13.4 against 7.3 us a step, sizes checked)."""
     n = len(estimates)
     flat: list = []
     extend = flat.extend
@@ -190,18 +188,19 @@ def _innovations(estimates: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             if e is None:
                 extend(_NO_INNOVATION)
                 continue
-            extend(e["residual"])
-            c = e["covariance"]
+            r, c = e["residual"], e["covariance"]
+            if len(r) != 3 or len(c) != 3 or not len(c[0]) == len(c[1]) == len(c[2]) == 3:
+                raise ValueError(f"the {name} innovation of an estimate is not a residual of "
+                                 f"3 and a covariance of 3 x 3")
+            extend(r)
             extend(c[0])
             extend(c[1])
             extend(c[2])
             flags[i, 0, j] = e["valid"]
             flags[i, 1, j] = e["applied"]
-        if len(flat) != (i + 1) * INNOVATION_FLOATS:
-            raise ValueError(f"an estimate's innovations hold {len(flat) - i * INNOVATION_FLOATS}"
-                             f" numbers, not {INNOVATION_FLOATS} (a residual of 3 and a "
-                             f"covariance of 3 x 3 a sensor)")
         for name in m["excluded"]:
+            if name not in SENSORS:
+                raise ValueError(f"an estimate excludes {name!r}, not one of {', '.join(SENSORS)}")
             flags[i, 2, SENSORS.index(name)] = True
     values = np.array(flat, dtype=float).reshape(n, N_SENSORS, 12)
     return (np.ascontiguousarray(values[:, :, :3]),

@@ -325,7 +325,7 @@ class AlertStore:
 
     def satellites(self) -> list[str]:
         """Every satellite with an alert in the store, sorted: one index probe a satellite
-        (alerts_by_time leads with it), not a scan of the alerts."""
+        (alerts_by_satellite leads with it), not a scan of the alerts."""
         with self._lock:
             rows = self._db.execute(
                 "WITH RECURSIVE s(satellite) AS (SELECT MIN(satellite) FROM alerts UNION ALL"

@@ -243,8 +243,8 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         raise TrainError("the innovation-chi2 detector needs the nis features: add nis to "
                          "--features")
     bundle.check_destination(out_dir)  # refused before the minutes of training, not after
-    if (Path(out_dir) / bundle.CARD).exists():
-        log.warning("replacing the bundle in %s (%s)", out_dir, _described(Path(out_dir)))
+    # said once the new bundle is written: a training that fails leaves the old one in place
+    replaced = _described(Path(out_dir)) if (Path(out_dir) / bundle.CARD).exists() else None
     dataset_dir = Path(dataset_dir)
     timings, started = {}, {}
     # no bar where stderr is not a terminal, and none left behind: an error stays one line
@@ -317,4 +317,7 @@ def train(dataset_dir, detector: str, isolator: str, out_dir,
         }, validation=metrics, decision={"persistence": [k, n], **(
             {} if frozen_repeats is None else {"frozen_repeats": frozen_repeats})})
         done("export")
+    if replaced is not None:
+        log.warning("replaced the bundle in %s (%s) with %s %s", out_dir, replaced,
+                    card["name"], card["version"])
     return card

@@ -195,9 +195,14 @@ def test_where_not_every_wanted_sensor_can_go_the_first_wanted_goes():
     y = Exclusions("sat", "diag", lambda: f"d{next(ids)}", lease_s=60, retry_after_s=5)
     [other] = y.reconcile(_estimate(0), dict(reversed(want.items())), "v")
     assert other["sensor"] == "horizon_sensor"
-    # refused, it no longer holds the other back
+    # refused, it keeps its place until its retry: the other is not asked for meanwhile
     y.on_reply(other, {"status": "refused"})
-    [sun] = y.reconcile(_estimate(1), {"sun_sensor": _Alert()}, "v")
+    reversed_want = dict(reversed(want.items()))
+    assert y.reconcile(_estimate(1), reversed_want, "v") == []
+    [retry] = y.reconcile(_estimate(6), reversed_want, "v")
+    assert retry["sensor"] == "horizon_sensor" and retry["command_id"] != other["command_id"]
+    # no longer wanted, it holds nothing back
+    [sun] = y.reconcile(_estimate(7), {"sun_sensor": _Alert()}, "v")
     assert sun["sensor"] == "sun_sensor"
 
 

@@ -303,12 +303,14 @@ def test_training_over_a_bundle_says_which_it_replaces(dataset, tmp_path, caplog
     out = tmp_path / "chi2"
     train(dataset, "innovation-chi2", "decision-tree", out, features=["nis"], quiet=True)
     first = json.loads((out / "model.json").read_text())["version"]
-    assert not any("replacing" in r.getMessage() for r in caplog.records)
+    assert not any("replaced" in r.getMessage() for r in caplog.records)
     train(dataset, "innovation-chi2", "decision-tree", out, features=["nis"], quiet=True,
           frozen_repeats=None)
-    [said] = [r.getMessage() for r in caplog.records if "replacing" in r.getMessage()]
-    assert said == f"replacing the bundle in {out} (innovation-chi2+decision-tree {first})"
-    assert json.loads((out / "model.json").read_text())["version"] != first
+    [said] = [r.getMessage() for r in caplog.records if "replaced" in r.getMessage()]
+    second = json.loads((out / "model.json").read_text())["version"]
+    assert second != first
+    assert said == (f"replaced the bundle in {out} (innovation-chi2+decision-tree {first}) "
+                    f"with innovation-chi2+decision-tree {second}")
 
 
 def test_fdir_evaluate_command(dataset, tree_bundle, tmp_path):

@@ -192,7 +192,7 @@ def test_reader_refuses_an_innovation_of_the_wrong_size(dataset, tmp_path):
         return m
 
     odd = _rewritten(dataset / "pass-0002.mcap", tmp_path / "odd.mcap", longer_residual)
-    with pytest.raises(PassError, match="innovations hold 49 numbers, not 48"):
+    with pytest.raises(PassError, match="the horizon_sensor innovation of an estimate is not"):
         read_pass(odd)
 
 
