@@ -194,6 +194,8 @@ def _simulate(args) -> int:
             sim.flight.load_kernels()
     desc = "simulate" if args.fdir is None else f"simulate, FDIR {args.fdir}/{recovery}"
     writer = None
+    if args.out and Path(args.out).exists():
+        _log(args).warning("replacing %s once the run is whole", args.out)
     if args.out and args.fdir is None:
         from .mcap_io import RunWriterThread
 

@@ -195,6 +195,15 @@ def test_an_output_file_that_is_a_directory_is_refused_before_the_run(tmp_path, 
     assert list(tmp_path.parent.glob(f"{tmp_path.name}.part")) == []
 
 
+def test_simulate_says_it_replaces_an_archive(tmp_path):
+    out = tmp_path / "pass.mcap"
+    out.write_bytes(b"an older pass")
+    done = fdir("simulate", "--duration-s", "3", "--out", out, "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert f"replacing {out} once the run is whole" in done.stderr
+    assert out.read_bytes().startswith(b"\x89MCAP")
+
+
 def test_record_refuses_to_replace_a_recording(tmp_path):
     kept = tmp_path / "pass.mcap"
     kept.write_bytes(b"a recording")
