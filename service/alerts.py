@@ -99,8 +99,15 @@ class AlertMachine:
         self.open.clear()
         return events
 
+    def idle(self, decision) -> bool:
+        """Whether `decision` can change nothing: no alert is open and it implicates no
+        sensor (most samples; `step` then returns at once, and a caller may skip it)."""
+        return not self.open and not decision.implicated and decision.isolated is None
+
     def step(self, decision) -> list[dict]:
         """The alert events of one sample's detector decision."""
+        if self.idle(decision):
+            return []
         events = []
         threshold = decision.threshold
         for sensor, state in list(self.open.items()):

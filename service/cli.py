@@ -190,8 +190,7 @@ def _simulate(args) -> int:
             # one throwaway step, so that the timed run does not include compilation
             Simulation(scenario, duration_s=scenario.run.step_s).run(1)
         else:
-            sim.plant.load_kernels()
-            sim.flight.load_kernels()
+            sim.load_kernels()
     desc = "simulate" if args.fdir is None else f"simulate, FDIR {args.fdir}/{recovery}"
     writer = None
     if args.out and Path(args.out).exists():
@@ -671,10 +670,7 @@ def _demo(args) -> int:
     # start: they then load the kernels from the cache rather than each compile them at once,
     # with the message in their log only
     with _compiling(_log(args), *_plant_kernels(), *_flight_kernels(), closed_loop_block):
-        sim = Simulation(scenario, duration_s=scenario.run.step_s)
-        sim.plant.load_kernels()
-        sim.flight.load_kernels()
-        sim.run(1)
+        Simulation(scenario, duration_s=scenario.run.step_s).load_kernels().run(1)
     run_demo(args.scenario, orbits=args.orbits, speed=args.speed, recovery=args.recovery,
              serve=args.serve, record=args.record,
              summary_json=args.summary_json, workdir=args.workdir, api_port=args.port,

@@ -186,9 +186,8 @@ def table_bundle(loaded: bundles.Bundle, p: Pass) -> Outputs:
     machine = AlertMachine(f"{loaded.name}@{loaded.version}", lambda sensor: sensor,
                            AlertPolicy())
     for i, d in enumerate(decisions):
-        # with no alert open, a decision that implicates nothing changes nothing: the
-        # step's outputs stay as Outputs starts them (no alarm, no sensor)
-        if machine.open or d.implicated or d.isolated is not None:
+        # an idle step's outputs stay as Outputs starts them (no alarm, no sensor)
+        if not machine.idle(d):
             _put(out, i, _alert(machine, d))
     out.elapsed_s = time.perf_counter() - started
     return out

@@ -36,8 +36,8 @@ REPLY_STATUSES = ("ack", "refused", "no_reply")
 NOT_SENT = "not_sent"
 """The reply status of a command decided on replayed telemetry: stored, never sent."""
 
-__all__ = ["AlertStore", "BadStoreUrl", "NOT_SENT", "REPLY_STATUSES", "SCHEMA_VERSION", "StoreMissing",
-           "StoreUnavailable", "is_url", "local_name", "utc_now"]
+__all__ = ["AlertStore", "BadStoreUrl", "NOT_SENT", "REPLY_STATUSES", "SCHEMA_VERSION",
+           "StoreMissing", "StoreUnavailable", "is_url", "local_name", "utc_now"]
 
 log = logging.getLogger("fdir.store")
 

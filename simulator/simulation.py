@@ -100,6 +100,13 @@ class Simulation:
     fsw = property(lambda self: self.flight.state)
     plant_state = property(lambda self: self.plant.state)
 
+    def load_kernels(self) -> Simulation:
+        """Load the plant's and the flight software's live kernels now (a batch run needs only
+        closed_loop_block; the processes flying this scenario need these)."""
+        self.plant.load_kernels()
+        self.flight.load_kernels()
+        return self
+
     def exclude(self, sensor: int, excluded: bool = True):
         self.flight.state.excluded[sensor] = excluded
 
