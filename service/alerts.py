@@ -15,7 +15,9 @@ emitted only on a transition or a severity change: nothing changed, nothing emit
 first time an open alert reaches `exclude_from` (by default WATCH: every alert, since an alert
 is a failed test and a sensor that fails its test is better out of the filter) until it
 closes, its sensor is wanted out of the estimator (`wanted`); the commands that get it there
-are exclusions.py's. Severity ranks alerts for the operator.
+are exclusions.py's, which rank the alerts that cannot all have their way by `ratio`, the
+highest statistic since the alert opened against the threshold. Severity ranks alerts for
+the operator.
 Events never depend on command replies, so a recorded pass diagnosed offline gives the same
 alerts as it did live.
 """
@@ -56,6 +58,7 @@ class _Open:
     reason: str
     calm: int = 0
     peak: deque = field(default_factory=lambda: deque(maxlen=10))
+    ratio: float = 1.0  # the highest statistic since it opened against the threshold
 
 
 class AlertMachine:
@@ -115,6 +118,7 @@ class AlertMachine:
             if value is None:
                 continue  # no reading: no evidence either way
             state.peak.append(value)
+            state.ratio = max(state.ratio, value / threshold)
             if (value < self.policy.clear_fraction * threshold
                     and sensor not in decision.failing):
                 state.calm += 1
@@ -144,7 +148,8 @@ class AlertMachine:
             value = decision.statistic[sensor]
             state = _Open(alert_id=self.new_id(sensor), severity=severity_of(value / threshold),
                           exclude=False, reason="",
-                          peak=deque([value], maxlen=self.policy.window))
+                          peak=deque([value], maxlen=self.policy.window),
+                          ratio=value / threshold)
             state.exclude = self._wants_out(state)
             state.reason = f"{state.severity}: statistic {value:.1f} > {threshold:.1f}"
             self.open[sensor] = state

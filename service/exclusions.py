@@ -12,12 +12,18 @@ when each exclusion's lease lapses (message time). For each sensor, on each esti
 An exclusion the estimator would refuse because it would leave fewer than two valid reference
 vectors (its guard, flight software) is not asked for while that holds: the estimate says
 which sensors have readings, and the exclusions asked for on the same estimate count as made.
-Where the alerts want more sensors out than can go, the first wanted goes: `wanted` comes in
-the order the alerts opened, and of those opened on one sample the isolator's most probable
-sensor first (a sun sensor blinded by a reflection pulls the estimate, and the horizon sensor
-then fails its test too; excluded in SENSORS order, the horizon sensor went and the sun
-sensor, refused, stayed in the filter). A wanted sensor whose exclusion waits for its answer,
-or for its retry after a refusal, keeps its place.
+Where the alerts want more sensors out than can go, the strongest go: the wanted sensors are
+ranked by their alert's `ratio` (its highest statistic against the threshold; for a learned
+bundle, the isolator's probability), and those opened on one sample come in the isolator's
+order, so a sun sensor blinded by a reflection, which pulls the estimate until the horizon
+sensor fails its test too, goes before the horizon sensor (excluded in SENSORS order, the
+horizon sensor went and the sun sensor, refused, stayed in the filter). A sensor out, or
+asked out, counts `room_margin` times its ratio, and keeps its place while its exclusion waits
+for its answer or its retry; a stronger alert by more than that margin makes room, the weaker
+sensor restored first and the stronger asked out after it (a weak alert on the magnetometer
+opened one sample before the sun sensor's during a reflection and held the one exclusion the
+attitude allowed, the sun sensor staying in the filter: 4.6 deg mean error over 5 orbits,
+0.13 deg with room made).
 The estimator decides; this only spares it the asking.
 
 A command stays pending until an estimate shows its effect. Unanswered (`no_reply`), the same
@@ -38,6 +44,7 @@ from typing import Callable
 from fdir.telemetry import SENSORS
 
 VECTORS_NEEDED = 2
+ROOM_MARGIN = 1.25
 
 
 RENEWAL = "lease renewal"
@@ -67,7 +74,7 @@ class _Pending:
 class Exclusions:
     def __init__(self, satellite: str, session: str, new_id: Callable[[], str],
                  lease_s: float = 60.0, renew_before_s: float | None = None,
-                 retry_after_s: float = 5.0):
+                 retry_after_s: float = 5.0, room_margin: float = ROOM_MARGIN):
         renew_before_s = lease_s / 2.0 if renew_before_s is None else renew_before_s
         if not 0.0 < renew_before_s < lease_s:
             raise ValueError("need 0 < renew_before_s < lease_s")
@@ -77,55 +84,47 @@ class Exclusions:
         self.lease_s = lease_s
         self.renew_before_s = renew_before_s
         self.retry_after_s = retry_after_s
+        self.room_margin = room_margin
         self.pending: dict[str, _Pending] = {}
 
     def reconcile(self, estimate: dict, wanted: dict, model_version: str) -> list[dict]:
         """Commands to send after this estimate. `wanted` maps a sensor to its open alert
-        (alert_id, reason)."""
+        (alert_id, reason, ratio), in the order the alerts opened."""
         excluded = estimate["excluded"]
         if not wanted and not excluded and not self.pending:
             return []
         leases = estimate["leases"]
-        now = None  # message time, parsed once, when needed
+        now = posix(estimate["time"])
+        held = {s for s in wanted if self._held(s, excluded, now)}
+        target = self._target(estimate, wanted, held)
         commands = []
-        # out, or wanted out and asked for (on an earlier estimate, or on this one)
-        leaving = set(excluded) | {sensor for sensor, p in self.pending.items()
-                                   if sensor in wanted and p.command["action"] == "exclude"}
-        for sensor in (*wanted, *(s for s in SENSORS if s not in wanted)):
-            want, have = sensor in wanted, sensor in excluded
-            if want and have:
-                now = now or posix(estimate["time"])
+        # restores first: the estimator's guard counts the exclusions in force when an
+        # exclusion arrives, so a sensor making room must be back before the one it makes
+        # room for is asked out
+        restores = [s for s in SENSORS if s in excluded and s not in target]
+        for sensor in (*restores, *target):
+            if sensor in target and sensor in excluded:
                 if sensor in leases and posix(leases[sensor]) - now > self.renew_before_s:
                     self.pending.pop(sensor, None)
                     continue
                 action, why = "exclude", f"{RENEWAL}: alert {wanted[sensor].alert_id} open"
-            elif want:
+            elif sensor in target:
                 action, why = "exclude", wanted[sensor].reason
-            elif have:
-                action, why = "restore", "no open alert wants it excluded"
+            elif sensor in wanted:
+                stronger = ", ".join(s for s in target if s not in held)
+                action, why = "restore", f"making room for {stronger}, whose alert is stronger"
             else:
-                self.pending.pop(sensor, None)
-                continue
+                action, why = "restore", "no open alert wants it excluded"
             pending = self.pending.get(sensor)
-            if pending is not None and pending.command["action"] == action:
-                if pending.status is None:
-                    continue  # not answered yet
-                now = now or posix(estimate["time"])
-                if pending.status == "no_reply":
-                    if now < pending.expires_at:
-                        # sent again, and awaited again: the samples decided before its
-                        # answer (a sender thread waits on it) must not send it once more each
-                        pending.status = None
-                        commands.append(pending.command)
-                        continue
-                elif now - pending.sent_at < self.retry_after_s:
-                    continue
-            if want and not have and not self._observable_without(estimate, leaving | {sensor}):
-                self.pending.pop(sensor, None)
+            due = "new" if pending is None else self._due(pending, action, now)
+            if due == "wait":
                 continue
-            if action == "exclude":
-                leaving.add(sensor)
-            now = now or posix(estimate["time"])
+            if due == "again":
+                # sent again, and awaited again: the samples decided before its answer (a
+                # sender thread waits on it) must not send it once more each
+                pending.status = None
+                commands.append(pending.command)
+                continue
             alert = wanted.get(sensor)
             command = {
                 "command_id": self.new_id(), "satellite": self.satellite,
@@ -136,7 +135,46 @@ class Exclusions:
                 "expires_at": iso(now + self.lease_s)}
             self.pending[sensor] = _Pending(command, now, now + self.lease_s)
             commands.append(command)
+        for sensor in [s for s in self.pending if s not in target and s not in restores]:
+            del self.pending[sensor]
         return commands
+
+    def _held(self, sensor: str, excluded: list, now: float) -> bool:
+        """Whether a sensor is out, or asked out and waiting, and not being restored."""
+        pending = self.pending.get(sensor)
+        if pending is not None and self._due(pending, pending.command["action"], now) != "new":
+            return pending.command["action"] == "exclude"
+        return sensor in excluded
+
+    def _due(self, pending: _Pending, action: str, now: float) -> str:
+        """What the pending command of a sensor leaves to do for `action`: `wait` (for its
+        answer, or for its retry after a refusal or an ack not yet seen in effect), `again`
+        (unanswered and not expired: send the same command) or `new`."""
+        if pending.command["action"] != action:
+            return "new"
+        if pending.status is None:
+            return "wait"
+        if pending.status == "no_reply":
+            return "again" if now < pending.expires_at else "new"
+        return "wait" if now - pending.sent_at < self.retry_after_s else "new"
+
+    def _target(self, estimate: dict, wanted: dict, held: set) -> list:
+        """The wanted sensors to have out, strongest first.
+
+        Ranked by alert ratio, a held sensor (out, or asked out and waiting) counting
+        `room_margin` times its own, so two alerts of like strength do not trade places every
+        sample; ties to a held sensor, then in the order the alerts opened. Each goes if the attitude stays fixed
+        without it and those before it; a held one also stays while only held ones are
+        before it, as the estimator's guard lets it. A held sensor that does not stay makes
+        room: restored, or not asked for again."""
+        ranked = sorted(wanted, key=lambda s: (
+            -wanted[s].ratio * (self.room_margin if s in held else 1.0), s not in held))
+        target: list = []
+        for sensor in ranked:
+            if ((sensor in held and held.issuperset(target))
+                    or self._observable_without(estimate, {*target, sensor})):
+                target.append(sensor)
+        return target
 
     @staticmethod
     def _observable_without(estimate: dict, out: set) -> bool:

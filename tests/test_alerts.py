@@ -143,6 +143,9 @@ def _estimate(t_s, excluded=(), leases=None, sun_valid=True):
 class _Alert:
     alert_id, reason = "a-1", "CRITICAL"
 
+    def __init__(self, ratio: float = 1.0):
+        self.ratio = ratio
+
 
 def test_reconciler_sends_what_differs_retries_renews_and_restores_only_what_is_out():
     ids = iter(range(1000))
@@ -204,6 +207,47 @@ def test_where_not_every_wanted_sensor_can_go_the_first_wanted_goes():
     # no longer wanted, it holds nothing back
     [sun] = y.reconcile(_estimate(7), {"sun_sensor": _Alert()}, "v")
     assert sun["sensor"] == "sun_sensor"
+
+
+def test_a_stronger_alert_makes_room_by_more_than_the_margin_and_the_weaker_goes_back_first():
+    ids = iter(range(1000))
+    x = Exclusions("sat", "diag", lambda: f"c{next(ids)}", lease_s=60, retry_after_s=5,
+                   room_margin=1.25)
+    lease = "2026-06-21T00:01:00Z"
+    # a weak magnetometer alert opened first and took the one exclusion there is room for
+    want = {"magnetometer": _Alert(1.2)}
+    [mag] = x.reconcile(_estimate(0), want, "v")
+    x.on_reply(mag, {"status": "ack"})
+    out = (["magnetometer"], {"magnetometer": lease})
+    # the sun sensor's alert opens, stronger but within the margin (1.45 < 1.2 x 1.25): no trade
+    want = {"magnetometer": _Alert(1.2), "sun_sensor": _Alert(1.45)}
+    assert x.reconcile(_estimate(1, *out), want, "v") == []
+    # beyond it: the magnetometer is restored first, so the estimator's guard lets the sun
+    # sensor go after it
+    want["sun_sensor"] = _Alert(1.6)
+    restore, sun = x.reconcile(_estimate(2, *out), want, "v")
+    assert (restore["action"], restore["sensor"]) == ("restore", "magnetometer")
+    assert "making room for sun_sensor" in restore["reason"]
+    assert (sun["action"], sun["sensor"]) == ("exclude", "sun_sensor")
+    # while both are unanswered nothing more goes
+    assert x.reconcile(_estimate(2.5, *out), want, "v") == []
+    x.on_reply(restore, {"status": "ack"})
+    x.on_reply(sun, {"status": "ack"})
+    swapped = (["sun_sensor"], {"sun_sensor": lease})
+    assert x.reconcile(_estimate(3, *swapped), want, "v") == []
+    # the magnetometer must now beat the sun sensor's 1.6 x 1.25 = 2.0 to come back out
+    want["magnetometer"] = _Alert(1.9)
+    assert x.reconcile(_estimate(4, *swapped), want, "v") == []
+    want["magnetometer"] = _Alert(2.1)
+    back = x.reconcile(_estimate(5, *swapped), want, "v")
+    assert [(c["action"], c["sensor"]) for c in back] == [("restore", "sun_sensor"),
+                                                          ("exclude", "magnetometer")]
+    # with room for both (the star tracker reading), nothing is restored
+    y = Exclusions("sat", "diag", lambda: f"d{next(ids)}", lease_s=60, retry_after_s=5)
+    roomy = _estimate(0, *out)
+    roomy["innovations"]["star_tracker"] = {"valid": True}
+    [both] = y.reconcile(roomy, {"magnetometer": _Alert(1.2), "sun_sensor": _Alert(1.6)}, "v")
+    assert (both["action"], both["sensor"]) == ("exclude", "sun_sensor")
 
 
 def test_a_store_that_must_exist_refuses_a_missing_file_and_creates_nothing(tmp_path):
