@@ -96,13 +96,15 @@ def chi2_quantile(probability: float, dof: int) -> float:
 class Decision:
     """One sample's verdict: NIS per tested sensor, which tests fail, and the isolated sensor
     (None when no test fails); `implicated`, where a detector isolates several sensors at
-    once, all of them (the isolated one first)."""
+    once, all of them (the isolated one first); `strength`, where a detector's evidence
+    against a failing sensor is not its statistic over the threshold, that figure."""
 
     statistic: dict
     failing: set
     isolated: str | None
     threshold: float
     implicated: tuple = ()
+    strength: dict | None = None
 
 
 @dataclass
@@ -177,7 +179,7 @@ class InnovationChiSquare:
         # NIS) then isolates the same sensor in-process and in lock-step over Zenoh
         isolated = max(factor, key=factor.__getitem__) if factor else None
         return Decision(statistic=statistic, failing=failing, isolated=isolated,
-                        threshold=threshold)
+                        threshold=threshold, strength=factor)
 
 
 class _Track:

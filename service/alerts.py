@@ -15,9 +15,9 @@ emitted only on a transition or a severity change: nothing changed, nothing emit
 first time an open alert reaches `exclude_from` (by default WATCH: every alert, since an alert
 is a failed test and a sensor that fails its test is better out of the filter) until it
 closes, its sensor is wanted out of the estimator (`wanted`); the commands that get it there
-are exclusions.py's, which rank the alerts that cannot all have their way by `ratio`, the
-highest statistic since the alert opened against the threshold. Severity ranks alerts for
-the operator.
+are exclusions.py's, which rank the alerts that cannot all have their way by `strength`, the
+strongest evidence against the sensor since the alert opened (a resumed alert starts at its
+severity's lower limit). Severity ranks alerts for the operator.
 Events never depend on command replies, so a recorded pass diagnosed offline gives the same
 alerts as it did live.
 """
@@ -33,6 +33,14 @@ from fdir.telemetry import SEVERITIES
 
 SEVERITY_LIMITS = (3.0, 10.0, 100.0)
 DOWNGRADE_MARGIN = 0.8  # a severity falls only once the peak is 20 % under its class's limit
+
+
+def strength_of(decision, sensor: str) -> float:
+    """How strongly a decision fails a sensor, against its threshold: the detector's own
+    figure where it gives one (the χ² baseline's windowed test fails a sensor whose one-step
+    statistic is under the threshold), else the statistic over the threshold."""
+    given = decision.strength.get(sensor) if decision.strength else None
+    return given if given is not None else decision.statistic[sensor] / decision.threshold
 
 
 def severity_of(ratio: float) -> str:
@@ -58,7 +66,7 @@ class _Open:
     reason: str
     calm: int = 0
     peak: deque = field(default_factory=lambda: deque(maxlen=10))
-    ratio: float = 1.0  # the highest statistic since it opened against the threshold
+    strength: float = 1.0  # the strongest evidence since it opened (`strength_of`)
 
 
 class AlertMachine:
@@ -90,7 +98,8 @@ class AlertMachine:
     def resume(self, sensor: str, alert_id: str, severity: str, threshold: float) -> dict:
         """Take over an alert a previous diagnosis left open; returns its `resumed` event."""
         state = _Open(alert_id=alert_id, severity=severity, exclude=False,
-                      reason=f"{severity}: resumed", peak=deque(maxlen=self.policy.window))
+                      reason=f"{severity}: resumed", peak=deque(maxlen=self.policy.window),
+                      strength=(1.0, *SEVERITY_LIMITS)[SEVERITIES.index(severity)])
         state.exclude = self._wants_out(state)
         self.open[sensor] = state
         return self._event("resumed", sensor, state, 0.0, threshold,
@@ -118,7 +127,9 @@ class AlertMachine:
             if value is None:
                 continue  # no reading: no evidence either way
             state.peak.append(value)
-            state.ratio = max(state.ratio, value / threshold)
+            strength = strength_of(decision, sensor)
+            if strength > state.strength:  # not NaN
+                state.strength = strength
             if (value < self.policy.clear_fraction * threshold
                     and sensor not in decision.failing):
                 state.calm += 1
@@ -148,8 +159,9 @@ class AlertMachine:
             value = decision.statistic[sensor]
             state = _Open(alert_id=self.new_id(sensor), severity=severity_of(value / threshold),
                           exclude=False, reason="",
-                          peak=deque([value], maxlen=self.policy.window),
-                          ratio=value / threshold)
+                          peak=deque([value], maxlen=self.policy.window))
+            strength = strength_of(decision, sensor)
+            state.strength = strength if strength == strength else 1.0  # NaN: at threshold
             state.exclude = self._wants_out(state)
             state.reason = f"{state.severity}: statistic {value:.1f} > {threshold:.1f}"
             self.open[sensor] = state

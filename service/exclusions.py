@@ -5,25 +5,31 @@ The estimator is the single source of truth: each estimate lists the excluded se
 when each exclusion's lease lapses (message time). For each sensor, on each estimate:
 
 * wanted out and not excluded: send `exclude`;
-* excluded and not wanted: send `restore` (only ever for a sensor the estimator excludes);
+* excluded and not wanted, or wanted but making room for a stronger alert (below): send
+  `restore` (only ever for a sensor the estimator excludes);
 * wanted out, excluded, and its lease lapses within `renew_before_s` (default half the
   lease): send `exclude` again, which renews the lease to `lease_s` from now.
 
 An exclusion the estimator would refuse because it would leave fewer than two valid reference
 vectors (its guard, flight software) is not asked for while that holds: the estimate says
-which sensors have readings, and the exclusions asked for on the same estimate count as made.
+which sensors have readings, and the commands sent on the same estimate count as made (the
+restores go first, so the estimator has applied them when the exclusions arrive), as does an
+exclusion on its way (unanswered, or acknowledged and not yet in the estimate). A sensor
+without a valid reading is not asked out either: out of the filter already, it would hold a
+place a sensor that reads may need.
+
 Where the alerts want more sensors out than can go, the strongest go: the wanted sensors are
-ranked by their alert's `ratio` (its highest statistic against the threshold; for a learned
-bundle, the isolator's probability), and those opened on one sample come in the isolator's
-order, so a sun sensor blinded by a reflection, which pulls the estimate until the horizon
-sensor fails its test too, goes before the horizon sensor (excluded in SENSORS order, the
-horizon sensor went and the sun sensor, refused, stayed in the filter). A sensor out, or
-asked out, counts `room_margin` times its ratio, and keeps its place while its exclusion waits
-for its answer or its retry; a stronger alert by more than that margin makes room, the weaker
-sensor restored first and the stronger asked out after it (a weak alert on the magnetometer
-opened one sample before the sun sensor's during a reflection and held the one exclusion the
-attitude allowed, the sun sensor staying in the filter: 4.6 deg mean error over 5 orbits,
-0.13 deg with room made).
+ranked by their alert's `strength` (its strongest evidence against the threshold since it
+opened; for a learned bundle, the isolator's probability over ½), and those opened on one
+sample come in the isolator's order, so a sun sensor blinded by a reflection, which pulls the
+estimate until the horizon sensor fails its test too, goes before the horizon sensor
+(excluded in SENSORS order, the horizon sensor went and the sun sensor, refused, stayed in
+the filter). A sensor out, or asked out and waiting for a retry, counts `room_margin` times
+its strength, so that alerts of like strength do not trade places; a stronger alert by more
+than that margin makes room, the weaker sensor restored first and the stronger asked out
+after it. A weak alert on the magnetometer had opened one sample before the sun sensor's
+during a reflection and held the one exclusion the attitude allowed: the sun sensor stayed in
+the filter, 4.8 deg mean error over the 5-orbit pass, 0.13 deg with room made.
 The estimator decides; this only spares it the asking.
 
 A command stays pending until an estimate shows its effect. Unanswered (`no_reply`), the same
@@ -89,33 +95,36 @@ class Exclusions:
 
     def reconcile(self, estimate: dict, wanted: dict, model_version: str) -> list[dict]:
         """Commands to send after this estimate. `wanted` maps a sensor to its open alert
-        (alert_id, reason, ratio), in the order the alerts opened."""
+        (alert_id, reason, strength), in the order the alerts opened."""
         excluded = estimate["excluded"]
         if not wanted and not excluded and not self.pending:
             return []
         leases = estimate["leases"]
         now = posix(estimate["time"])
-        held = {s for s in wanted if self._held(s, excluded, now)}
-        target = self._target(estimate, wanted, held)
+        target, displaced = self._target(estimate, wanted, now)
         commands = []
         # restores first: the estimator's guard counts the exclusions in force when an
         # exclusion arrives, so a sensor making room must be back before the one it makes
         # room for is asked out
         restores = [s for s in SENSORS if s in excluded and s not in target]
         for sensor in (*restores, *target):
+            pending = self.pending.get(sensor)
             if sensor in target and sensor in excluded:
-                if sensor in leases and posix(leases[sensor]) - now > self.renew_before_s:
+                if pending is not None and pending.command["action"] == "restore":
+                    # a restore on its way, now unwanted: it lands, and this takes it back
+                    action, why = "exclude", wanted[sensor].reason
+                elif sensor in leases and posix(leases[sensor]) - now > self.renew_before_s:
                     self.pending.pop(sensor, None)
                     continue
-                action, why = "exclude", f"{RENEWAL}: alert {wanted[sensor].alert_id} open"
+                else:
+                    action, why = "exclude", f"{RENEWAL}: alert {wanted[sensor].alert_id} open"
             elif sensor in target:
                 action, why = "exclude", wanted[sensor].reason
-            elif sensor in wanted:
-                stronger = ", ".join(s for s in target if s not in held)
-                action, why = "restore", f"making room for {stronger}, whose alert is stronger"
+            elif sensor in displaced:
+                action, why = "restore", (f"making room for {', '.join(displaced[sensor])}, "
+                                          "whose alert is stronger")
             else:
                 action, why = "restore", "no open alert wants it excluded"
-            pending = self.pending.get(sensor)
             due = "new" if pending is None else self._due(pending, action, now)
             if due == "wait":
                 continue
@@ -139,13 +148,6 @@ class Exclusions:
             del self.pending[sensor]
         return commands
 
-    def _held(self, sensor: str, excluded: list, now: float) -> bool:
-        """Whether a sensor is out, or asked out and waiting, and not being restored."""
-        pending = self.pending.get(sensor)
-        if pending is not None and self._due(pending, pending.command["action"], now) != "new":
-            return pending.command["action"] == "exclude"
-        return sensor in excluded
-
     def _due(self, pending: _Pending, action: str, now: float) -> str:
         """What the pending command of a sensor leaves to do for `action`: `wait` (for its
         answer, or for its retry after a refusal or an ack not yet seen in effect), `again`
@@ -158,23 +160,46 @@ class Exclusions:
             return "again" if now < pending.expires_at else "new"
         return "wait" if now - pending.sent_at < self.retry_after_s else "new"
 
-    def _target(self, estimate: dict, wanted: dict, held: set) -> list:
-        """The wanted sensors to have out, strongest first.
+    def _target(self, estimate: dict, wanted: dict, now: float) -> tuple[list, dict]:
+        """The wanted sensors to have out, and the held ones that make room, each with the
+        sensors it makes room for.
 
-        Ranked by alert ratio, a held sensor (out, or asked out and waiting) counting
-        `room_margin` times its own, so two alerts of like strength do not trade places every
-        sample; ties to a held sensor, then in the order the alerts opened. Each goes if the attitude stays fixed
-        without it and those before it; a held one also stays while only held ones are
-        before it, as the estimator's guard lets it. A held sensor that does not stay makes
-        room: restored, or not asked for again."""
-        ranked = sorted(wanted, key=lambda s: (
-            -wanted[s].ratio * (self.room_margin if s in held else 1.0), s not in held))
-        target: list = []
+        Held: out, or asked out and waiting (for the answer, or for the retry after a
+        refusal). An exclusion on its way (not answered, or acknowledged and not yet in the
+        estimate) stays, and counts as made. The others are ranked by alert strength, a
+        held sensor counting `room_margin` times its own, so that two alerts of like strength
+        do not trade places every sample; ties to the held sensor, then in the order the
+        alerts opened. Each goes if the attitude stays fixed without it and those before it,
+        and a newcomer only with a valid reading (out of the filter already, it would take
+        the place of a sensor that reads); a held one also stays while only held ones are
+        before it, whatever the guard would say, as before a stronger alert came. A held
+        sensor that does not stay makes room: restored if out, else not asked for again."""
+        excluded = estimate["excluded"]
+        on_way, held = [], set()
+        for sensor in wanted:
+            pending = self.pending.get(sensor)
+            if pending is not None and pending.command["action"] == "exclude" and (
+                    sensor not in excluded and self._due(pending, "exclude", now) != "new"):
+                if pending.status == "refused":
+                    held.add(sensor)
+                else:
+                    on_way.append(sensor)
+            elif sensor in excluded and (pending is None or pending.command["action"] != "restore"
+                                         or self._due(pending, "restore", now) == "new"):
+                held.add(sensor)
+        ranked = sorted((s for s in wanted if s not in on_way), key=lambda s: (
+            -wanted[s].strength * (self.room_margin if s in held else 1.0), s not in held))
+        innovations = estimate["innovations"]
+        target, displaced = list(on_way), {}
         for sensor in ranked:
-            if ((sensor in held and held.issuperset(target))
-                    or self._observable_without(estimate, {*target, sensor})):
+            if sensor in held and held.issuperset(target[len(on_way):]):
                 target.append(sensor)
-        return target
+            elif ((sensor in held or innovations.get(sensor, {}).get("valid"))
+                  and self._observable_without(estimate, {*target, sensor})):
+                target.append(sensor)
+            elif sensor in held:
+                displaced[sensor] = [s for s in target[len(on_way):] if s not in held]
+        return target, displaced
 
     @staticmethod
     def _observable_without(estimate: dict, out: set) -> bool:

@@ -128,6 +128,21 @@ def test_a_sustained_small_bias_fails_the_windowed_test():
     assert small["innovations"]["magnetometer"]["residual"][0] ** 2 / 1e-6 < d.threshold
     assert verdicts[:29] == [None] * 29  # no single reading fails, nor a short window
     assert set(verdicts[29:]) == {"magnetometer"}  # 30 x 7.29 = 219 > 195
+    # its alert's strength is the windowed test's (219 / 195), not the one reading's 7.29 / 25
+    m = machine(exclude_from="WATCH")
+    m.step(d.update(small))
+    assert 1.0 < m.wanted()["magnetometer"].strength < 1.2
+
+
+def test_an_alerts_strength_is_its_strongest_evidence_and_a_resumed_one_its_severitys():
+    m = machine(exclude_from="WATCH")
+    m.step(decision(mag=30.0, failing=["magnetometer"]))
+    m.step(decision(mag=80.0, failing=["magnetometer"]))
+    m.step(decision(mag=float("nan"), failing=["magnetometer"]))
+    m.step(decision(mag=20.0))
+    assert m.wanted()["magnetometer"].strength == 8.0
+    m.resume("sun_sensor", "old-id", "DISTRESS", T)
+    assert m.wanted()["sun_sensor"].strength == 10.0
 
 
 def _estimate(t_s, excluded=(), leases=None, sun_valid=True):
@@ -143,8 +158,8 @@ def _estimate(t_s, excluded=(), leases=None, sun_valid=True):
 class _Alert:
     alert_id, reason = "a-1", "CRITICAL"
 
-    def __init__(self, ratio: float = 1.0):
-        self.ratio = ratio
+    def __init__(self, strength: float = 1.0):
+        self.strength = strength
 
 
 def test_reconciler_sends_what_differs_retries_renews_and_restores_only_what_is_out():
@@ -248,6 +263,47 @@ def test_a_stronger_alert_makes_room_by_more_than_the_margin_and_the_weaker_goes
     roomy["innovations"]["star_tracker"] = {"valid": True}
     [both] = y.reconcile(roomy, {"magnetometer": _Alert(1.2), "sun_sensor": _Alert(1.6)}, "v")
     assert (both["action"], both["sensor"]) == ("exclude", "sun_sensor")
+
+
+def test_an_exclusion_on_its_way_is_not_displaced_and_room_is_made_once_it_is_in_effect():
+    ids = iter(range(1000))
+    x = Exclusions("sat", "diag", lambda: f"c{next(ids)}", lease_s=60, retry_after_s=5)
+    lease = {"magnetometer": "2026-06-21T00:01:00Z"}
+    [mag] = x.reconcile(_estimate(0), {"magnetometer": _Alert(1.2)}, "v")
+    want = {"magnetometer": _Alert(1.2), "sun_sensor": _Alert(1.6)}
+    # unanswered, the magnetometer's exclusion counts as made: the sun sensor cannot go yet
+    # (sent now, it would reach the estimator after it and be refused)
+    assert x.reconcile(_estimate(0.5), want, "v") == []
+    x.on_reply(mag, {"status": "ack"})
+    assert x.reconcile(_estimate(0.8), want, "v") == []  # acknowledged, not yet in effect
+    restore, sun = x.reconcile(_estimate(1, ["magnetometer"], lease), want, "v")
+    assert [(c["action"], c["sensor"]) for c in (restore, sun)] == [
+        ("restore", "magnetometer"), ("exclude", "sun_sensor")]
+    # the sun sensor's alert closes while the restore is on its way: the magnetometer is
+    # asked out again at once, not one estimate after the restore lands
+    [again] = x.reconcile(_estimate(1.5, ["magnetometer"], lease),
+                          {"magnetometer": _Alert(1.2)}, "v")
+    assert (again["action"], again["sensor"]) == ("exclude", "magnetometer")
+
+
+def test_a_sensor_without_a_reading_takes_no_place():
+    ids = iter(range(1000))
+    x = Exclusions("sat", "diag", lambda: f"c{next(ids)}", lease_s=60, retry_after_s=5)
+    # in eclipse the estimator has lifted the magnetometer's exclusion (two vectors left);
+    # the sun sensor, with no reading, is not asked out in its place (out of the filter
+    # already, it would hold the place a sensor that reads needs); when the sun returns the
+    # stronger of the two goes, and nothing trades places after
+    want = {"magnetometer": _Alert(1.5), "sun_sensor": _Alert(1.7)}
+    assert x.reconcile(_estimate(0, sun_valid=False), want, "v") == []
+    [sun] = x.reconcile(_estimate(1), want, "v")
+    assert (sun["action"], sun["sensor"]) == ("exclude", "sun_sensor")
+    want = {"magnetometer": _Alert(1.7), "sun_sensor": _Alert(1.5)}
+    y = Exclusions("sat", "diag", lambda: f"d{next(ids)}", lease_s=60, retry_after_s=5)
+    assert y.reconcile(_estimate(0, sun_valid=False), want, "v") == []
+    [mag] = y.reconcile(_estimate(1), want, "v")
+    y.on_reply(mag, {"status": "ack"})
+    out = (["magnetometer"], {"magnetometer": "2026-06-21T00:01:00Z"})
+    assert y.reconcile(_estimate(2, *out), want, "v") == []
 
 
 def test_a_store_that_must_exist_refuses_a_missing_file_and_creates_nothing(tmp_path):
