@@ -17,7 +17,7 @@ is a failed test and a sensor that fails its test is better out of the filter) u
 closes, its sensor is wanted out of the estimator (`wanted`); the commands that get it there
 are exclusions.py's, which rank the alerts that cannot all have their way by `strength`, the
 strongest evidence against the sensor since the alert opened (a resumed alert starts at its
-severity's lower limit). Severity ranks alerts for the operator.
+severity's lower limit), and `age`, the samples since. Severity ranks alerts for the operator.
 Events never depend on command replies, so a recorded pass diagnosed offline gives the same
 alerts as it did live.
 """
@@ -67,6 +67,7 @@ class _Open:
     calm: int = 0
     peak: deque = field(default_factory=lambda: deque(maxlen=10))
     strength: float = 1.0  # the strongest evidence since it opened (`strength_of`)
+    age: int = 0  # samples decided since it opened
 
 
 class AlertMachine:
@@ -123,6 +124,7 @@ class AlertMachine:
         events = []
         threshold = decision.threshold
         for sensor, state in list(self.open.items()):
+            state.age += 1
             value = decision.statistic.get(sensor)
             if value is None:
                 continue  # no reading: no evidence either way

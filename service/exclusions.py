@@ -26,8 +26,8 @@ estimate until the horizon sensor fails its test too, goes before the horizon se
 (excluded in SENSORS order, the horizon sensor went and the sun sensor, refused, stayed in
 the filter). A sensor out, or asked out and waiting for a retry, counts `room_margin` times
 its strength, so that alerts of like strength do not trade places; a stronger alert by more
-than that margin makes room, the weaker sensor restored first and the stronger asked out
-after it. A weak alert on the magnetometer had opened one sample before the sun sensor's
+than that margin, opened within `room_steps` samples of the weaker one (a fault's onset),
+makes room, the weaker sensor restored first and the stronger asked out after it. A weak alert on the magnetometer had opened one sample before the sun sensor's
 during a reflection and held the one exclusion the attitude allowed: the sun sensor stayed in
 the filter, 4.8 deg mean error over the 5-orbit pass, 0.13 deg with room made.
 The estimator decides; this only spares it the asking.
@@ -51,6 +51,7 @@ from fdir.telemetry import SENSORS
 
 VECTORS_NEEDED = 2
 ROOM_MARGIN = 1.25
+ROOM_STEPS = 5
 
 
 RENEWAL = "lease renewal"
@@ -80,7 +81,8 @@ class _Pending:
 class Exclusions:
     def __init__(self, satellite: str, session: str, new_id: Callable[[], str],
                  lease_s: float = 60.0, renew_before_s: float | None = None,
-                 retry_after_s: float = 5.0, room_margin: float = ROOM_MARGIN):
+                 retry_after_s: float = 5.0, room_margin: float = ROOM_MARGIN,
+                 room_steps: int = ROOM_STEPS):
         renew_before_s = lease_s / 2.0 if renew_before_s is None else renew_before_s
         if not 0.0 < renew_before_s < lease_s:
             raise ValueError("need 0 < renew_before_s < lease_s")
@@ -91,6 +93,7 @@ class Exclusions:
         self.renew_before_s = renew_before_s
         self.retry_after_s = retry_after_s
         self.room_margin = room_margin
+        self.room_steps = room_steps
         self.pending: dict[str, _Pending] = {}
 
     def reconcile(self, estimate: dict, wanted: dict, model_version: str) -> list[dict]:
@@ -166,7 +169,13 @@ class Exclusions:
 
         Held: out, or asked out and waiting (for the answer, or for the retry after a
         refusal). An exclusion on its way (not answered, or acknowledged and not yet in the
-        estimate) stays, and counts as made. The others are ranked by alert strength, a
+        estimate) stays, and counts as made, and so does a held one whose alert opened more
+        than `room_steps` samples ago: alerts that open together at a fault's onset, where
+        the culprit pulls the estimate until other sensors fail their tests too, are ranked
+        against each other, but an alert that opens later, with the estimate made without
+        the sensor out, says nothing against that sensor (a 6 deg magnetometer bias, out on
+        its windowed test, lost its place to a sun sensor alert 10 s later, stronger on one
+        gross reading, and came back into the filter). The others are ranked by alert strength, a
         held sensor counting `room_margin` times its own, so that two alerts of like strength
         do not trade places every sample; ties to the held sensor, then in the order the
         alerts opened. Each goes if the attitude stays fixed without it and those before it,
@@ -187,6 +196,8 @@ class Exclusions:
             elif sensor in excluded and (pending is None or pending.command["action"] != "restore"
                                          or self._due(pending, "restore", now) == "new"):
                 held.add(sensor)
+        # past its first room_steps samples an alert out stays out (below)
+        on_way += [s for s in wanted if s in held and wanted[s].age > self.room_steps]
         ranked = sorted((s for s in wanted if s not in on_way), key=lambda s: (
             -wanted[s].strength * (self.room_margin if s in held else 1.0), s not in held))
         innovations = estimate["innovations"]

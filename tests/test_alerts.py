@@ -141,6 +141,7 @@ def test_an_alerts_strength_is_its_strongest_evidence_and_a_resumed_one_its_seve
     m.step(decision(mag=float("nan"), failing=["magnetometer"]))
     m.step(decision(mag=20.0))
     assert m.wanted()["magnetometer"].strength == 8.0
+    assert m.wanted()["magnetometer"].age == 3  # samples decided since it opened
     m.resume("sun_sensor", "old-id", "DISTRESS", T)
     assert m.wanted()["sun_sensor"].strength == 10.0
 
@@ -158,8 +159,8 @@ def _estimate(t_s, excluded=(), leases=None, sun_valid=True):
 class _Alert:
     alert_id, reason = "a-1", "CRITICAL"
 
-    def __init__(self, strength: float = 1.0):
-        self.strength = strength
+    def __init__(self, strength: float = 1.0, age: int = 0):
+        self.strength, self.age = strength, age
 
 
 def test_reconciler_sends_what_differs_retries_renews_and_restores_only_what_is_out():
@@ -257,6 +258,16 @@ def test_a_stronger_alert_makes_room_by_more_than_the_margin_and_the_weaker_goes
     back = x.reconcile(_estimate(5, *swapped), want, "v")
     assert [(c["action"], c["sensor"]) for c in back] == [("restore", "sun_sensor"),
                                                           ("exclude", "magnetometer")]
+    # an alert out for longer than room_steps samples keeps its place: a later, stronger
+    # alert is new evidence about its own sensor, not against the one out
+    settled = Exclusions("sat", "diag", lambda: f"e{next(ids)}", lease_s=60, retry_after_s=5,
+                         room_steps=5)
+    assert settled.reconcile(_estimate(0, *out), {"magnetometer": _Alert(1.1, age=6),
+                                                  "sun_sensor": _Alert(100.0)}, "v") == []
+    young = settled.reconcile(_estimate(1, *out), {"magnetometer": _Alert(1.1, age=5),
+                                                   "sun_sensor": _Alert(100.0)}, "v")
+    assert [(c["action"], c["sensor"]) for c in young] == [("restore", "magnetometer"),
+                                                           ("exclude", "sun_sensor")]
     # with room for both (the star tracker reading), nothing is restored
     y = Exclusions("sat", "diag", lambda: f"d{next(ids)}", lease_s=60, retry_after_s=5)
     roomy = _estimate(0, *out)
