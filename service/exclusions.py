@@ -29,7 +29,7 @@ its strength, so that alerts of like strength do not trade places; a stronger al
 than that margin, opened within `room_steps` samples of the weaker one (a fault's onset),
 makes room, the weaker sensor restored first and the stronger asked out after it. A weak alert on the magnetometer had opened one sample before the sun sensor's
 during a reflection and held the one exclusion the attitude allowed: the sun sensor stayed in
-the filter, 4.8 deg mean error over the 5-orbit pass, 0.13 deg with room made.
+the filter, 4.6 deg mean error over the 5-orbit pass, 0.13 deg with room made.
 The estimator decides; this only spares it the asking.
 
 A command stays pending until an estimate shows its effect. Unanswered (`no_reply`), the same
