@@ -48,6 +48,7 @@ from fdir.telemetry import SENSORS
 
 from .baseline import InnovationChiSquare
 from .features import lof_column
+from .isolation_trees import IsolationTrees
 from .onnx_export import OnnxModel, to_onnx
 from .scoring import runs
 
@@ -504,6 +505,8 @@ class IsolationForestDetector(_Unsupervised, _SklearnDetector):
     def _set_threshold(self, X_fit, y_fit):
         self.threshold_ = self._quantile_threshold(self._sklearn_scores(X_fit))
 
+    trees_ = None  # loaded from detector.trees.npz, which bundles since 2026-12-15 have
+
     def _sklearn_scores(self, X):
         return -self.estimator_.score_samples(X)
 
@@ -511,9 +514,18 @@ class IsolationForestDetector(_Unsupervised, _SklearnDetector):
         # the converter's scores are decision_function = score_samples - offset_
         return -(outputs["scores"].reshape(-1).astype(float) + self._offset)
 
+    def score(self, X) -> np.ndarray:
+        """Loaded, through its trees as arrays (models/isolation_trees.py: scikit-learn's
+        scores, in microseconds a row where onnxruntime took milliseconds); the ONNX file
+        stays in the bundle for other runtimes, and serves a bundle made before."""
+        if self.trees_ is not None and self.session_ is not None:  # loaded, not fitted since
+            return self.trees_.score(_matrix(X))
+        return super().score(X)
+
     def export(self):
         state, files = super().export()
         state["offset"] = float(self.estimator_.offset_)
+        files["detector.trees.npz"] = IsolationTrees.of(self.estimator_).to_npz()
         return state, files
 
     @property
@@ -524,6 +536,8 @@ class IsolationForestDetector(_Unsupervised, _SklearnDetector):
     def load(cls, state, files):
         model = super().load(state, files)
         model._loaded_offset = float(state["offset"])
+        if "detector.trees.npz" in files:
+            model.trees_ = IsolationTrees.from_npz(files["detector.trees.npz"])
         return model
 
 

@@ -273,6 +273,13 @@ def test_bundle_predicts_through_onnxruntime_as_the_fitted_models(detector, isol
     assert np.array_equal(X, fitted.table(passes[1::2])[0])
     scores, again = det.score(X), loaded.detector.score(X)
     np.testing.assert_allclose(again, scores, rtol=1e-5, atol=1e-5)
+    if detector == "isolation-forest":
+        # served through its trees as arrays, to scikit-learn's scores; the ONNX file the
+        # bundle keeps for other runtimes gives them too, to float32
+        assert loaded.detector.trees_ is not None
+        np.testing.assert_allclose(again, scores, rtol=1e-12, atol=1e-12)
+        through_onnx = loaded.detector._onnx_scores(loaded.detector.session_.run(X))
+        np.testing.assert_allclose(through_onnx, scores, rtol=1e-5, atol=1e-5)
     clear = np.abs(scores - det.threshold_) > 1e-4
     assert np.array_equal(loaded.detector.predict(X)[clear], det.predict(X)[clear])
     for a, b in zip(loaded.isolator.predict(X), iso.predict(X)):
@@ -289,6 +296,23 @@ def test_bundle_predicts_through_onnxruntime_as_the_fitted_models(detector, isol
             assert entry["input_shape"] == [None, len(tables["names"])]
     assert {"numpy", "scikit-learn", "skl2onnx", "onnxruntime", "isotree"} <= set(
         card["libraries"])
+
+
+def test_isolation_trees_score_as_scikit_learn_and_refuse_a_broken_file():
+    from sklearn.ensemble import IsolationForest
+
+    from fdir.models.isolation_trees import IsolationTrees
+
+    rng = np.random.default_rng(3)
+    forest = IsolationForest(n_estimators=40, max_samples=128, random_state=0).fit(
+        rng.normal(size=(2000, 6)))
+    X = rng.normal(size=(500, 6)) * 2.0
+    trees = IsolationTrees.from_npz(IsolationTrees.of(forest).to_npz())
+    np.testing.assert_allclose(trees.score(X), -forest.score_samples(X), rtol=1e-12, atol=0)
+    arrays = dict(trees.arrays)
+    arrays["left"] = arrays["left"] + len(arrays["left"])
+    with pytest.raises(ValueError, match="left points outside"):
+        IsolationTrees(arrays, trees.denominator)
 
 
 def test_a_forest_converts_to_the_graph_of_the_forest_itself(tables):
