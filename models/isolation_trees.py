@@ -48,6 +48,10 @@ class IsolationTrees:
             if len(self.arrays[name]) != n:
                 raise ValueError(f"isolation trees: {name} has {len(self.arrays[name])} "
                                  f"nodes, feature {n}")
+        feature = self.arrays["feature"]
+        if len(feature) and feature.min() < 0:
+            raise ValueError("isolation trees: a negative feature index")
+        self.n_features = int(feature.max()) + 1 if len(feature) else 0
         for name in ("left", "right", "roots"):
             a = self.arrays[name]
             if len(a) and (a.max() >= n or a.min() < (-1 if name != "roots" else 0)):
@@ -79,7 +83,11 @@ class IsolationTrees:
     def score(self, X) -> np.ndarray:
         """s(x, n) of each row of X (n, features): scikit-learn's -score_samples."""
         a = self.arrays
-        return _scores(np.ascontiguousarray(X, dtype=np.float64), a["feature"],
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] < self.n_features:
+            raise ValueError(f"isolation trees split on {self.n_features} features, got rows "
+                             f"of shape {X.shape[1:]}")
+        return _scores(X, a["feature"],
                        a["threshold"], a["left"], a["right"], a["leaf_path"], a["roots"],
                        self.denominator)
 

@@ -313,6 +313,8 @@ def test_isolation_trees_score_as_scikit_learn_and_refuse_a_broken_file():
     arrays["left"] = arrays["left"] + len(arrays["left"])
     with pytest.raises(ValueError, match="left points outside"):
         IsolationTrees(arrays, trees.denominator)
+    with pytest.raises(ValueError, match="split on 6 features"):
+        trees.score(X[:, :5])
 
 
 def test_a_forest_converts_to_the_graph_of_the_forest_itself(tables):
