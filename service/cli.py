@@ -149,6 +149,29 @@ def _compiling(log: logging.Logger, *kernels):
                  extra={"compile_seconds": timing["seconds"]})
 
 
+def _check_orbit(scenario, duration_s: float):
+    """Refuse a run whose orbit SGP4 cannot propagate (it decays) before anything is logged,
+    so that it is one line whatever the kernel cache holds: the steps that begin and end each
+    of the environment's blocks are propagated, and where one fails, every step up to it, for
+    the error the run itself would give (OrbitLost, naming the first step that fails)."""
+    import numpy as np
+
+    from fdir.simulator.environment import BLOCK_STEPS
+    from fdir.simulator.orbit import OrbitLost
+    from fdir.simulator.satellite import uplinked_orbit
+    from fdir.simulator.time import julian_dates
+
+    orbit, step_s = uplinked_orbit(scenario), scenario.run.step_s
+    blocks = max(1, math.ceil(math.ceil(duration_s / step_s) / BLOCK_STEPS))
+    ends = np.arange(blocks) * BLOCK_STEPS
+    try:
+        orbit.propagate(*julian_dates(scenario.epoch, np.sort(np.concatenate(
+            [ends, ends + BLOCK_STEPS - 1])) * step_s))
+    except OrbitLost:
+        orbit.propagate(*julian_dates(scenario.epoch, np.arange(blocks * BLOCK_STEPS) * step_s))
+        raise
+
+
 def _plant_kernels():
     from fdir.simulator.plant import actuate, observe
 
@@ -181,6 +204,7 @@ def _simulate(args) -> int:
     from fdir.simulator.records import Records
 
     Records.check_fits(math.ceil(duration / scenario.run.step_s))  # before the kernels load
+    _check_orbit(scenario, duration)
     # a batch run needs only the block; the loop with FDIR, the live kernels
     kernels = ((closed_loop_block,) if args.fdir is None
                else (*_plant_kernels(), *_flight_kernels()))

@@ -87,8 +87,11 @@ def test_a_run_length_that_is_not_finite_is_refused(value):
 def test_an_orbit_that_decays_within_the_run_is_one_line(tmp_path):
     path = tmp_path / "decaying.toml"
     path.write_text("[orbit]\nbstar = 10.0\n")  # drag that brings it down within minutes
-    one_line_error(fdir("simulate", "--scenario", path, "--orbits", "3", "--quiet"),
-                   "SGP4 cannot propagate the orbit", "s after its epoch", "decayed")
+    # with the kernel cache cold too: refused before "compiling kernels" is logged
+    cold = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    for env in (None, cold):
+        one_line_error(fdir("simulate", "--scenario", path, "--orbits", "3", "--quiet", env=env),
+                       "SGP4 cannot propagate the orbit", "477 s after its epoch", "decayed")
 
 
 def test_a_run_whose_records_would_not_fit_in_memory_is_refused_before_it_starts():
