@@ -67,8 +67,8 @@ class IsolationTrees:
                                          forest._average_path_length_per_tree):
             t = tree.tree_
             inner = t.children_left != -1
-            parts["feature"].append(np.where(inner, t.feature, 0).astype(np.int64))
-            parts["threshold"].append(t.threshold.astype(np.float64))
+            parts["feature"].append(np.where(inner, t.feature, 0))
+            parts["threshold"].append(t.threshold)
             parts["left"].append(np.where(inner, t.children_left + offset, -1))
             parts["right"].append(np.where(inner, t.children_right + offset, -1))
             parts["leaf_path"].append(depths + average - 1.0)  # as score_samples adds them

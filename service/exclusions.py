@@ -27,9 +27,10 @@ estimate until the horizon sensor fails its test too, goes before the horizon se
 the filter). A sensor out, or asked out and waiting for a retry, counts `room_margin` times
 its strength, so that alerts of like strength do not trade places; a stronger alert by more
 than that margin, opened within `room_steps` samples of the weaker one (a fault's onset),
-makes room, the weaker sensor restored first and the stronger asked out after it. A weak alert on the magnetometer had opened one sample before the sun sensor's
-during a reflection and held the one exclusion the attitude allowed: the sun sensor stayed in
-the filter, 4.6 deg mean error over the 5-orbit pass, 0.13 deg with room made.
+makes room, the weaker sensor restored first and the stronger asked out after it. A weak
+alert on the magnetometer had opened one sample before the sun sensor's during a reflection
+and held the one exclusion the attitude allowed, the sun sensor staying in the filter: 4.6 deg
+mean error over the 5-orbit pass, 0.13 deg with room made.
 The estimator decides; this only spares it the asking.
 
 A command stays pending until an estimate shows its effect. Unanswered (`no_reply`), the same
@@ -175,16 +176,17 @@ class Exclusions:
         against each other, but an alert that opens later, with the estimate made without
         the sensor out, says nothing against that sensor (a 6 deg magnetometer bias, out on
         its windowed test, lost its place to a sun sensor alert 10 s later, stronger on one
-        gross reading, and came back into the filter). The others are ranked by alert strength, a
-        held sensor counting `room_margin` times its own, so that two alerts of like strength
-        do not trade places every sample; ties to the held sensor, then in the order the
-        alerts opened. Each goes if the attitude stays fixed without it and those before it,
-        and a newcomer only with a valid reading (out of the filter already, it would take
-        the place of a sensor that reads); a held one also stays while only held ones are
-        before it, whatever the guard would say, as before a stronger alert came. A held
-        sensor that does not stay makes room: restored if out, else not asked for again."""
+        gross reading, and came back into the filter). The others are ranked by alert
+        strength, a held sensor counting `room_margin` times its own, so that two alerts of
+        like strength do not trade places every sample; ties to the held sensor, then in
+        the order the alerts opened. Each goes if the attitude stays fixed without it and
+        those before it, and a newcomer only with a valid reading (out of the filter already,
+        it would take the place of a sensor that reads); a held one also stays while only
+        held ones are before it, whatever the guard would say, as before a stronger alert
+        came. A held sensor that does not stay makes room: restored if out, else not asked
+        for again."""
         excluded = estimate["excluded"]
-        on_way, held = [], set()
+        fixed, held = [], set()
         for sensor in wanted:
             pending = self.pending.get(sensor)
             if pending is not None and pending.command["action"] == "exclude" and (
@@ -192,24 +194,24 @@ class Exclusions:
                 if pending.status == "refused":
                     held.add(sensor)
                 else:
-                    on_way.append(sensor)
+                    fixed.append(sensor)  # on its way
             elif sensor in excluded and (pending is None or pending.command["action"] != "restore"
                                          or self._due(pending, "restore", now) == "new"):
                 held.add(sensor)
         # past its first room_steps samples an alert out stays out (below)
-        on_way += [s for s in wanted if s in held and wanted[s].age > self.room_steps]
-        ranked = sorted((s for s in wanted if s not in on_way), key=lambda s: (
+        fixed += [s for s in wanted if s in held and wanted[s].age > self.room_steps]
+        ranked = sorted((s for s in wanted if s not in fixed), key=lambda s: (
             -wanted[s].strength * (self.room_margin if s in held else 1.0), s not in held))
         innovations = estimate["innovations"]
-        target, displaced = list(on_way), {}
+        target, displaced = list(fixed), {}
         for sensor in ranked:
-            if sensor in held and held.issuperset(target[len(on_way):]):
+            if sensor in held and held.issuperset(target[len(fixed):]):
                 target.append(sensor)
             elif ((sensor in held or innovations.get(sensor, {}).get("valid"))
                   and self._observable_without(estimate, {*target, sensor})):
                 target.append(sensor)
             elif sensor in held:
-                displaced[sensor] = [s for s in target[len(on_way):] if s not in held]
+                displaced[sensor] = [s for s in target[len(fixed):] if s not in held]
         return target, displaced
 
     @staticmethod
