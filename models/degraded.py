@@ -74,10 +74,8 @@ class DegradedDiagnosis:
     def _estimate(self, step: dict) -> dict:
         return step if self.needs == ("estimate",) else step["estimate"]
 
-    def _isolated_by_model(self, step: dict, tested: list) -> list:
-        """The bundle's isolator's sensors for this step (its features advanced by one step)."""
-        estimate = step["estimate"]
-        row = self.inner.stream.update(step["sensors"], step["actuators"], estimate)
+    def _isolated_by_model(self, row: np.ndarray, tested: list) -> list:
+        """The bundle's isolator's sensors for this step's feature row."""
         scores, implicated, _ = self.inner.bundle.isolator.assess_one(row)
         probability = dict(zip(SENSORS, scores))
         return sorted((s for s in implicated if s in tested), key=lambda s: -probability[s])
@@ -96,10 +94,12 @@ class DegradedDiagnosis:
         tested = [s for s in SENSORS
                   if s in estimate["innovations"] and estimate["innovations"][s]["valid"]]
         if self.detection_accuracy is not None:
-            isolated = self._isolated_by_model(step, tested)
+            # the features advance every step, so that their windows are those they would
+            # have; the isolator, which keeps no state, runs on the alarmed steps only
+            row = self.inner.stream.update(step["sensors"], step["actuators"], step["estimate"])
             truth = self.labels.any_active(source)
             alarmed = truth if self.rng.random() < self.detection_accuracy else not truth
-            named = isolated if alarmed else []
+            named = self._isolated_by_model(row, tested) if alarmed else []
         else:
             decision = self.inner.update(step)
             alarmed = getattr(self.inner, "alarmed", bool(decision.failing))

@@ -41,7 +41,7 @@ import numpy as np
 
 from fdir.telemetry import SENSORS
 
-from .innovation_window import InnovationWindow, capped
+from .innovation_window import InnovationWindow
 from .lof import RollingLOF
 from .nis import SensorNIS
 from .regression_innovation import RegressionInnovation, control_torque_nm
@@ -271,6 +271,7 @@ class FeatureStream:
         # private copies, so that streams of several satellites do not share state
         params, arrays = fitted.to_arrays()
         self._features = FittedFeatures.from_arrays(params, arrays)
+        self._e, self._S = np.zeros((len(SENSORS), 3)), np.zeros((len(SENSORS), 3, 3))
         self.reset()
 
     def reset(self):
@@ -308,21 +309,30 @@ class FeatureStream:
     def _innovation_row(self, estimate: dict) -> list:
         """The `nis` and `window` columns of one step, each valid sensor's NIS computed once
         for both (SensorNIS's and the window's are the same closed form)."""
-        readings = SensorNIS.readings(estimate)
-        valid = [r is not None for r in readings]
-        nis = [r[0] if r else None for r in readings]
-        row = []
+        e, S, valid = self._readings(estimate)
+        nis, window = self._window.push(e, S, valid)
+        nis, row = nis.tolist(), []
         if "nis" in self.fitted.spec.features:
-            has = [on and v == v for v, on in zip(nis, valid)]  # v == v: not NaN
+            has = [v == v for v in nis]  # v == v: a reading, and not NaN
             row += [min(v, NIS_CAP) if on else 0.0 for v, on in zip(nis, has)]
             row += [1.0 if on else 0.0 for on in has]
         if "window" in self.fitted.spec.features:
-            mean_nis, bias = self._window.push(
-                [r[1]["residual"] if r else None for r in readings],
-                [r[1]["covariance"] if r else None for r in readings],
-                [capped(v) if on else 0.0 for v, on in zip(nis, valid)], valid)
-            row += [*mean_nis, *bias]
+            row += window.tolist()
         return row
+
+    def _readings(self, estimate: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Residuals (4, 3), covariances (4, 3, 3) and valid flags (4,) of an estimate
+        message's innovations, zero where a sensor has no valid reading."""
+        innovations = estimate["innovations"]
+        entries = [innovations.get(s) for s in SENSORS]
+        valid = np.array([entry is not None and bool(entry["valid"]) for entry in entries])
+        e, S = self._e, self._S
+        e[:] = 0.0
+        S[:] = 0.0
+        for m, entry in enumerate(entries):
+            if valid[m]:
+                e[m], S[m] = entry["residual"], entry["covariance"]
+        return e, S, valid
 
     def _regression_row(self, sensors: dict, actuators: dict) -> list:
         """SAVMA and the innovation's block norms of one step: `_regression_inputs` and

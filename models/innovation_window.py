@@ -30,9 +30,6 @@ import numpy as np
 
 from fdir.telemetry import SENSORS
 
-from .baseline import InnovationChiSquare
-
-_nis = InnovationChiSquare.nis
 CAP = 1e6
 
 
@@ -49,19 +46,6 @@ def _inverse_quadratic(v: np.ndarray, S: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         q = np.einsum("...i,...ij,...j->...", v, adj, v) / det
     return np.where((det > 0) & np.isfinite(q), np.minimum(np.maximum(q, 0.0), CAP), CAP)
-
-
-def _quadratic_one(v, S) -> float:
-    """`_inverse_quadratic` of one 3-vector and 3 x 3 matrix given as lists: the baseline's
-    own NIS in Python floats (the streaming path, where numpy's per-call cost on 3 x 3
-    arrays would be most of the time), capped alike."""
-    return capped(_nis(v, S))
-
-
-def capped(q: float) -> float:
-    """A one-step NIS as the window holds it: CAP where it is not finite, else within
-    [0, CAP]."""
-    return min(max(q, 0.0), CAP) if math.isfinite(q) else CAP
 
 
 def _mean_nis(n, nis_sum) -> np.ndarray:
@@ -85,6 +69,73 @@ def _window_sums(x: np.ndarray, window: int) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     rows = np.ascontiguousarray(x.reshape(len(x), math.prod(x.shape[1:])))
     return _ordered_window_sums(rows, window).reshape(x.shape)
+
+
+@numba.njit(cache=True, nogil=True)
+def nis_one(e, S) -> float:
+    """`InnovationChiSquare.nis` of e (3,) and S (3, 3) in compiled code, the same operations
+    in the same order (so the same bits): +inf where the determinant is not positive."""
+    a, b, c = S[0, 0], S[0, 1], S[0, 2]
+    d, ee, f = S[1, 0], S[1, 1], S[1, 2]
+    g, h, i = S[2, 0], S[2, 1], S[2, 2]
+    x, y, z = e[0], e[1], e[2]
+    co_a, co_b, co_c = ee * i - f * h, f * g - d * i, d * h - ee * g
+    det = a * co_a + b * co_b + c * co_c
+    if det <= 0.0:
+        return np.inf
+    u = co_a * x + (c * h - b * i) * y + (b * f - c * ee) * z
+    v = co_b * x + (a * i - c * g) * y + (c * d - a * f) * z
+    w = co_c * x + (b * g - a * h) * y + (a * ee - b * d) * z
+    return (x * u + y * v + z * w) / det
+
+
+@numba.njit(cache=True, nogil=True)
+def capped(q) -> float:
+    """A one-step NIS as the window holds it: CAP where it is not finite, else within
+    [0, CAP]."""
+    if not np.isfinite(q):
+        return CAP
+    return min(max(q, 0.0), CAP)
+
+
+@numba.njit(cache=True, nogil=True)
+def _push(nis_ring, nis_n, e_ring, S_ring, e_n, k, e, S, valid, nis, out):
+    """One step into the rings (slot k mod each window), its one-step NIS into nis, then the
+    windows' statistics into out: the sums run over the ring's rows in order, as numpy's
+    sum over axis 0 adds them."""
+    m_count = e.shape[0]
+    i, j = k % nis_ring.shape[0], k % e_ring.shape[0]
+    nis_ring[i] = 0.0
+    nis_n[i] = 0.0
+    e_ring[j] = 0.0
+    S_ring[j] = 0.0
+    e_n[j] = 0.0
+    for m in range(m_count):
+        nis[m] = np.nan
+        if valid[m]:
+            nis[m] = nis_one(e[m], S[m])
+            e_ring[j, m] = e[m]
+            S_ring[j, m] = S[m]
+            nis_ring[i, m] = capped(nis[m])
+            nis_n[i, m] = 1.0
+            e_n[j, m] = 1.0
+    e_sum, S_sum = np.zeros(3), np.zeros((3, 3))
+    for m in range(m_count):
+        n, total = 0.0, 0.0
+        for r in range(nis_ring.shape[0]):
+            n += nis_n[r, m]
+            total += nis_ring[r, m]
+        out[m] = min(total / n, CAP) if n > 0 else 0.0
+        n = 0.0
+        e_sum[:] = 0.0
+        S_sum[:] = 0.0
+        for r in range(e_ring.shape[0]):
+            n += e_n[r, m]
+            for a in range(3):
+                e_sum[a] += e_ring[r, m, a]
+                for b in range(3):
+                    S_sum[a, b] += S_ring[r, m, a, b]
+        out[m_count + m] = capped(nis_one(e_sum, S_sum)) if n > 0 else 0.0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -133,34 +184,26 @@ class InnovationWindow:
 
     def update(self, residual, covariance, valid) -> tuple[np.ndarray, np.ndarray]:
         """(mean NIS (4,), mean-innovation statistic (4,)) after one step's residuals (4, 3),
-        covariances (4, 3, 3) and valid flags (4,)."""
-        residual, covariance = np.asarray(residual, float), np.asarray(covariance, float)
-        nis = [_quadratic_one(residual[m].tolist(), covariance[m].tolist()) if valid[m]
-               else 0.0 for m in range(len(SENSORS))]
-        mean_nis, bias = self.push(residual, covariance, nis, valid)
-        return np.array(mean_nis), np.array(bias)
+        covariances (4, 3, 3) and valid flags (4,); residual[m] and covariance[m] are read
+        only where valid[m]."""
+        valid = np.asarray(valid, bool)
+        e, S = np.zeros((len(SENSORS), 3)), np.zeros((len(SENSORS), 3, 3))
+        e[valid] = np.asarray(residual, float)[valid]
+        S[valid] = np.asarray(covariance, float)[valid]
+        _, out = self.push(e, S, valid)
+        return out[:len(SENSORS)], out[len(SENSORS):]
 
-    def push(self, residual, covariance, nis, valid) -> tuple[list, list]:
-        """`update`, as lists, with each valid sensor's one-step NIS given, capped as `_quadratic_one`
-        caps it (the feature stream has it already); residual[m] and covariance[m] (lists
-        or arrays) are read only where valid[m]."""
-        i, j = self._k % self.nis_window, self._k % self.bias_window
-        rows = (self._nis[i], self._nis_n[i], self._e[j], self._S[j], self._e_n[j])
-        for row in rows:
-            row[:] = 0.0
-        for m in range(len(SENSORS)):
-            if valid[m]:
-                self._e[j, m], self._S[j, m] = residual[m], covariance[m]
-                self._nis[i, m] = nis[m]
-                self._nis_n[i, m] = self._e_n[j, m] = 1.0
+    def push(self, e: np.ndarray, S: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray,
+                                                                               np.ndarray]:
+        """`update` over arrays, in compiled code: residuals (4, 3), covariances (4, 3, 3)
+        and valid flags (4,) bool. Returns (each sensor's one-step NIS (4,), NaN without a
+        reading and +inf where S is not positive definite; the mean NIS then the
+        mean-innovation statistic of each sensor (8,))."""
+        nis, out = np.empty(len(SENSORS)), np.empty(2 * len(SENSORS))
+        _push(self._nis, self._nis_n, self._e, self._S, self._e_n, self._k, e, S, valid, nis,
+              out)
         self._k += 1
-        n_nis, nis_sum = self._nis_n.sum(0).tolist(), self._nis.sum(0).tolist()
-        n_e, e_sum, S_sum = self._e_n.sum(0).tolist(), self._e.sum(0).tolist(), \
-            self._S.sum(0).tolist()
-        return ([min(nis_sum[m] / n_nis[m], CAP) if n_nis[m] > 0 else 0.0
-                 for m in range(len(SENSORS))],
-                [_quadratic_one(e_sum[m], S_sum[m]) if n_e[m] > 0 else 0.0
-                 for m in range(len(SENSORS))])
+        return nis, out
 
     def transform(self, residual, covariance, valid) -> tuple[np.ndarray, np.ndarray]:
         """(mean NIS (T, 4), mean-innovation statistic (T, 4)) over a pass: residuals

@@ -33,6 +33,7 @@ that is, it is predicted at its nominal mean.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -101,29 +102,19 @@ class RegressionInnovation:
         """Start a new pass (or resume after a gap in the stream)."""
         n = self.A_.shape[0]
         self._ring = np.zeros((self.window, n))
-        self._count = 0
-        self._next = 0
-        self._prediction = None  # x^_{k+1} from the last sample
-        self._valid = None
+        self._state = np.zeros(3, dtype=np.int64)  # samples in the ring, next slot, predicted
+        self._prediction = np.zeros(n)  # x^_{k+1} from the last sample
+        self._valid = np.zeros(n, dtype=bool)
 
     def update(self, x_measurements, y_torques, valid=None):
-        """One sample: (innovation e_k (n,), SAVMA)."""
+        """One sample: (innovation e_k (n,), SAVMA), in compiled code."""
         x = np.asarray(x_measurements, float)
         valid = np.ones(x.shape, bool) if valid is None else np.asarray(valid, bool)
-        z = self._standardise(x, valid)
-        if self._prediction is None:
-            e = np.zeros_like(z)
-        else:
-            e = np.where(valid & self._valid, z - self._prediction, 0.0)
-        self._prediction = self.A_ @ z + self.B_ @ np.asarray(y_torques, float) + self.c_ \
-            + self.gain * e
-        self._valid = valid
-        self._ring[self._next] = e
-        self._next = (self._next + 1) % self.window
-        self._count = min(self._count + 1, self.window)
-        window = self._ring[:self._count] if self._count < self.window else self._ring
-        covariance = window.T @ window / self._count
-        return e, float(np.abs(covariance).sum())
+        e = np.empty(len(x))
+        savma = _step(self.A_, self.B_, self.c_, self.mean_, self.scale_, self.gain, self._ring,
+                      self._state, self._prediction, self._valid, x,
+                      np.asarray(y_torques, float), valid, e)
+        return e, savma
 
     def transform(self, X, Y, valid=None):
         """Batch over a pass: innovations (T, n) and SAVMA (T,)."""
@@ -162,3 +153,56 @@ class RegressionInnovation:
                              "and scale n)")
         model.reset()
         return model
+
+
+@numba.njit(cache=True, nogil=True)
+def _step(A, B, c, mean, scale, gain, ring, state, prediction, last_valid, x, y, valid, e):
+    """`RegressionInnovation.update` of one sample: its innovation into e, the prediction
+    of the next sample and the ring of innovations (state: count, next slot, whether a
+    prediction exists) updated; returns SAVMA. The products are numpy's (np.dot), the
+    covariance summed by entry."""
+    n = len(x)
+    z = np.empty(n)
+    for i in range(n):
+        z[i] = (x[i] - mean[i]) / scale[i] if valid[i] else 0.0
+    for i in range(n):
+        e[i] = z[i] - prediction[i] if state[2] and valid[i] and last_valid[i] else 0.0
+    prediction[:] = np.dot(A, z) + np.dot(B, y) + c + gain * e
+    last_valid[:] = valid
+    state[2] = 1
+    window = ring.shape[0]
+    ring[state[1]] = e
+    state[1] = (state[1] + 1) % window
+    state[0] = min(state[0] + 1, window)
+    count = state[0]
+    rows = ring[:count]
+    covariance = np.dot(rows.T.copy(), rows) / count
+    return _pairwise_sum(np.abs(covariance).ravel())
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_sum(a) -> float:
+    """The sum of a (1-d), added in numpy's pairwise order (numpy/_core/src/umath/
+    loops_utils.h.src, pairwise_sum: blocks of up to 128 in eight running sums, halves
+    above that), so that SAVMA has the bits numpy's `sum` gives it."""
+    n = len(a)
+    if n < 8:
+        total = 0.0
+        for i in range(n):
+            total += a[i]
+        return total
+    if n <= 128:
+        r = a[:8].copy()
+        i = 8
+        while i < n - n % 8:
+            for j in range(8):
+                r[j] += a[i + j]
+            i += 8
+        total = (r[0] + r[1] + (r[2] + r[3])) + (r[4] + r[5] + (r[6] + r[7]))
+        while i < n:
+            total += a[i]
+            i += 1
+        return total
+    half = n // 2
+    half -= half % 8
+    return _pairwise_sum(a[:half]) + _pairwise_sum(a[half:])

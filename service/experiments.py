@@ -12,12 +12,12 @@ interrupted report flies only what it had not; `--jobs` runs that many at a time
    features ALL_FEATURES, the feature ablation and the generic / practical training data with
    the SVM for both;
 3. the runs (service/experiment_runs.py), each an EVAL_SEED pass at its scenario's own epoch,
-   neither of which a training pass has: the recovery passes (`--orbits`: none, the oracle and
-   the χ² baseline under every recovery mode), and the passes with a learned model in the loop
-   (`--learned-orbits`, which the time budget sets shorter: a learned diagnosis flies at about
-   a third of the oracle's speed): the best learned pair under every recovery mode, the
-   degraded oracle of models/degraded.py for the accuracies, and every combination of
-   chapter 10.
+   neither of which a training pass has: at `--orbits` the recovery passes (none, the oracle
+   and the χ² baseline under every recovery mode) and the detection and isolation sweeps
+   (the degraded oracle of models/degraded.py for the accuracies, a learned half in the
+   loop); at `--learned-orbits`, which the time budget sets shorter (a learned diagnosis
+   flies at about half the oracle's speed), the best learned pair under every recovery mode
+   and every combination of chapter 10.
 The text and the claims table are written from the numbers (service/experiment_text.py).
 """
 
@@ -159,7 +159,8 @@ def _cases_recovery(cfg: Config, best: str | None) -> dict:
 
 
 def _cases_learned(cfg: Config, models: Path) -> dict:
-    """Detection, isolation and chapter 10's cases (the best pair's excepted)."""
+    """Detection and isolation (`--orbits`, the thesis's "after 30 orbits"), and chapter 10's
+    cases (`--learned-orbits`; the best pair's excepted)."""
     o, out = cfg.learned_orbits, {}
 
     def bundle(group, detector, isolator):
@@ -169,11 +170,11 @@ def _cases_learned(cfg: Config, models: Path) -> dict:
         for d in (*LEARNED, CHI2):
             detector = CHI2 if d == CHI2 else bundle("main", d, "svm")
             out[f"detection/{d}/{accuracy:g}"] = _case(
-                "sun_reflection", o, detector,
+                "sun_reflection", cfg.orbits, detector,
                 degraded={"isolation": accuracy, "seed": DEGRADE_SEED})
         for i in ISOLATORS:
             out[f"isolation/{i}/{accuracy:g}"] = _case(
-                "sun_reflection", o, bundle("main", ISOLATION_DETECTOR, i),
+                "sun_reflection", cfg.orbits, bundle("main", ISOLATION_DETECTOR, i),
                 degraded={"detection": accuracy, "seed": DEGRADE_SEED})
     for d in LEARNED:
         for i in ISOLATORS:
