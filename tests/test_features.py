@@ -500,6 +500,44 @@ def test_innovation_window_sums_are_numpys_sliding_window_sums_to_the_bit():
             assert np.array_equal(got.view(np.int64), expected.view(np.int64)), (shape, window)
 
 
+def test_the_compiled_steps_give_the_bits_of_their_python_and_numpy_readings():
+    # the served features run in compiled code, the bundles were trained on numpy's and
+    # Python's arithmetic: each kernel must give the same bits, not merely close ones
+    from fdir.models.baseline import InnovationChiSquare
+    from fdir.models.innovation_window import nis_one
+    from fdir.models.regression_innovation import RegressionInnovation, _pairwise_sum
+
+    rng = np.random.default_rng(11)
+    for n in [*range(0, 40), 127, 128, 129, 143, 144, 145, 255, 256, 257, 300, 1000]:
+        a = np.abs(rng.normal(size=n)) * 10.0 ** rng.integers(-12, 3, size=n)
+        assert _pairwise_sum(a).hex() == a.sum().hex() if n else _pairwise_sum(a) == 0.0, n
+    for _ in range(500):
+        e = rng.normal(size=3) * 1e-3
+        L = rng.normal(size=(3, 3)) * 1e-3
+        S = L @ L.T + (rng.random() < 0.2) * rng.normal(size=(3, 3)) * 1e-6
+        assert nis_one(e, S) == InnovationChiSquare.nis(e.tolist(), S.tolist())
+    model = RegressionInnovation(window=7)
+    n = 12
+    model.mean_, model.scale_ = rng.normal(size=n), rng.random(n) + 0.5
+    model.A_, model.B_, model.c_ = rng.normal(size=(n, n)) * 0.1, rng.normal(size=(n, 6)), \
+        rng.normal(size=n)
+    model.reset()
+    ring, prediction, last_valid = np.zeros((7, n)), None, None
+    for k in range(40):
+        x, y = rng.normal(size=n), rng.normal(size=6)
+        valid = np.repeat(rng.random(4) > 0.2, 3)
+        e, savma = model.update(x, y, valid)
+        z = np.where(valid, (x - model.mean_) / model.scale_, 0.0)
+        expected = np.zeros(n) if prediction is None else \
+            np.where(valid & last_valid, z - prediction, 0.0)
+        prediction = model.A_ @ z + model.B_ @ y + model.c_ + model.gain * expected
+        last_valid = valid
+        ring[k % 7] = expected
+        rows = ring[:k + 1] if k < 7 else ring
+        assert np.array_equal(e, expected), k
+        assert savma.hex() == float(np.abs(rows.T @ rows / len(rows)).sum()).hex(), k
+
+
 def test_innovation_window_caps_a_covariance_that_is_not_positive_definite():
     from fdir.models.innovation_window import CAP, InnovationWindow
 
