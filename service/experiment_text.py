@@ -347,8 +347,8 @@ def _claims(results: dict, facts: Facts, names) -> list:
     _claim(out, facts, "decision-tree detection accuracy 92 % at 70 % isolation accuracy",
            0.92, f"{d}/decision-tree/0.7/accuracy", "absolute", 0.03, accuracy_why)
     orbits = results["detection"]["orbits"]
-    shorter = f"; and the passes here are {orbits:g} orbits, not the thesis's 30" \
-        if orbits < 30 else ""
+    shorter = "" if orbits >= 30 else \
+        f"; and the passes here are {orbits:g} orbits, not the thesis's 30"
     for name, at_100, at_70 in (("random-forest", 2.0, 24.0), ("svm", 2.0, 44.0)):
         for accuracy, value in (("1", at_100), ("0.7", at_70)):
             _claim(out, facts, f"{name} detection: mean estimation error about {value:g} deg "
@@ -356,7 +356,8 @@ def _claims(results: dict, facts: Facts, names) -> list:
                    f"{d}/{name}/{accuracy}/error_mean_deg", "relative", 0.5,
                    (f"{ekf}; with EKF-reset, the guard that keeps one vector sensor in the "
                     "filter and exclusions that end 30 calm steps later, a wrong isolation "
-                    f"costs little{shorter}", "this detector misses reflected samples in the loop (its "
+                    f"costs little{shorter}",
+                    "this detector misses reflected samples in the loop (its "
                     "prediction accuracy in the table), and each one let into the filter "
                     "turns the estimate by tens of degrees: the pass's error is that of the "
                     "diverged estimate, as without FDIR"))
