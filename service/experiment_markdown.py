@@ -155,7 +155,7 @@ def _run_times(r: dict) -> list[str]:
              f"service feeds it, over the same {timed} rows of a validation pass (with one "
              f"seed, a training pass) for every model{few}; in process = the fitted "
              "scikit-learn / isotree object, "
-             "served = the bundle read back (ONNX where it exports the model).", ""]
+             "served = the bundle read back, as `fdir diagnose` serves it.", ""]
     rows = []
     for kind in ("detectors", "isolators"):
         for name, t in s["training"][kind].items():
@@ -163,7 +163,7 @@ def _run_times(r: dict) -> list[str]:
             rows.append([kind[:-1], name, _f(t["training_s"], ".2f"),
                          _f(p["in_process"]["p50_ms"]), _f(_p99(p["in_process"])),
                          _f(p["served"]["p50_ms"]), _f(_p99(p["served"])),
-                         "ONNX" if p["served_onnx"] else "its own format"])
+                         p["served_as"]])
     lines += _table(["kind", "model", "training [s]", "in process p50 [ms]", "p99",
                      "served p50 [ms]", "p99", "served as"], rows)
     lines += _table(["part of the report", "seconds"],

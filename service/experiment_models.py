@@ -133,8 +133,30 @@ def _export_once(model):
     return model
 
 
-def _serves_onnx(model) -> bool:
-    return hasattr(model, "to_onnx") or hasattr(model, "sensor_outputs_")
+def _served_as(model) -> str:
+    """How a bundle read back serves a model (models/bundle.py's `load`)."""
+    if getattr(model, "trees_", None) is not None:
+        return "its trees as arrays"
+    if hasattr(model, "to_onnx") or hasattr(model, "sensor_outputs_"):
+        return "ONNX"
+    return "its own format"
+
+
+def _with_served_as(group: Group, root: Path, prediction: dict) -> dict:
+    """The group's prediction timings, each model's with how its bundle serves it, read off
+    the bundles on disk (what `fdir diagnose` would load)."""
+    out = {"timing_rows": prediction["timing_rows"], "detectors": {}, "isolators": {}}
+    for d, i in group.pairs:
+        if d in out["detectors"] and i in out["isolators"]:
+            continue
+        served = bundles.load(group.bundle(root, d, i))
+        for kind, name, model in (("detectors", d, served.detector),
+                                  ("isolators", i, served.isolator)):
+            if name not in out[kind]:
+                timed = {k: v for k, v in prediction[kind][name].items()
+                         if k in ("in_process", "served")}
+                out[kind][name] = {**timed, "served_as": _served_as(model)}
+    return out
 
 
 def _fit_group(group: Group, passes, persistence: tuple):
@@ -185,13 +207,11 @@ def _time_predictions(group: Group, root: Path, fitted, detectors, isolators, va
         if d not in prediction["detectors"]:
             prediction["detectors"][d] = {
                 "in_process": _per_sample_ms(_step_timer(detectors[d]), rows),
-                "served": _per_sample_ms(_step_timer(served.detector), rows),
-                "served_onnx": _serves_onnx(detectors[d])}
+                "served": _per_sample_ms(_step_timer(served.detector), rows)}
         if i not in prediction["isolators"]:
             prediction["isolators"][i] = {
                 "in_process": _per_sample_ms(isolators[i].assess_one, rows),
-                "served": _per_sample_ms(served.isolator.assess_one, rows),
-                "served_onnx": _serves_onnx(isolators[i])}
+                "served": _per_sample_ms(served.isolator.assess_one, rows)}
     return prediction
 
 
@@ -262,6 +282,9 @@ def train_groups(dataset_dir, groups, root, persistence=(3, 5), timing_rows: int
                                                      timing_rows))
             retime_s += seconds
         out[group.name] = json.loads((root / group.name / TIMINGS).read_text())
+        if group.timed:
+            out[group.name]["prediction"] = _with_served_as(group, root,
+                                                            out[group.name]["prediction"])
         if progress is not None:
             progress(group.name)
     return out, retime_s
