@@ -1157,11 +1157,12 @@ def build_parser() -> argparse.ArgumentParser:
     experiments.add_argument("--out", default="docs/reports/experiments",
                              help="folder the report, its figures and its cache are written to")
     experiments.add_argument("--orbits", type=_POSITIVE_FLOAT, default=30.0,
-                             help="length of the recovery passes without a learned model in "
-                                  "orbits (> 0)")
+                             help="length in orbits (> 0) of the recovery passes without "
+                                  "a learned model and of the detection and isolation "
+                                  "sweeps (the degraded oracle in the loop)")
     experiments.add_argument("--learned-orbits", type=_POSITIVE_FLOAT, default=5.0,
-                             help="length of the passes with a learned model or the "
-                                  "degraded oracle in the loop in orbits (> 0)")
+                             help="length in orbits (> 0) of the best learned pair's "
+                                  "recovery passes and of chapter 10's combinations")
     experiments.add_argument("--seeds", type=_POSITIVE_INT, default=3,
                              help="seeds of each training scenario (the largest "
                                   "validates; with 1 the training passes calibrate too)")
