@@ -199,7 +199,13 @@ class InnovationWindow:
         and valid flags (4,) bool. Returns (each sensor's one-step NIS (4,), NaN without a
         reading and +inf where S is not positive definite; the mean NIS then the
         mean-innovation statistic of each sensor (8,))."""
-        nis, out = np.empty(len(SENSORS)), np.empty(2 * len(SENSORS))
+        m = len(SENSORS)
+        # the kernel does not check bounds: a wrong shape is refused before it runs
+        if np.shape(e) != (m, 3) or np.shape(S) != (m, 3, 3) or np.shape(valid) != (m,):
+            raise ValueError(f"one step is ({m}, 3) residuals, ({m}, 3, 3) covariances and "
+                             f"{m} valid flags, got {np.shape(e)}, {np.shape(S)} and "
+                             f"{np.shape(valid)}")
+        nis, out = np.empty(m), np.empty(2 * m)
         _push(self._nis, self._nis_n, self._e, self._S, self._e_n, self._k, e, S, valid, nis,
               out)
         self._k += 1

@@ -108,12 +108,16 @@ class RegressionInnovation:
 
     def update(self, x_measurements, y_torques, valid=None):
         """One sample: (innovation e_k (n,), SAVMA), in compiled code."""
-        x = np.asarray(x_measurements, float)
+        x, y = np.asarray(x_measurements, float), np.asarray(y_torques, float)
         valid = np.ones(x.shape, bool) if valid is None else np.asarray(valid, bool)
-        e = np.empty(len(x))
+        n, m = self.B_.shape
+        # the kernel does not check bounds: a wrong shape is refused before it runs
+        if x.shape != (n,) or valid.shape != (n,) or y.shape != (m,):
+            raise ValueError(f"one sample is {n} measurements, {n} valid flags and {m} "
+                             f"torques, got {x.shape}, {valid.shape} and {y.shape}")
+        e = np.empty(n)
         savma = _step(self.A_, self.B_, self.c_, self.mean_, self.scale_, self.gain, self._ring,
-                      self._state, self._prediction, self._valid, x,
-                      np.asarray(y_torques, float), valid, e)
+                      self._state, self._prediction, self._valid, x, y, valid, e)
         return e, savma
 
     def transform(self, X, Y, valid=None):

@@ -504,7 +504,7 @@ def test_the_compiled_steps_give_the_bits_of_their_python_and_numpy_readings():
     # the served features run in compiled code, the bundles were trained on numpy's and
     # Python's arithmetic: each kernel must give the same bits, not merely close ones
     from fdir.models.baseline import InnovationChiSquare
-    from fdir.models.innovation_window import nis_one
+    from fdir.models.innovation_window import InnovationWindow, nis_one
     from fdir.models.regression_innovation import RegressionInnovation, _pairwise_sum
 
     rng = np.random.default_rng(11)
@@ -519,8 +519,10 @@ def test_the_compiled_steps_give_the_bits_of_their_python_and_numpy_readings():
     model = RegressionInnovation(window=7)
     n = 12
     model.mean_, model.scale_ = rng.normal(size=n), rng.random(n) + 0.5
-    model.A_, model.B_, model.c_ = rng.normal(size=(n, n)) * 0.1, rng.normal(size=(n, 6)), \
-        rng.normal(size=n)
+    # Fortran-ordered, as `fit` leaves them and the bundles' arrays load
+    model.A_, model.B_ = np.asfortranarray(rng.normal(size=(n, n)) * 0.1), \
+        np.asfortranarray(rng.normal(size=(n, 6)))
+    model.c_ = rng.normal(size=n)
     model.reset()
     ring, prediction, last_valid = np.zeros((7, n)), None, None
     for k in range(40):
@@ -536,6 +538,10 @@ def test_the_compiled_steps_give_the_bits_of_their_python_and_numpy_readings():
         rows = ring[:k + 1] if k < 7 else ring
         assert np.array_equal(e, expected), k
         assert savma.hex() == float(np.abs(rows.T @ rows / len(rows)).sum()).hex(), k
+    with pytest.raises(ValueError, match="12 measurements, 12 valid flags and 6 torques"):
+        model.update(np.zeros(n), np.zeros(6), np.ones(10, bool))
+    with pytest.raises(ValueError, match=r"\(4, 3\) residuals"):
+        InnovationWindow().push(np.zeros((5, 3)), np.zeros((5, 3, 3)), np.ones(5, bool))
 
 
 def test_innovation_window_caps_a_covariance_that_is_not_positive_definite():
