@@ -30,6 +30,8 @@ import numpy as np
 
 from fdir.telemetry import SENSORS
 
+from .baseline import InnovationChiSquare
+
 CAP = 1e6
 
 
@@ -71,22 +73,9 @@ def _window_sums(x: np.ndarray, window: int) -> np.ndarray:
     return _ordered_window_sums(rows, window).reshape(x.shape)
 
 
-@numba.njit(cache=True, nogil=True)
-def nis_one(e, S) -> float:
-    """`InnovationChiSquare.nis` of e (3,) and S (3, 3) in compiled code, the same operations
-    in the same order (so the same bits): +inf where the determinant is not positive."""
-    a, b, c = S[0, 0], S[0, 1], S[0, 2]
-    d, ee, f = S[1, 0], S[1, 1], S[1, 2]
-    g, h, i = S[2, 0], S[2, 1], S[2, 2]
-    x, y, z = e[0], e[1], e[2]
-    co_a, co_b, co_c = ee * i - f * h, f * g - d * i, d * h - ee * g
-    det = a * co_a + b * co_b + c * co_c
-    if det <= 0.0:
-        return np.inf
-    u = co_a * x + (c * h - b * i) * y + (b * f - c * ee) * z
-    v = co_b * x + (a * i - c * g) * y + (c * d - a * f) * z
-    w = co_c * x + (b * g - a * h) * y + (a * ee - b * d) * z
-    return (x * u + y * v + z * w) / det
+# the baseline's own closed form compiled, so that the window's one-step NIS is the
+# baseline's to the bit (+inf where the determinant is not positive)
+nis_one = numba.njit(cache=True, nogil=True)(InnovationChiSquare.nis)
 
 
 @numba.njit(cache=True, nogil=True)
